@@ -1,0 +1,1 @@
+"""Wasser agent package."""
