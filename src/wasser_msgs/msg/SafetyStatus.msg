@@ -1,0 +1,27 @@
+# What one robot's chance-constrained CBF-QP safety filter (paper eqs. (7)-(11)) did at a step.
+# Velocities are planar single-integrator velocities of the belief mean in the world frame [m/s].
+
+std_msgs/Header header
+uint32 robot_id
+uint64 step
+
+float64[2] u_nominal          # nominal input u_i^nom (x, y) [m/s] from the consensus/formation law
+float64[2] u_applied          # filtered input u_i^* (x, y) [m/s] actually applied
+float64 linear_velocity       # commanded unicycle v [m/s] after the Remark 2 mapping
+float64 angular_velocity      # commanded unicycle omega [rad/s] after the Remark 2 mapping
+
+# Number of constraints active (binding) at the returned input, by kind.
+uint16 active_collision
+uint16 active_connectivity
+uint16 active_obstacle
+uint16 active_boundary
+uint16 active_speed
+
+float64 min_barrier           # smallest barrier value h over all enforced constraints [m]
+string solver_status          # "skipped" (nominal already safe), "solved", or a failure status
+float64 solve_time_us         # wall time of the QP solve [us]
+bool fallback                 # true when the safe fallback (braking) replaced the QP solution
+
+uint16 n_neighbors            # neighbours used this step
+uint16 weight_saturations     # consensus weights saturated by the 1/(W2 - d_th) guard this step
+uint32 rejected_messages      # input messages rejected since start (bad values, ids, stamps)

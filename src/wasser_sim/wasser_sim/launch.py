@@ -1,0 +1,173 @@
+"""Start, watch and stop the processes of a run, by PID, on a private DDS domain.
+
+There is no ``ros2 launch`` here, and Fast DDS has been seen to busy-spin forever in
+participant shutdown, so every process is ended the hard way when it must be:
+SIGTERM, then SIGKILL after a grace period.  Each run reserves its own
+``ROS_DOMAIN_ID`` through a lock file, so runs and tests on one machine never
+cross-talk, and discovery is kept on the loopback unless told otherwise.
+"""
+import fcntl
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional
+
+#: Fast DDS maps a domain id to UDP ports; ids above 232 overflow the port range.
+MAX_DOMAIN_ID = 232
+_LOCK_DIR = os.path.join(tempfile.gettempdir(), 'wasser-domains')
+
+
+class DomainReservation:
+    """Hold one ROS_DOMAIN_ID for this process's lifetime (an flock'ed file).
+
+    Parameters
+    ----------
+    domain_id : int, optional
+        Take exactly this id (it is not checked against other users); by default
+        the first id in [first, MAX_DOMAIN_ID] that no other live reservation holds.
+    first : int
+        Lowest id to hand out; ids below it are left to the user's own work.
+    """
+
+    def __init__(self, domain_id: Optional[int] = None, first: int = 100):
+        self._file = None
+        if domain_id is not None:
+            if not 0 <= domain_id <= MAX_DOMAIN_ID:
+                raise ValueError(f'ROS_DOMAIN_ID must be in [0, {MAX_DOMAIN_ID}], '
+                                 f'not {domain_id}')
+            self.domain_id = domain_id
+            return
+        os.makedirs(_LOCK_DIR, exist_ok=True)
+        # Start at a PID-dependent offset so concurrent reservers rarely contend.
+        span = MAX_DOMAIN_ID - first + 1
+        start = os.getpid() % span
+        for k in range(span):
+            candidate = first + (start + k) % span
+            handle = open(os.path.join(_LOCK_DIR, f'{candidate}.lock'), 'w')
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                handle.close()
+                continue
+            self._file = handle
+            self.domain_id = candidate
+            return
+        raise RuntimeError('no free ROS_DOMAIN_ID: every id in '
+                           f'[{first}, {MAX_DOMAIN_ID}] is held by another run')
+
+    def release(self):
+        """Give the id back (also happens when the process exits)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def ros_env(domain_id: int, localhost_only: bool = True,
+            base: Optional[Dict[str, str]] = None) -> Dict[str, str]:
+    """Return an environment for ROS processes on ``domain_id``."""
+    env = dict(os.environ if base is None else base)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    if localhost_only:
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.setdefault('RCUTILS_LOGGING_BUFFERED_STREAM', '1')
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+@dataclass
+class Managed:
+    """One started process and what it is for."""
+
+    name: str
+    popen: subprocess.Popen
+    log_path: Optional[str] = None
+    expected_exit: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+
+@dataclass
+class ProcessGroup:
+    """Processes started for one run; ``stop()`` ends every one of them by PID.
+
+    Use as a context manager so that the processes are ended also when the caller
+    fails.  Each process runs in its own session (process group), so a Ctrl-C in
+    the terminal reaches only the orchestrator, which then stops them in order.
+    """
+
+    env: Dict[str, str]
+    log_dir: Optional[str] = None
+    grace_s: float = 5.0
+    procs: List[Managed] = field(default_factory=list)
+
+    def start(self, name: str, argv: List[str], expected_exit: bool = False) -> Managed:
+        """Start ``argv`` as ``name``, its output to ``log_dir/name.log`` when set."""
+        log_path = None
+        if self.log_dir is not None:
+            os.makedirs(self.log_dir, exist_ok=True)
+            log_path = os.path.join(self.log_dir, f'{name}.log')
+            out = open(log_path, 'wb')
+        else:
+            out = subprocess.DEVNULL
+        try:
+            popen = subprocess.Popen(argv, env=self.env, stdout=out, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        finally:
+            if out is not subprocess.DEVNULL:
+                out.close()
+        managed = Managed(name, popen, log_path, expected_exit)
+        self.procs.append(managed)
+        return managed
+
+    def python(self, name: str, module: str, *ros_args: str, **kw) -> Managed:
+        """Start ``python -m module --ros-args ros_args...`` with this interpreter."""
+        argv = [sys.executable, '-m', module]
+        if ros_args:
+            argv += ['--ros-args', *ros_args]
+        return self.start(name, argv, **kw)
+
+    def dead(self) -> List[Managed]:
+        """Processes that exited although they were meant to keep running."""
+        return [m for m in self.procs if not m.expected_exit and m.popen.poll() is not None]
+
+    def log_tail(self, managed: Managed, lines: int = 20) -> str:
+        """Last lines of a process's log, for error messages."""
+        if not managed.log_path or not os.path.exists(managed.log_path):
+            return ''
+        with open(managed.log_path, 'rb') as handle:
+            text = handle.read().decode(errors='replace')
+        return '\n'.join(text.splitlines()[-lines:])
+
+    def stop(self, managed: Optional[Managed] = None, sig: int = signal.SIGTERM):
+        """End one process, or all in reverse start order: ``sig``, then SIGKILL."""
+        targets = [managed] if managed is not None else list(reversed(self.procs))
+        for m in targets:
+            if m.popen.poll() is None:
+                try:
+                    os.kill(m.pid, sig)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + self.grace_s
+        for m in targets:
+            remaining = max(0.0, deadline - time.monotonic())
+            try:
+                m.popen.wait(timeout=remaining)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(m.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                m.popen.wait()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+        return False
