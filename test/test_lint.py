@@ -26,7 +26,7 @@ def _imports(path):
 
 
 def test_only_nodes_import_rclpy():
-    """Pure core, thin node: only ``*_node.py`` modules may import rclpy.
+    """Pure core, thin node: only ``*_node.py`` (and ``ros_*.py`` helpers) import rclpy.
 
     The maths (beliefs, laws, QPs, world, metrics) then stays testable and
     benchmarkable alone.
@@ -34,5 +34,6 @@ def test_only_nodes_import_rclpy():
     modules = sorted((ROOT / 'src').glob('wasser_*/wasser_*/*.py'))
     assert len(modules) >= 3
     offenders = [str(p.relative_to(ROOT)) for p in modules
-                 if not p.stem.endswith('_node') and 'rclpy' in set(_imports(p))]
+                 if not (p.stem.endswith('_node') or p.stem.startswith('ros_'))
+                 and 'rclpy' in set(_imports(p))]
     assert not offenders, f'these modules import rclpy but are not nodes: {offenders}'

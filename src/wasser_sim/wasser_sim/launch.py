@@ -171,3 +171,19 @@ class ProcessGroup:
     def __exit__(self, *exc):
         self.stop()
         return False
+
+
+def agent_parameters_yaml(config_values: dict) -> str:
+    """A ROS 2 parameter file giving every agent (any namespace) the same settings."""
+    import yaml
+
+    params = {}
+    for key, value in config_values.items():
+        if key == 'obstacles':
+            if not value:
+                continue    # an empty list has no type in a ROS parameter file
+            value = [float(v) for row in value for v in row]
+        elif isinstance(value, tuple):
+            value = [float(v) for v in value]
+        params[key] = value
+    return yaml.safe_dump({'/**': {'ros__parameters': params}}, sort_keys=True)

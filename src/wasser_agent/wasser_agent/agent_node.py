@@ -1,0 +1,339 @@
+"""Agent node: one robot's belief, nominal law and safety filter on ROS 2 topics.
+
+Runs under the robot's namespace (``__ns:=/robot_3``). Topics, relative to it:
+
+=====================  ==================================  =========================
+``fix``                geometry_msgs/PoseWithCovarianceStamped  in: localization fix
+``detections``         wasser_msgs/Detections              in: range sensor
+``/robot_<j>/belief``  wasser_msgs/Belief                  in: teammates' beliefs
+``belief``             wasser_msgs/Belief                  out: own belief
+``cmd_vel``            geometry_msgs/Twist                 out: unicycle command
+``safety_status``      wasser_msgs/SafetyStatus            out: filter report, step k
+=====================  ==================================  =========================
+
+It acts only on what arrives on these topics, never on ground truth. In
+lockstep mode it computes step k's command once its own fix and detections of
+step k and the step-k beliefs of every robot it detects have arrived (or after
+``neighbor_timeout``); in real-time mode it acts on each fix with the latest
+beliefs it has. The decision itself is :class:`wasser_agent.agent_core.AgentCore`.
+"""
+import math
+import time
+from dataclasses import fields
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+
+from wasser_agent.ros_spin import make_executor, spin_until
+from wasser_agent.agent_core import AgentConfig, AgentCore, NeighborBelief
+from wasser_msgs.msg import Belief, Detections, SafetyStatus
+
+#: Descriptions and ranges of the AgentConfig parameters (units in brackets).
+PARAMETER_DOCS = {
+    'controller': 'nominal law: wasserstein (eqs. 5-6/20-21), distance (2-3), gps [24]',
+    'task': 'rendezvous, formation (circle) or target',
+    'belief': 'ekf: publish the filtered belief; raw: publish the fix itself (paper setting)',
+    'n_robots': 'team size: teammates are robot_0 .. robot_<n-1>',
+    'dt': 'control period [s]',
+    'd_th': 'threshold distance d_th of eqs. (3), (6), (7) [m]',
+    'eps': 'chance-constraint level of eq. (7)',
+    'cbf_gain': 'gain of alpha(h) = cbf_gain * h [1/s]',
+    'sensing_range': 'range-sensor reach R_s [m]',
+    'connectivity': 'preserve the sensing-graph edges with the CBF-QP',
+    'connectivity_margin': 'edges are kept within R_s minus this [m]',
+    'arena': 'arena bounds xmin, xmax, ymin, ymax [m]',
+    'boundary_margin': 'means stay this far inside the arena [m]',
+    'obstacles': 'static circular obstacles, flat list x0, y0, r0, x1, ... [m]',
+    'obstacle_d_th': 'clearance to obstacle surfaces [m]',
+    'safety': 'CBF-QP safety filter on (false only for comparisons)',
+    'max_neighbors': 'neighbour rows reserved in the local QP (closest kept beyond)',
+    'formation_radius': 'circle formation radius [m]',
+    'target': 'common target x, y [m] (task target)',
+    'k_consensus': 'gain on the consensus / formation sum',
+    'k_target': 'target attraction gain [1/s]',
+    'target_speed_cap': 'cap on the target attraction [m/s]',
+    'weight_floor': 'floor of the weight denominator W2 - d_th [m]',
+    'k_omega': 'Remark 2 heading gain [rad/m]',
+    'v_max': 'linear speed limit [m/s]',
+    'omega_max': 'angular speed limit [rad/s]',
+    'process_noise': 'EKF position process noise std per step [m]',
+    'process_heading_noise': 'EKF heading process noise std per step [rad]',
+    'c_min': 'Assumption 1 lower eigenvalue bound of C_i [m^2]',
+    'c_max': 'Assumption 1 upper eigenvalue bound of C_i [m^2]',
+}
+_POSITIVE = ('dt', 'd_th', 'cbf_gain', 'sensing_range', 'v_max', 'omega_max', 'k_omega',
+             'weight_floor', 'c_min', 'c_max')
+
+
+def _descriptor(name, default):
+    desc = ParameterDescriptor(description=PARAMETER_DOCS.get(name, name))
+    if isinstance(default, float) and not isinstance(default, bool):
+        low = 1e-9 if name in _POSITIVE else 0.0
+        high = 0.4999 if name == 'eps' else 1e6
+        desc.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
+    elif isinstance(default, int) and not isinstance(default, bool):
+        desc.integer_range = [IntegerRange(from_value=1, to_value=1000)]
+    return desc
+
+
+def config_from_parameters(node: Node) -> AgentConfig:
+    """Declare one parameter per AgentConfig field (with its default) and build the config."""
+    defaults = AgentConfig()
+    values = {}
+    for f in fields(AgentConfig):
+        default = getattr(defaults, f.name)
+        if f.name == 'obstacles':
+            # A typed declaration: an empty list has no type of its own in ROS 2.
+            param = node.declare_parameter(f.name, Parameter.Type.DOUBLE_ARRAY,
+                                           _descriptor(f.name, default))
+            flat = list(param.value) if param.value is not None else []
+            if len(flat) % 3:
+                raise ValueError('parameter obstacles: length must be a multiple of 3 '
+                                 '(x, y, r per obstacle)')
+            values[f.name] = [flat[i:i + 3] for i in range(0, len(flat), 3)]
+            continue
+        if isinstance(default, tuple):
+            default = [float(v) for v in default]
+        values[f.name] = node.declare_parameter(f.name, default,
+                                                _descriptor(f.name, default)).value
+    for name in ('arena', 'target'):
+        values[name] = tuple(values[name])
+    return AgentConfig(**values)
+
+
+def _state_qos(depth: int = 50) -> QoSProfile:
+    # Reliable so that a lockstep run never loses a step's message; a reliable
+    # publisher also serves best-effort subscribers (recorders, visualisers).
+    return QoSProfile(depth=depth, reliability=QoSReliabilityPolicy.RELIABLE,
+                      history=QoSHistoryPolicy.KEEP_LAST)
+
+
+def _cov2(flat6x6, i0=0):
+    c = np.asarray(flat6x6, float).reshape(6, 6)
+    return c[i0:i0 + 2, i0:i0 + 2]
+
+
+class AgentNode(Node):
+    """One robot's agent; see the module docstring for its topics."""
+
+    def __init__(self):
+        super().__init__('agent')
+        self.robot_id = self.declare_parameter('robot_id', 0, ParameterDescriptor(
+            description='this robot id (its circle slot and its teammates see it as such)',
+            read_only=True)).value
+        self.lockstep = self.declare_parameter('lockstep', True, ParameterDescriptor(
+            description='wait for every detected neighbour belief of the step before acting',
+            read_only=True)).value
+        self.neighbor_timeout = self.declare_parameter(
+            'neighbor_timeout', 5.0, ParameterDescriptor(
+                description='lockstep: act without missing neighbour beliefs after this [s]')
+        ).value
+        self.stale_timeout = self.declare_parameter('stale_timeout', 1.0, ParameterDescriptor(
+            description='real time: neighbour beliefs older than this are dropped [s]')).value
+        self.frame_id = self.declare_parameter('frame_id', 'world', ParameterDescriptor(
+            description='world frame of fixes and beliefs', read_only=True)).value
+        self.belief_topic = self.declare_parameter(
+            'neighbor_belief_topic', '/robot_{id}/belief', ParameterDescriptor(
+                description='topic of teammate {id} belief', read_only=True)).value
+        self.config = config_from_parameters(self)
+        self.core = AgentCore(self.robot_id, self.config)
+
+        qos = _state_qos()
+        self.pub_belief = self.create_publisher(Belief, 'belief', qos)
+        self.pub_cmd = self.create_publisher(Twist, 'cmd_vel', qos)
+        self.pub_status = self.create_publisher(SafetyStatus, 'safety_status', qos)
+        self.create_subscription(PoseWithCovarianceStamped, 'fix', self._on_fix, qos)
+        self.create_subscription(Detections, 'detections', self._on_detections, qos)
+        for j in range(self.config.n_robots):
+            if j != self.robot_id:
+                self.create_subscription(Belief, self.belief_topic.format(id=j),
+                                         self._on_belief, qos)
+        self._fixes = {}          # stamp ns -> fix message (lockstep pairing)
+        self._detections = {}     # stamp ns -> Detections
+        self._beliefs = {}        # robot id -> {step: Belief}
+        self._latest = {}         # robot id -> latest Belief
+        self._pending = None      # (step, Detections, wall time when ready) awaiting beliefs
+        self._step_rt = 0
+        self._latest_detections = None
+        self._wall_start = 0.0
+        self.rejected = 0
+        self.create_timer(0.05, self._check_timeout)
+        self.get_logger().info(
+            f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '
+            f"{'lockstep' if self.lockstep else 'real time'}")
+
+    # -- inputs -----------------------------------------------------------------
+
+    def _on_fix(self, msg: PoseWithCovarianceStamped):
+        if self.lockstep:
+            self._fixes[_stamp_ns(msg.header.stamp)] = msg
+            self._try_start_step()
+            return
+        if self._fuse(msg, self._step_rt):
+            self._decide(self._step_rt, self._latest_detections)
+            self._step_rt += 1
+
+    def _on_detections(self, msg: Detections):
+        if self.lockstep:
+            self._detections[_stamp_ns(msg.header.stamp)] = msg
+            self._try_start_step()
+        else:
+            self._latest_detections = msg
+
+    def _on_belief(self, msg: Belief):
+        rid = int(msg.robot_id)
+        if rid == self.robot_id or rid >= self.config.n_robots:
+            self.rejected += 1
+            return
+        self._latest[rid] = msg
+        if self.lockstep:
+            per = self._beliefs.setdefault(rid, {})
+            per[int(msg.step)] = msg
+            for old in [s for s in per if s < int(msg.step) - 5]:
+                del per[old]
+            self._try_finish_step()
+
+    # -- lockstep ---------------------------------------------------------------
+
+    def _try_start_step(self):
+        if self._pending is not None:
+            return
+        common = sorted(set(self._fixes) & set(self._detections))
+        if not common:
+            return
+        stamp = common[0]
+        fix, det = self._fixes.pop(stamp), self._detections.pop(stamp)
+        for old in [s for s in self._fixes if s < stamp]:
+            del self._fixes[old]
+        if self._fuse(fix, int(det.step)):
+            self._pending = (int(det.step), det, self.get_clock().now())
+            self._wall_start = _wall()
+            self._try_finish_step()
+
+    def _try_finish_step(self, force=False):
+        if self._pending is None:
+            return
+        step, det, _ = self._pending
+        missing = [j for j in det.ids if step not in self._beliefs.get(int(j), {})]
+        if missing and not force:
+            return
+        if missing:
+            self.get_logger().warning(f'step {step}: no belief from robots {missing} within '
+                                      f'{self.neighbor_timeout} s; using their latest')
+        self._pending = None
+        self._decide(step, det)
+        self._try_start_step()
+
+    def _check_timeout(self):
+        if self._pending is not None and _wall() - self._wall_start > self.neighbor_timeout:
+            self._try_finish_step(force=True)
+
+    # -- the step ---------------------------------------------------------------
+
+    def _fuse(self, msg: PoseWithCovarianceStamped, step: int) -> bool:
+        p = msg.pose.pose
+        z = (p.position.x, p.position.y)
+        R = _cov2(msg.pose.covariance)
+        heading = 2.0 * math.atan2(p.orientation.z, p.orientation.w)
+        heading_var = float(np.asarray(msg.pose.covariance).reshape(6, 6)[5, 5])
+        try:
+            own = self.core.on_fix(z, R, heading, heading_var)
+        except ValueError as exc:
+            self.rejected += 1
+            self.get_logger().warning(f'rejected fix: {exc}', throttle_duration_sec=5.0)
+            return False
+        out = Belief()
+        out.header.stamp = msg.header.stamp
+        out.header.frame_id = self.frame_id
+        out.robot_id = self.robot_id
+        out.step = step
+        out.x, out.y = float(own.mean[0]), float(own.mean[1])
+        out.covariance = own.cov.reshape(4).tolist()
+        out.heading, out.heading_variance = float(own.heading), float(own.heading_var)
+        out.covariance_clamped = bool(own.clamped)
+        out.fix_x, out.fix_y = float(own.fix[0]), float(own.fix[1])
+        out.fix_covariance = own.fix_cov.reshape(4).tolist()
+        self._own_stamp = msg.header.stamp
+        self.pub_belief.publish(out)
+        return True
+
+    def _neighbors(self, step, det):
+        if det is None:
+            return []
+        out = []
+        now = self.get_clock().now().nanoseconds
+        for j in sorted(int(i) for i in det.ids):
+            if j == self.robot_id or j >= self.config.n_robots:
+                continue
+            msg = self._beliefs.get(j, {}).get(step) if self.lockstep else None
+            if msg is None:
+                msg = self._latest.get(j)
+                if msg is None:
+                    continue
+                if not self.lockstep and now - _stamp_ns(msg.header.stamp) > \
+                        self.stale_timeout * 1e9:
+                    continue
+            out.append(NeighborBelief(
+                j, np.array([msg.x, msg.y]), np.asarray(msg.covariance, float).reshape(2, 2),
+                np.array([msg.fix_x, msg.fix_y]),
+                np.asarray(msg.fix_covariance, float).reshape(2, 2)))
+        return out
+
+    def _decide(self, step, det):
+        d = self.core.decide(self._neighbors(step, det))
+        cmd = Twist()
+        cmd.linear.x, cmd.angular.z = d.v, d.omega
+        self.pub_cmd.publish(cmd)
+        r = d.safety
+        st = SafetyStatus()
+        st.header.stamp = self._own_stamp
+        st.header.frame_id = self.frame_id
+        st.robot_id, st.step = self.robot_id, step
+        st.u_nominal = [float(x) for x in d.u_nom]
+        st.u_applied = [float(x) for x in r.u]
+        st.linear_velocity, st.angular_velocity = d.v, d.omega
+        st.active_collision, st.active_connectivity = r.n_collision, r.n_connectivity
+        st.active_obstacle, st.active_boundary = r.n_obstacle, r.n_boundary
+        st.active_speed = r.n_speed
+        st.min_barrier = float(r.min_barrier)
+        st.solver_status = r.status
+        st.solve_time_us = float(r.solve_time_us)
+        st.fallback = bool(r.fallback)
+        st.n_neighbors = d.n_neighbors
+        st.weight_saturations = min(d.n_saturated, 65535)
+        st.rejected_messages = self.rejected
+        self.pub_status.publish(st)
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _wall() -> float:
+    # Wall time only measures how long a lockstep step waits; it never stamps data.
+    return time.monotonic()
+
+
+def main(args=None):
+    """Spin one agent until shutdown."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = AgentNode()
+        spin_until(make_executor(node))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

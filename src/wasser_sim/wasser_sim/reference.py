@@ -1,0 +1,115 @@
+"""Reference runner: a whole team in one process, in the distributed system's step order.
+
+For every step k:
+
+1. the world draws the fixes and the range sensor reads the true positions;
+2. every agent fuses its fix (:meth:`AgentCore.on_fix`) and "publishes" its belief;
+3. every agent decides from the beliefs of the robots it detects, in id order
+   (:meth:`AgentCore.decide`), exactly as the agent node does in lockstep mode;
+4. the world integrates the commands (eq. (1) with process noise).
+
+It is the oracle for the ROS system: a lockstep run must reproduce its poses.
+"""
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+
+from wasser_agent.agent_core import AgentCore, NeighborBelief
+from wasser_sim.scenario import Scenario, agent_config
+from wasser_sim.world import World
+
+#: Order of the per-kind active-constraint counts in :attr:`Trajectory.active`.
+ACTIVE_KINDS = ('collision', 'connectivity', 'obstacle', 'boundary', 'speed')
+
+
+@dataclass
+class Trajectory:
+    """Everything a run produced, per step (T steps, N robots).
+
+    ``poses`` has T + 1 entries (the initial poses and the pose after each step);
+    all other per-step arrays have T, indexed by the step whose fix they used.
+    """
+
+    scenario: Scenario
+    poses: np.ndarray         # (T+1, N, 3) true poses [m, m, rad]
+    fixes: np.ndarray         # (T, N, 2) position fixes [m]
+    fix_covs: np.ndarray      # (T, N, 2, 2) [m^2]
+    means: np.ndarray         # (T, N, 2) published belief means [m]
+    covs: np.ndarray          # (T, N, 2, 2) published belief covariances [m^2]
+    headings: np.ndarray      # (T, N) believed headings [rad]
+    u_nom: np.ndarray         # (T, N, 2) nominal inputs [m/s]
+    u: np.ndarray             # (T, N, 2) filtered inputs [m/s]
+    cmd: np.ndarray           # (T, N, 2) unicycle commands (v [m/s], omega [rad/s])
+    adjacency: np.ndarray     # (T, N, N) sensing graph on true positions
+    fallback: np.ndarray      # (T, N) bool: the QP fell back to braking
+    min_barrier: np.ndarray   # (T, N) smallest barrier value [m]
+    active: np.ndarray        # (T, N, 5) active constraints by ACTIVE_KINDS
+    saturated: np.ndarray     # (T, N) weight saturations
+    solve_time_us: np.ndarray  # (T, N) QP solve time [us]
+    wall_s: float = 0.0       # wall time of the run [s]
+
+    @property
+    def dt(self) -> float:
+        return self.scenario.dt
+
+    @property
+    def positions(self) -> np.ndarray:
+        """True positions (T+1, N, 2) [m]."""
+        return self.poses[:, :, :2]
+
+
+def run_reference(scenario: Scenario,
+                  progress: Optional[Callable[[int, int], None]] = None) -> Trajectory:
+    """Run ``scenario`` in-process and return its :class:`Trajectory`.
+
+    ``progress(k, steps)``, when given, is called after every step.
+    """
+    s = scenario
+    n, T = s.n_robots, s.steps
+    world = World(s)
+    config = agent_config(s)
+    agents = [AgentCore(i, config) for i in range(n)]
+    out = {name: np.zeros(shape) for name, shape in (
+        ('fixes', (T, n, 2)), ('fix_covs', (T, n, 2, 2)), ('means', (T, n, 2)),
+        ('covs', (T, n, 2, 2)), ('headings', (T, n)), ('u_nom', (T, n, 2)), ('u', (T, n, 2)),
+        ('cmd', (T, n, 2)), ('min_barrier', (T, n)), ('active', (T, n, 5)),
+        ('saturated', (T, n)), ('solve_time_us', (T, n)))}
+    adjacency = np.zeros((T, n, n), bool)
+    fallback = np.zeros((T, n), bool)
+    poses = np.zeros((T + 1, n, 3))
+    poses[0] = world.poses
+    t0 = time.perf_counter()
+    for k in range(T):
+        fx = world.fixes()
+        adj = world.sensing().adjacency
+        beliefs = [agent.on_fix(fx.z[i], fx.R[i], fx.heading[i], fx.heading_var[i])
+                   for i, agent in enumerate(agents)]
+        cmd = np.zeros((n, 2))
+        for i, agent in enumerate(agents):
+            nbrs = [NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
+                                   beliefs[j].fix_cov) for j in np.flatnonzero(adj[i])]
+            d = agent.decide(nbrs)
+            cmd[i] = d.v, d.omega
+            r = d.safety
+            out['u_nom'][k, i] = d.u_nom
+            out['u'][k, i] = r.u
+            out['min_barrier'][k, i] = r.min_barrier
+            out['active'][k, i] = (r.n_collision, r.n_connectivity, r.n_obstacle,
+                                   r.n_boundary, r.n_speed)
+            out['saturated'][k, i] = d.n_saturated
+            out['solve_time_us'][k, i] = r.solve_time_us
+            fallback[k, i] = r.fallback
+        out['fixes'][k], out['fix_covs'][k] = fx.z, fx.R
+        out['means'][k] = [b.mean for b in beliefs]
+        out['covs'][k] = [b.cov for b in beliefs]
+        out['headings'][k] = [b.heading for b in beliefs]
+        out['cmd'][k] = cmd
+        adjacency[k] = adj
+        world.apply(cmd[:, 0], cmd[:, 1])
+        poses[k + 1] = world.poses
+        if progress is not None:
+            progress(k + 1, T)
+    return Trajectory(s, poses, adjacency=adjacency, fallback=fallback,
+                      wall_s=time.perf_counter() - t0, **out)

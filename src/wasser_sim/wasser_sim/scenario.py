@@ -1,0 +1,237 @@
+"""Scenarios: every setting of a run, with a default for each, validated on load.
+
+A scenario file is YAML with any subset of the fields of :class:`Scenario`
+(unknown fields are an error, so a typo never silently falls back to a
+default).  Example::
+
+    n_robots: 10
+    controller: wasserstein     # wasserstein | distance | gps
+    task: rendezvous            # rendezvous | formation | target
+    noise: 0.05                 # largest fix standard deviation [m]
+    obstacles: [[0.0, 0.0, 0.15]]   # x, y, radius [m]
+    target: [1.2, 0.6]
+
+Units follow REP 103: metres, seconds, radians.  The arena is the Robotarium's
+3.2 m x 2 m, centred on the origin.
+"""
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from typing import List, Optional, Sequence
+
+import numpy as np
+
+from wasser_agent.agent_core import BELIEF_MODES, AgentConfig
+from wasser_agent.laws import CONTROLLERS, TASKS
+from wasser_agent.safety import kappa_eps
+
+
+class ScenarioError(ValueError):
+    """A scenario field is missing, of the wrong type or out of range."""
+
+    def __init__(self, field_name: str, message: str):
+        super().__init__(f'scenario field {field_name!r}: {message}')
+        self.field = field_name
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """All settings of a run.  Every field has a default.
+
+    Attributes are grouped as team, timing, task, localization noise, sensing
+    and safety, control gains and robot limits; see each comment for units.
+    """
+
+    # team
+    n_robots: int = 10                  # N
+    seed: int = 0                       # seeds the world's one random generator
+    arena: Sequence[float] = (-1.6, 1.6, -1.0, 1.0)   # xmin, xmax, ymin, ymax [m]
+    initial_poses: Optional[List[List[float]]] = None  # [[x, y, theta], ...]; None: random
+    # timing
+    dt: float = 0.033                   # step [s]
+    steps: int = 600
+    # task
+    controller: str = 'wasserstein'     # wasserstein | distance | gps
+    task: str = 'rendezvous'            # rendezvous | formation | target
+    belief: str = 'ekf'                 # ekf: filtered beliefs; raw: the fix itself (paper)
+    formation_radius: float = 0.5       # circle formation radius [m]
+    target: Optional[Sequence[float]] = None   # common target [m]; default (1.2, 0.6)
+    obstacles: List[List[float]] = field(default_factory=list)  # [[x, y, r], ...] [m]
+    # localization noise (fixes); covariance re-drawn each step (paper Sec. V)
+    noise: float = 0.05                 # largest fix standard deviation [m]
+    noise_min_ratio: float = 0.2        # smallest std as a fraction of `noise`
+    heading_noise: float = 0.02         # heading fix standard deviation [rad]
+    process_noise: float = 0.002        # position process noise std per step [m]
+    process_heading_noise: float = 0.005  # heading process noise std per step [rad]
+    c_min: float = 1e-6                 # Assumption 1 eigenvalue bounds [m^2]
+    c_max: float = 0.01
+    # sensing and safety
+    sensing_range: float = 1.2          # R_s [m]
+    d_th: float = 0.15                  # threshold distance of eqs. (3), (6), (7) [m]
+    eps: float = 0.05                   # chance-constraint level of eq. (7)
+    cbf_gain: float = 2.0               # alpha(h) = cbf_gain * h [1/s]
+    connectivity: bool = True           # enforce connectivity preservation
+    connectivity_margin: float = 0.05   # keep ||m_i - m_j|| <= R_s - margin [m]
+    boundary_margin: float = 0.1        # keep means this far inside the arena [m]
+    obstacle_d_th: float = 0.08         # clearance to obstacle surfaces [m]
+    safety: bool = True                 # the CBF-QP filter on/off (off: for comparisons)
+    collision_distance: float = 0.11    # true distance counted as a collision [m]
+    # control gains
+    k_consensus: float = 1.0            # gain on the consensus / formation sum
+    k_target: float = 1.0               # target attraction gain [1/s]
+    target_speed_cap: float = 0.1       # cap on the target attraction [m/s]
+    weight_floor: float = 1e-3          # denominator floor of 1/(W2 - d_th) [m]
+    k_omega: float = 20.0               # Remark 2 heading gain [rad/m]
+    # robot limits (Robotarium GRITSbot)
+    v_max: float = 0.2                  # [m/s]
+    omega_max: float = 3.6              # [rad/s]
+
+    def __post_init__(self):
+        _validate(self)
+
+    @property
+    def target_point(self) -> np.ndarray:
+        """Target position [m] (the default when none is set)."""
+        return np.asarray(self.target if self.target is not None else (1.2, 0.6), float)
+
+    @property
+    def obstacle_array(self) -> np.ndarray:
+        """Obstacles as an (K, 3) array of x, y, radius [m]."""
+        return np.asarray(self.obstacles, float).reshape(-1, 3)
+
+    def replace(self, **changes) -> 'Scenario':
+        """Return a copy with ``changes`` applied (and validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Plain-data form, suitable for YAML and for storing in a bag."""
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        return out
+
+
+def _validate(s: Scenario):
+    def need(name, ok, message):
+        if not ok:
+            raise ScenarioError(name, message)
+
+    for f in fields(s):
+        value = getattr(s, f.name)
+        if f.type in (float, 'float'):
+            need(f.name, isinstance(value, (int, float)) and not isinstance(value, bool)
+                 and math.isfinite(value), f'must be a finite number, not {value!r}')
+        elif f.type in (int, 'int'):
+            need(f.name, isinstance(value, int) and not isinstance(value, bool),
+                 f'must be an integer, not {value!r}')
+        elif f.type in (bool, 'bool'):
+            need(f.name, isinstance(value, bool), f'must be true or false, not {value!r}')
+    need('n_robots', 1 <= s.n_robots <= 500, f'must be in [1, 500], not {s.n_robots}')
+    need('seed', s.seed >= 0, 'must be >= 0')
+    need('steps', s.steps >= 1, 'must be >= 1')
+    need('controller', s.controller in CONTROLLERS,
+         f'must be one of {", ".join(CONTROLLERS)}, not {s.controller!r}')
+    need('task', s.task in TASKS, f'must be one of {", ".join(TASKS)}, not {s.task!r}')
+    need('belief', s.belief in BELIEF_MODES,
+         f'must be one of {", ".join(BELIEF_MODES)}, not {s.belief!r}')
+    arena = list(s.arena) if isinstance(s.arena, (list, tuple)) else None
+    need('arena', arena is not None and len(arena) == 4
+         and all(isinstance(a, (int, float)) for a in arena)
+         and arena[0] < arena[1] and arena[2] < arena[3],
+         f'must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax, not {s.arena!r}')
+    for name in ('dt', 'sensing_range', 'd_th', 'cbf_gain', 'v_max', 'omega_max', 'k_omega',
+                 'c_max', 'c_min', 'weight_floor', 'collision_distance'):
+        need(name, getattr(s, name) > 0, f'must be > 0, not {getattr(s, name)}')
+    for name in ('noise', 'heading_noise', 'process_noise', 'process_heading_noise',
+                 'connectivity_margin', 'boundary_margin', 'obstacle_d_th', 'k_consensus',
+                 'k_target', 'target_speed_cap', 'formation_radius'):
+        need(name, getattr(s, name) >= 0, f'must be >= 0, not {getattr(s, name)}')
+    need('noise_min_ratio', 0 < s.noise_min_ratio <= 1, 'must be in (0, 1]')
+    need('c_max', s.c_min <= s.c_max, f'must be >= c_min ({s.c_min})')
+    need('eps', 0 < s.eps < 0.5, f'must be in (0, 0.5), not {s.eps}')
+    need('sensing_range', s.sensing_range > s.d_th + s.connectivity_margin,
+         'must exceed d_th + connectivity_margin')
+    need('obstacles', isinstance(s.obstacles, (list, tuple))
+         and all(isinstance(o, (list, tuple)) and len(o) == 3 and o[2] > 0
+                 for o in s.obstacles), 'must be a list of [x, y, radius > 0]')
+    if s.target is not None:
+        need('target', isinstance(s.target, (list, tuple)) and len(s.target) == 2,
+             'must be [x, y]')
+    if s.initial_poses is not None:
+        poses = s.initial_poses
+        need('initial_poses', isinstance(poses, (list, tuple)) and len(poses) == s.n_robots
+             and all(isinstance(p, (list, tuple)) and len(p) == 3 for p in poses),
+             f'must be a list of n_robots ({s.n_robots}) [x, y, theta] triples')
+        xy = np.asarray(poses, float)[:, :2]
+        need('initial_poses', np.all(np.isfinite(xy)), 'must be finite')
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(s.n_robots) * 1e9
+        need('initial_poses', d.min() >= initial_separation(s),
+             f'robots closer than d_eff + margin = {initial_separation(s):.3f} m violate '
+             f'Assumption 2 (closest pair {d.min():.3f} m apart)')
+    # A team that cannot fit in the arena at the Assumption 2 spacing is rejected early.
+    from wasser_sim.world import lattice_capacity
+    capacity = lattice_capacity(s)
+    need('n_robots', s.n_robots <= capacity,
+         f'{s.n_robots} robots do not fit in the arena at the Assumption 2 spacing of '
+         f'{initial_separation(s):.3f} m (at most {capacity} at this noise, d_th and eps)')
+
+
+def initial_separation(s: Scenario) -> float:
+    """Smallest initial pair distance [m]: Assumption 2, d_eff (8) plus a 0.05 m margin.
+
+    At step 0 a belief is at most as uncertain as the first fix, whose standard
+    deviation is at most ``noise``, so lambda_max(C_i + C_j) <= 2 noise^2.
+    """
+    return s.d_th + kappa_eps(s.eps) * math.sqrt(2.0) * s.noise + 0.05
+
+
+def load_scenario(path: Optional[str] = None, **overrides) -> Scenario:
+    """Load a YAML scenario (or the defaults when ``path`` is None) and apply overrides.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the offending field, for unknown fields, wrong types and bad values.
+    """
+    import yaml
+
+    data = {}
+    if path is not None:
+        try:
+            with open(path) as handle:
+                loaded = yaml.safe_load(handle)
+        except yaml.YAMLError as exc:
+            raise ScenarioError('<file>', f'{path} is not valid YAML: {exc}') from None
+        except OSError as exc:
+            raise ScenarioError('<file>', f'cannot read {path}: {exc.strerror}') from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ScenarioError('<file>', f'{path} must hold a mapping of fields')
+        data.update(loaded)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    known = {f.name: f for f in fields(Scenario)}
+    for key in data:
+        if key not in known:
+            raise ScenarioError(key, f'unknown field (known: {", ".join(sorted(known))})')
+    for key, value in list(data.items()):
+        # YAML writes 1.0 as 1: accept integers where a float is expected.
+        if known[key].type in (float, 'float') and isinstance(value, int) \
+                and not isinstance(value, bool):
+            data[key] = float(value)
+        if key == 'arena' and isinstance(value, list):
+            data[key] = tuple(value)
+    return Scenario(**data)
+
+
+def agent_config(s: Scenario) -> AgentConfig:
+    """The agents' configuration for a scenario (every field of the same name)."""
+    values = {name: getattr(s, name) for name in AgentConfig.field_names()
+              if name not in ('target', 'max_neighbors')}
+    values['target'] = tuple(s.target_point)
+    values['max_neighbors'] = max(1, min(s.n_robots - 1, 24))
+    values['arena'] = tuple(s.arena)
+    return AgentConfig(**values)

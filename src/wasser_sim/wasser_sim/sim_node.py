@@ -1,0 +1,300 @@
+"""Simulator node: owns the world model and /clock, and stands in for the robots.
+
+Topics (``robot_<i>`` namespaces are absolute here, one per robot):
+
+=============================  ========================================  ===========
+``/clock``                     rosgraph_msgs/Clock                       out
+``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   out
+``/robot_<i>/detections``      wasser_msgs/Detections                    out
+``/robot_<i>/ground_truth``    nav_msgs/Odometry                         out
+``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in (lockstep)
+``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (real time)
+``/wasser/scenario``           std_msgs/String (YAML, transient local)   out
+``/wasser/events``             std_msgs/String                           out
+=============================  ========================================  ===========
+
+Modes:
+
+- **lockstep**: step k's fixes go out; the step advances once every robot's
+  command for step k has arrived. A command carries its step only in the
+  agent's ``safety_status`` (the same v, omega it published on ``cmd_vel``),
+  so that is what lockstep integrates. A robot silent for ``command_timeout``
+  is stopped for that step; the event is logged and published.
+- **realtime**: a timer at 1/dt integrates the latest ``cmd_vel`` of each robot
+  (zero when none arrived within ``command_timeout``), as a real robot would.
+"""
+import math
+import time
+
+import rclpy
+import yaml
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
+
+from wasser_agent.ros_spin import make_executor, spin_until
+from wasser_msgs.msg import Detections, SafetyStatus
+from wasser_sim.scenario import load_scenario, Scenario
+from wasser_sim.world import World
+
+#: Variance reported for the pose dimensions a planar fix does not measure [m^2, rad^2].
+UNMEASURED_VARIANCE = 1e6
+
+
+def _time(ns: int) -> Time:
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _yaw_quaternion(yaw: float):
+    return math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+class SimulatorNode(Node):
+    """The simulated world; see the module docstring for its topics and modes."""
+
+    def __init__(self):
+        super().__init__('simulator')
+        p = self.declare_parameter
+        scenario_yaml = p('scenario_yaml', '', ParameterDescriptor(
+            description='scenario as YAML text (overrides scenario_file)', read_only=True)).value
+        scenario_file = p('scenario_file', '', ParameterDescriptor(
+            description='scenario YAML file (empty: defaults)', read_only=True)).value
+        self.mode = p('mode', 'lockstep', ParameterDescriptor(
+            description='lockstep (deterministic) or realtime (fixed rate)',
+            read_only=True)).value
+        self.command_timeout = p('command_timeout', 5.0, ParameterDescriptor(
+            description='a robot silent this long is stopped for the step [s]')).value
+        self.expected_subscribers = p('expected_subscribers', 1, ParameterDescriptor(
+            description='subscribers each robot topic needs before step 0 '
+                        '(agent, plus recorder)')).value
+        self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
+            description='give up when the team is not connected after this [s]')).value
+        self.frame_id = p('frame_id', 'world', ParameterDescriptor(
+            description='world frame', read_only=True)).value
+        if self.mode not in ('lockstep', 'realtime'):
+            raise ValueError(f"parameter 'mode' must be lockstep or realtime, not {self.mode!r}")
+        if scenario_yaml:
+            self.scenario = Scenario(**_scenario_fields(yaml.safe_load(scenario_yaml)))
+        else:
+            self.scenario = load_scenario(scenario_file or None)
+        s = self.scenario
+        self.world = World(s)
+        self.n = s.n_robots
+        self.dt_ns = int(round(s.dt * 1e9))
+        self.done = Future()
+
+        reliable = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
+                             durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub_clock = self.create_publisher(Clock, '/clock', reliable)
+        self.pub_events = self.create_publisher(String, '/wasser/events', reliable)
+        self.pub_scenario = self.create_publisher(String, '/wasser/scenario', latched)
+        self.pub_scenario.publish(String(data=yaml.safe_dump(s.to_dict(), sort_keys=True)))
+        self.pub_fix, self.pub_det, self.pub_gt = [], [], []
+        for i in range(self.n):
+            ns = f'/robot_{i}'
+            self.pub_fix.append(self.create_publisher(PoseWithCovarianceStamped, f'{ns}/fix',
+                                                      reliable))
+            self.pub_det.append(self.create_publisher(Detections, f'{ns}/detections', reliable))
+            self.pub_gt.append(self.create_publisher(Odometry, f'{ns}/ground_truth', reliable))
+            self.create_subscription(SafetyStatus, f'{ns}/safety_status',
+                                     lambda m, i=i: self._on_status(i, m), reliable)
+            self.create_subscription(Twist, f'{ns}/cmd_vel',
+                                     lambda m, i=i: self._on_cmd_vel(i, m), reliable)
+        self.step = 0
+        self.commands = {}                  # lockstep: robot -> (v, omega) for self.step
+        self.latest_cmd = [None] * self.n   # realtime: (v, omega, wall time)
+        self.last_cmd = [(0.0, 0.0)] * self.n
+        self.started = False
+        self.t_start = time.monotonic()
+        self.t_step = 0.0
+        self.timeouts = 0
+        self._start_timer = self.create_timer(0.1, self._wait_for_team)
+        self.get_logger().info(f'{self.n} robots, {s.steps} steps of {s.dt} s, {self.mode}, '
+                               f'seed {s.seed}; waiting for the team')
+
+    # -- start-up ----------------------------------------------------------------
+
+    def _team_connected(self) -> bool:
+        need = self.expected_subscribers
+        for i in range(self.n):
+            if self.pub_fix[i].get_subscription_count() < need or \
+                    self.pub_det[i].get_subscription_count() < need:
+                return False
+            if self.count_publishers(f'/robot_{i}/safety_status') < 1:
+                return False
+            # Every teammate listens to robot i's belief; a recorder listens to everything.
+            extra = need - 1
+            if self.count_subscribers(f'/robot_{i}/belief') < self.n - 1 + extra or \
+                    self.count_subscribers(f'/robot_{i}/safety_status') < 1 + extra or \
+                    self.count_subscribers(f'/robot_{i}/cmd_vel') < 1 + extra or \
+                    self.pub_gt[i].get_subscription_count() < extra:
+                return False
+        return True
+
+    def _wait_for_team(self):
+        if self._team_connected():
+            self._start_timer.cancel()
+            self.get_logger().info(
+                f'team connected after {time.monotonic() - self.t_start:.1f} s; step 0')
+            self.started = True
+            self.t_run = time.monotonic()
+            self._publish_step()
+            if self.mode == 'lockstep':
+                self.create_timer(0.05, self._check_command_timeout)
+            else:
+                self.create_timer(self.scenario.dt, self._realtime_tick)
+        elif time.monotonic() - self.t_start > self.start_timeout:
+            self._event(f"team not connected after {self.start_timeout} s; giving up")
+            self.done.set_result(2)
+
+    # -- outputs -------------------------------------------------------------------
+
+    def _publish_step(self):
+        """Publish the clock, fixes, detections and ground truth of ``self.step``."""
+        stamp = _time(self.step * self.dt_ns)
+        self.pub_clock.publish(Clock(clock=stamp))
+        fx = self.world.fixes()
+        sens = self.world.sensing()
+        for i in range(self.n):
+            fix = PoseWithCovarianceStamped()
+            fix.header.stamp, fix.header.frame_id = stamp, self.frame_id
+            pose = fix.pose.pose
+            pose.position.x, pose.position.y = float(fx.z[i, 0]), float(fx.z[i, 1])
+            pose.orientation.z, pose.orientation.w = _yaw_quaternion(float(fx.heading[i]))
+            cov = [0.0] * 36
+            cov[0], cov[1] = float(fx.R[i, 0, 0]), float(fx.R[i, 0, 1])
+            cov[6], cov[7] = float(fx.R[i, 1, 0]), float(fx.R[i, 1, 1])
+            cov[14] = cov[21] = cov[28] = UNMEASURED_VARIANCE
+            cov[35] = float(fx.heading_var[i])
+            fix.pose.covariance = cov
+            det = Detections()
+            det.header.stamp, det.header.frame_id = stamp, self.frame_id
+            det.robot_id, det.step = i, self.step
+            det.sensing_range = float(self.scenario.sensing_range)
+            ids = [int(j) for j in range(self.n) if sens.adjacency[i, j]]
+            det.ids = ids
+            det.ranges = [float(sens.ranges[i, j]) for j in ids]
+            self.pub_gt[i].publish(self._odometry(i, stamp))
+            self.pub_det[i].publish(det)
+            self.pub_fix[i].publish(fix)
+        self.t_step = time.monotonic()
+
+    def _odometry(self, i, stamp) -> Odometry:
+        odom = Odometry()
+        odom.header.stamp, odom.header.frame_id = stamp, self.frame_id
+        odom.child_frame_id = f'robot_{i}/base_link'
+        x, y, th = self.world.poses[i]
+        odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
+        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = _yaw_quaternion(float(th))
+        odom.twist.twist.linear.x, odom.twist.twist.angular.z = self.last_cmd[i]
+        return odom
+
+    def _event(self, text: str):
+        self.get_logger().warning(text)
+        self.pub_events.publish(String(data=text))
+
+    # -- lockstep ------------------------------------------------------------------
+
+    def _on_status(self, i: int, msg: SafetyStatus):
+        if self.mode != 'lockstep' or not self.started or int(msg.step) != self.step:
+            return
+        self.commands[i] = (float(msg.linear_velocity), float(msg.angular_velocity))
+        if len(self.commands) == self.n:
+            self._advance()
+
+    def _check_command_timeout(self):
+        if self.done.done() or not self.started:
+            return
+        if time.monotonic() - self.t_step > self.command_timeout:
+            missing = sorted(set(range(self.n)) - set(self.commands))
+            self.timeouts += len(missing)
+            self._event(f'step {self.step}: no command from robots {missing} within '
+                        f'{self.command_timeout} s; treated as stopped')
+            self._advance()
+
+    def _advance(self):
+        cmds = [self.commands.get(i, (0.0, 0.0)) for i in range(self.n)]
+        self.commands = {}
+        self._integrate(cmds)
+
+    # -- real time -------------------------------------------------------------------
+
+    def _on_cmd_vel(self, i: int, msg: Twist):
+        if self.mode == 'realtime':
+            self.latest_cmd[i] = (float(msg.linear.x), float(msg.angular.z), time.monotonic())
+
+    def _realtime_tick(self):
+        if self.done.done():
+            return
+        now = time.monotonic()
+        cmds = []
+        for c in self.latest_cmd:
+            fresh = c is not None and now - c[2] <= self.command_timeout
+            cmds.append((c[0], c[1]) if fresh else (0.0, 0.0))
+        self._integrate(cmds)
+
+    # -- both ------------------------------------------------------------------------
+
+    def _integrate(self, cmds):
+        self.last_cmd = cmds
+        self.world.apply([c[0] for c in cmds], [c[1] for c in cmds])
+        self.step += 1
+        if self.step % 100 == 0:
+            rate = self.step / max(time.monotonic() - self.t_run, 1e-9)
+            self.get_logger().info(f'step {self.step}/{self.scenario.steps} '
+                                   f'({rate:.0f} steps/s)')
+        if self.step >= self.scenario.steps:
+            stamp = _time(self.step * self.dt_ns)
+            self.pub_clock.publish(Clock(clock=stamp))
+            for i in range(self.n):
+                self.pub_gt[i].publish(self._odometry(i, stamp))
+            elapsed = time.monotonic() - self.t_run
+            self.get_logger().info(f'done: {self.step} steps in {elapsed:.1f} s '
+                                   f'({self.step / max(elapsed, 1e-9):.1f} steps/s), '
+                                   f'{self.timeouts} command timeouts')
+            self.done.set_result(0)
+        else:
+            self._publish_step()
+
+
+def _scenario_fields(data):
+    if not isinstance(data, dict):
+        raise ValueError('scenario_yaml must hold a mapping of scenario fields')
+    if isinstance(data.get('arena'), list):
+        data['arena'] = tuple(data['arena'])
+    return data
+
+
+def main(args=None):
+    """Run the simulation to its last step; exit 0 when it completed."""
+    rclpy.init(args=args)
+    node = None
+    status = 1
+    try:
+        node = SimulatorNode()
+        executor = make_executor(node)
+        spin_until(executor, node.done)
+        status = node.done.result() if node.done.done() else 1
+        # Give reliable publishers a moment to deliver the last messages.
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        status = 130
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    raise SystemExit(status)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,149 @@
+"""Run a team: the simulator, one agent process per robot and the recorder.
+
+This is what ``scripts/wasser run`` calls. Every process is started by PID on
+a reserved ROS domain, watched while the run goes, and stopped at the end, on
+Ctrl-C or when any of them dies (SIGTERM, then SIGKILL after a grace period).
+"""
+import dataclasses
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import yaml
+
+from wasser_agent.agent_core import AgentConfig
+from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_yaml, ros_env
+from wasser_sim.scenario import Scenario, agent_config
+
+_STEP_RE = re.compile(rb'step (\d+)/(\d+)')
+
+
+class RunError(RuntimeError):
+    """A run could not complete; the message says which process and why."""
+
+
+@dataclass
+class RunResult:
+    """Where a run left its outputs and how fast it went."""
+
+    out_dir: str
+    bag: Optional[str]
+    steps: int
+    wall_s: float
+    domain_id: int
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.steps / self.wall_s if self.wall_s > 0 else float('nan')
+
+
+def _progress(done: int, total: int, t0: float, stream=sys.stderr):
+    width = 30
+    frac = done / total if total else 1.0
+    bar = '#' * int(width * frac) + '-' * (width - int(width * frac))
+    rate = done / max(time.monotonic() - t0, 1e-9)
+    stream.write(f'\rrun: [{bar}] {done}/{total} steps ({rate:.0f}/s)')
+    stream.flush()
+
+
+def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
+             record: bool = True, domain_id: Optional[int] = None, progress: bool = True,
+             command_timeout: float = 5.0, timeout_s: Optional[float] = None,
+             grace_s: float = 5.0) -> RunResult:
+    """Run ``scenario`` through the ROS system and return where the bag is.
+
+    Raises
+    ------
+    RunError
+        When a process dies, the team does not connect, or the run overruns
+        ``timeout_s`` (default: generous, 60 s plus 1 s per step).
+    """
+    if mode not in ('lockstep', 'realtime'):
+        raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
+    os.makedirs(out_dir, exist_ok=True)
+    bag_dir = os.path.join(out_dir, 'bag')
+    if record and os.path.exists(bag_dir) and os.listdir(bag_dir):
+        raise RunError(f'{bag_dir} already holds a bag; choose another --out')
+    scenario_yaml = yaml.safe_dump(scenario.to_dict(), sort_keys=True)
+    with open(os.path.join(out_dir, 'scenario.yaml'), 'w') as handle:
+        handle.write(scenario_yaml)
+    config = agent_config(scenario)
+    params_file = os.path.join(out_dir, 'agents.yaml')
+    with open(params_file, 'w') as handle:
+        handle.write(agent_parameters_yaml(
+            {f.name: getattr(config, f.name) for f in dataclasses.fields(AgentConfig)}))
+
+    reservation = DomainReservation(domain_id)
+    group = ProcessGroup(env=ros_env(reservation.domain_id), log_dir=os.path.join(
+        out_dir, 'logs'), grace_s=grace_s)
+    limit = timeout_s if timeout_s is not None else 60.0 + 1.0 * scenario.steps
+    t0 = time.monotonic()
+    try:
+        with group:
+            if record:
+                group.python('recorder', 'wasser_eval.recorder_node', '--params-file',
+                             _params_file(out_dir, 'recorder', output=bag_dir,
+                                          scenario_yaml=scenario_yaml))
+            lockstep = 'true' if mode == 'lockstep' else 'false'
+            for i in range(scenario.n_robots):
+                group.python(f'robot_{i}', 'wasser_agent.agent_node',
+                             '-r', f'__ns:=/robot_{i}', '--params-file', params_file,
+                             '-p', f'robot_id:={i}', '-p', f'lockstep:={lockstep}',
+                             '-p', 'use_sim_time:=true')
+            sim = group.python('simulator', 'wasser_sim.sim_node', '--params-file',
+                               _params_file(out_dir, 'simulator', scenario_yaml=scenario_yaml,
+                                            mode=mode, command_timeout=command_timeout,
+                                            expected_subscribers=2 if record else 1),
+                               expected_exit=True)
+            _watch(group, sim, scenario.steps, t0, limit, progress)
+            wall = time.monotonic() - t0
+            # The recorder closes its bag on SIGINT/SIGTERM; agents just stop.
+            group.stop()
+    except KeyboardInterrupt:
+        if progress:
+            sys.stderr.write('\nrun: interrupted; stopping every process\n')
+        group.stop()
+        raise
+    finally:
+        reservation.release()
+    return RunResult(out_dir, bag_dir if record else None, scenario.steps, wall,
+                     reservation.domain_id)
+
+
+def _params_file(out_dir: str, node: str, **params) -> str:
+    """Write a ROS 2 parameter file for one node (multi-line text cannot go through -p)."""
+    path = os.path.join(out_dir, f'{node}.params.yaml')
+    with open(path, 'w') as handle:
+        yaml.safe_dump({node: {'ros__parameters': params}}, handle, sort_keys=True)
+    return path
+
+
+def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progress: bool):
+    """Wait for the simulator to finish; raise RunError if anything dies or it overruns."""
+    last = -1
+    while True:
+        rc = sim.popen.poll()
+        dead = group.dead()
+        if dead:
+            names = ', '.join(f'{m.name} (pid {m.pid}, exit {m.popen.returncode})' for m in dead)
+            detail = '\n'.join(f'--- {m.name} log ---\n{group.log_tail(m)}' for m in dead)
+            raise RunError(f'process died during the run: {names}\n{detail}')
+        if rc is not None:
+            if rc != 0:
+                raise RunError(f'simulator exited with {rc}\n{group.log_tail(sim)}')
+            if progress:
+                _progress(steps, steps, t0)
+                sys.stderr.write('\n')
+            return
+        if time.monotonic() - t0 > limit:
+            raise RunError(f'run overran its {limit:.0f} s limit\n{group.log_tail(sim)}')
+        if progress and sim.log_path and os.path.exists(sim.log_path):
+            with open(sim.log_path, 'rb') as handle:
+                matches = _STEP_RE.findall(handle.read()[-4096:])
+            if matches and int(matches[-1][0]) != last:
+                last = int(matches[-1][0])
+                _progress(last, steps, t0)
+        time.sleep(0.2)

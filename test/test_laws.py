@@ -1,0 +1,253 @@
+"""Nominal laws, eqs. (2)-(6) and (20)-(21), against a plain loop implementation."""
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from wasser_agent.laws import (CONTROLLERS, TASKS, LawGains, circle_distances,
+                               circle_positions, guarded_weights, nominal_control,
+                               target_attraction)
+
+
+def random_cov(rng, n, scale=0.05):
+    L = rng.normal(scale=scale, size=(n, 2, 2))
+    return L @ np.swapaxes(L, -1, -2) + 1e-4 * np.eye(2)
+
+
+def loop_w2(mi, Ci, mj, Cj):
+    sj = scipy.linalg.sqrtm(Cj)
+    bures = np.trace(Ci) + np.trace(Cj) - 2 * np.trace(scipy.linalg.sqrtm(sj @ Ci @ sj)).real
+    return math.sqrt(float(np.sum((mi - mj) ** 2)) + max(bures, 0.0))
+
+
+def loop_law(controller, task, mi, Ci, mj, Cj, d_th, d_des, target, g):
+    """Straightforward per-neighbour implementation of the paper's laws."""
+    u = np.zeros(2)
+    for k in range(len(mj)):
+        if controller == 'wasserstein':
+            D = loop_w2(mi, Ci, mj[k], Cj[k])
+        else:
+            D = math.hypot(*(mi - mj[k]))
+        denom = D - d_th
+        w = 1.0 / denom if denom >= g.weight_floor else 1.0 / g.weight_floor
+        if task == 'formation':
+            u -= w * (D - d_des[k]) * (mi - mj[k]) / D
+        elif controller == 'gps':
+            u -= mi - mj[k]
+        else:
+            u -= w * (mi - mj[k])
+    u *= g.k_consensus
+    if task == 'target':
+        a = g.k_target * (target - mi)
+        n = math.hypot(*a)
+        u += a if n <= g.target_speed_cap else a * g.target_speed_cap / n
+    return u
+
+
+@pytest.mark.parametrize('controller', CONTROLLERS)
+@pytest.mark.parametrize('task', TASKS)
+def test_against_loop(controller, task):
+    rng = np.random.default_rng(10 * CONTROLLERS.index(controller) + TASKS.index(task))
+    g = LawGains(k_consensus=0.7, k_target=0.8, target_speed_cap=0.15)
+    for _ in range(50):
+        K = int(rng.integers(0, 9))
+        mi = rng.uniform(-1.5, 1.5, 2)
+        mj = rng.uniform(-1.5, 1.5, (K, 2))
+        Ci, Cj = random_cov(rng, 1)[0], random_cov(rng, K)
+        d_des = rng.uniform(0.2, 1.0, K)
+        target = rng.uniform(-1.5, 1.5, 2)
+        res = nominal_control(controller, task, mi, Ci, mj, Cj, gains=g, d_th=0.05,
+                              d_des=d_des, target=target)
+        ref = loop_law(controller, task, mi, Ci, mj, Cj, 0.05, d_des, target, g)
+        np.testing.assert_allclose(res.u, ref, rtol=1e-9, atol=1e-12)
+        assert res.u.shape == (2,)
+        assert res.weights.shape == res.distances.shape == (K,)
+
+
+def test_equal_covariances_wasserstein_equals_distance():
+    rng = np.random.default_rng(1)
+    K = 6
+    mi, mj = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, (K, 2))
+    C = random_cov(rng, 1)[0]
+    Cj = np.broadcast_to(C, (K, 2, 2))
+    d_des = rng.uniform(0.3, 0.8, K)
+    for task in ('rendezvous', 'formation', 'target'):
+        a = nominal_control('wasserstein', task, mi, C, mj, Cj, d_th=0.05, d_des=d_des,
+                            target=np.zeros(2))
+        b = nominal_control('distance', task, mi, C, mj, Cj, d_th=0.05, d_des=d_des,
+                            target=np.zeros(2))
+        assert np.array_equal(a.u, b.u)
+        assert np.array_equal(a.distances, b.distances)
+
+
+def test_wasserstein_distances_exceed_euclidean():
+    rng = np.random.default_rng(2)
+    mi, mj = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, (5, 2))
+    Ci, Cj = random_cov(rng, 1)[0], random_cov(rng, 5)
+    a = nominal_control('wasserstein', 'rendezvous', mi, Ci, mj, Cj, d_th=0.0)
+    b = nominal_control('distance', 'rendezvous', mi, Ci, mj, Cj, d_th=0.0)
+    assert np.all(a.distances >= b.distances)
+    assert np.all(a.weights <= b.weights)
+
+
+def test_guarded_weights_saturation():
+    d_th, floor = 0.1, 1e-3
+    dist = np.array([0.5, d_th + 0.5 * floor, d_th, d_th - 0.05, 0.0, d_th + floor])
+    w, n = guarded_weights(dist, d_th, floor)
+    assert n == 4
+    assert np.all(np.isfinite(w)) and np.all(w > 0)
+    assert np.all(w <= 1.0 / floor)
+    np.testing.assert_allclose(w[[1, 2, 3, 4]], 1.0 / floor)
+    np.testing.assert_allclose(w[0], 1.0 / 0.4)
+    np.testing.assert_allclose(w[5], 1.0 / floor, rtol=1e-9)
+    # A lower cap raises the effective floor.
+    w, n = guarded_weights(np.array([0.5, 0.15]), d_th, floor, w_max=10.0)
+    assert n == 1 and np.allclose(w, [1 / 0.4, 10.0])
+    with pytest.raises(ValueError):
+        guarded_weights(dist, d_th, 0.0)
+
+
+def test_saturation_counted_by_nominal_control():
+    mi = np.zeros(2)
+    mj = np.array([[0.1005, 0.0], [0.05, 0.0], [1.0, 0.0]])
+    for controller in ('distance', 'wasserstein'):
+        C = np.zeros((2, 2)) if controller == 'wasserstein' else None
+        Cj = np.zeros((3, 2, 2)) if controller == 'wasserstein' else None
+        res = nominal_control(controller, 'rendezvous', mi, C, mj, Cj, d_th=0.1)
+        assert res.n_saturated == 2
+        assert np.all(np.isfinite(res.u)) and np.all(res.weights > 0)
+        res = nominal_control(controller, 'formation', mi, C, mj, Cj, d_th=0.1,
+                              d_des=np.full(3, 0.5))
+        assert res.n_saturated == 2 and np.all(np.isfinite(res.u))
+    res = nominal_control('gps', 'rendezvous', mi, None, mj, None, d_th=0.1)
+    assert res.n_saturated == 0 and np.array_equal(res.weights, np.ones(3))
+
+
+def test_no_neighbours_zero_consensus():
+    empty, emptyC = np.zeros((0, 2)), np.zeros((0, 2, 2))
+    for controller in CONTROLLERS:
+        for task in ('rendezvous', 'formation'):
+            res = nominal_control(controller, task, np.ones(2), np.eye(2) * 1e-3, empty,
+                                  emptyC, d_th=0.1, d_des=np.zeros(0))
+            assert np.array_equal(res.u, np.zeros(2)) and res.n_saturated == 0
+    res = nominal_control('wasserstein', 'target', np.ones(2), np.eye(2) * 1e-3, empty,
+                          emptyC, d_th=0.1, target=np.array([1.0, 2.0]),
+                          gains=LawGains(k_target=0.05))
+    np.testing.assert_allclose(res.u, [0.0, 0.05])
+
+
+def all_controls(controller, m, C, adj, d_th, gains=LawGains()):
+    u = np.zeros_like(m)
+    for i in range(len(m)):
+        nb = np.flatnonzero(adj[i])
+        u[i] = nominal_control(controller, 'rendezvous', m[i], C[i], m[nb], C[nb],
+                               gains=gains, d_th=d_th).u
+    return u
+
+
+@pytest.mark.parametrize('controller', CONTROLLERS)
+def test_laplacian_sum_zero(controller):
+    rng = np.random.default_rng(3)
+    N = 8
+    m = rng.uniform(-1.5, 1.5, (N, 2))
+    C = random_cov(rng, N)
+    adj = rng.random((N, N)) < 0.5
+    adj = np.triu(adj, 1)
+    adj = adj | adj.T
+    u = all_controls(controller, m, C, adj, 0.02)
+    np.testing.assert_allclose(u.sum(axis=0), 0.0, atol=1e-12)
+
+
+def test_formation_circle_equilibrium():
+    n, r = 6, 0.8
+    p = circle_positions(n, r, centre=(0.3, -0.2))
+    D = circle_distances(n, r)
+    zero = np.zeros((n, 2, 2))
+    for controller in CONTROLLERS:
+        for i in range(n):
+            nb = np.array([j for j in range(n) if j != i])
+            res = nominal_control(controller, 'formation', p[i], zero[i], p[nb], zero[nb],
+                                  d_th=0.1, d_des=D[i, nb])
+            np.testing.assert_allclose(res.u, 0.0, atol=1e-12)
+
+
+def test_circle_distances():
+    n, r = 7, 1.3
+    D = circle_distances(n, r)
+    p = circle_positions(n, r)
+    ref = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    np.testing.assert_allclose(D, ref, atol=1e-12)
+    assert np.array_equal(np.diag(D), np.zeros(n)) and np.array_equal(D, D.T)
+
+
+def test_formation_coincident_means_finite():
+    res = nominal_control('distance', 'formation', np.zeros(2), None, np.zeros((1, 2)), None,
+                          d_th=0.1, d_des=np.array([0.5]))
+    assert np.all(np.isfinite(res.u))
+
+
+def test_target_term_points_at_target():
+    rng = np.random.default_rng(4)
+    g = LawGains(k_target=2.0, target_speed_cap=0.1)
+    for _ in range(100):
+        m, t = rng.uniform(-2, 2, (2, 2))
+        a = target_attraction(m, t, g.k_target, g.target_speed_cap)
+        e = (t - m) / np.linalg.norm(t - m)
+        assert np.linalg.norm(a) <= g.target_speed_cap + 1e-15
+        np.testing.assert_allclose(a / np.linalg.norm(a), e, atol=1e-12)
+        res = nominal_control('gps', 'target', m, None, np.zeros((0, 2)), None, gains=g,
+                              d_th=0.1, target=t)
+        np.testing.assert_allclose(res.u, a)
+    # Close to the target the pull is linear (uncapped).
+    np.testing.assert_allclose(target_attraction([0, 0], [0.01, 0], 2.0, 0.1), [0.02, 0])
+
+
+@pytest.mark.parametrize('controller', CONTROLLERS)
+def test_euler_rendezvous_converges(controller):
+    rng = np.random.default_rng(5)
+    N = 5
+    # Connected graph: path 0-1-2-3-4 plus a chord.
+    adj = np.zeros((N, N), bool)
+    for i, j in ((0, 1), (1, 2), (2, 3), (3, 4), (0, 3)):
+        adj[i, j] = adj[j, i] = True
+    m = rng.uniform(-3.0, 3.0, (N, 2))
+    # Distinct isotropic covariances keep W2 >= 0.14 m, so the Wasserstein weights
+    # stay below 7 1/m and Euler with dt = 0.01 s is stable.
+    C = np.array([s ** 2 * np.eye(2) for s in np.linspace(0.1, 0.5, N)])
+    centroid = m.mean(axis=0)
+    dt = 0.01
+    V = [np.sum((m - m.mean(0)) ** 2)]
+    for _ in range(1500):
+        m = m + dt * all_controls(controller, m, C, adj, d_th=0.0)
+        V.append(np.sum((m - m.mean(0)) ** 2))
+    V = np.array(V)
+    np.testing.assert_allclose(m.mean(axis=0), centroid, atol=1e-10)
+    assert V[-1] < 1e-4 * V[0]
+    if controller == 'distance':
+        # With d_th = 0 every neighbour pulls at unit speed (w = 1/||m_i - m_j||),
+        # so forward Euler chatters once spacing reaches ~dt * degree; require
+        # monotone decrease above that scale only.
+        V = V[:np.argmax(V < N * (3 * dt) ** 2)]
+        assert len(V) > 100
+    assert np.all(np.diff(V) <= 0.0)
+
+
+def test_bad_names_raise():
+    with pytest.raises(ValueError, match='wasserstein, distance, gps'):
+        nominal_control('euclid', 'rendezvous', np.zeros(2), None, np.zeros((0, 2)), None,
+                        d_th=0.1)
+    with pytest.raises(ValueError, match='rendezvous, formation, target'):
+        nominal_control('gps', 'flocking', np.zeros(2), None, np.zeros((0, 2)), None,
+                        d_th=0.1)
+    with pytest.raises(ValueError):
+        nominal_control('gps', 'formation', np.zeros(2), None, np.zeros((1, 2)), None,
+                        d_th=0.1)
+    with pytest.raises(ValueError):
+        nominal_control('gps', 'target', np.zeros(2), None, np.zeros((1, 2)), None,
+                        d_th=0.1)
+    with pytest.raises(ValueError):
+        nominal_control('wasserstein', 'rendezvous', np.zeros(2), None, np.zeros((1, 2)),
+                        None, d_th=0.1)
+    with pytest.raises(ValueError):
+        LawGains(weight_floor=0.0)
