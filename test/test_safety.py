@@ -376,29 +376,52 @@ def test_obstacle_and_boundary_hold():
     assert not any(s.endswith('fallback') for s in statuses)
 
 
-def test_infeasible_scenes_fall_back_to_braking():
+def test_infeasible_scenes_fall_back_without_making_violations_worse():
+    """An infeasible QP falls back (never NaN, never u_nom) to the relaxed QP or braking.
+
+    Whatever the fallback applies, no already-violated barrier may get worse.
+    """
     p = PARAMS
     C = 1e-3 * np.eye(2)
     u_nom = np.array([0.3, 0.2])
+    fallbacks = ('relaxed_fallback', 'infeasible_fallback')
     # Inside an obstacle's margin while pressed against the left wall.
     filt = LocalSafetyFilter(2, 1, p)
     x_wall = p.bounds[0] + p.boundary_margin
     res = filt.solve((x_wall, 0.0), C, u_nom, obstacles=np.array([[x_wall + 0.3, 0.0, 0.1]]))
-    assert res.fallback and res.status == 'infeasible_fallback'
+    assert res.fallback and res.status in fallbacks
     assert np.all(np.isfinite(res.u)) and not np.allclose(res.u, u_nom)
-    assert np.array_equal(res.u, np.zeros(2))
     assert res.min_barrier < 0
-    # Contradictory neighbours: both sides violated.
+    assert res.u[0] <= 1e-6 and res.u[0] >= -1e-6    # neither into the obstacle nor the wall
+    # Contradictory neighbours: both sides violated; the robot may not close in on either.
     res = filt.solve((0.0, 0.0), C, u_nom, np.array([[-0.2, 0.0], [0.2, 0.0]]),
                      np.tile(C, (2, 1, 1)))
-    assert res.fallback and res.status == 'infeasible_fallback'
-    assert np.array_equal(res.u, np.zeros(2))
-    # Deep violation that the speed limit cannot recover from in one step.
+    assert res.fallback and res.status in fallbacks
+    assert abs(res.u[0]) <= 1e-6 and np.all(np.isfinite(res.u))
+    # Deep violation that the speed limit cannot recover from in one step: move away.
     res = filt.solve((0.0, 0.0), C, u_nom, obstacles=np.array([[0.05, 0.0, 1.5]]))
-    assert res.fallback and np.array_equal(res.u, np.zeros(2))
+    assert res.fallback and res.u[0] <= 1e-6
     # The filter recovers on the next, feasible scene.
     res = filt.solve((0.0, 0.0), C, u_nom)
     assert res.status == 'skipped' and np.array_equal(res.u, u_nom)
+
+
+def test_speed_interval_keeps_the_unicycle_motion_safe():
+    """Clipping v to speed_interval makes v * heading satisfy every row of the solve."""
+    filt = LocalSafetyFilter(2, 0, PARAMS)
+    C = 1e-4 * np.eye(2)
+    neighbour = np.array([[PARAMS.d_th + 0.05, 0.0]])
+    res = filt.solve((0.0, 0.0), C, np.array([0.4, 0.0]), neighbour, C[None])
+    assert not res.fallback
+    for heading in np.linspace(-np.pi, np.pi, 13):
+        d = np.array([np.cos(heading), np.sin(heading)])
+        lo, hi = filt.speed_interval(d)
+        assert lo <= 0.0 <= hi
+        a = -neighbour[0] / np.linalg.norm(neighbour[0])
+        h = np.linalg.norm(neighbour[0]) - float(d_eff(PARAMS.d_th, C, C, PARAMS.eps))
+        for v in (lo, hi):
+            if np.isfinite(v):
+                assert a @ (v * d) >= -0.5 * PARAMS.gamma * h - 1e-9
 
 
 def test_non_finite_input_falls_back():

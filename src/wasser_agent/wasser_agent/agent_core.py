@@ -44,6 +44,7 @@ class AgentConfig:
     obstacles: List[List[float]] = field(default_factory=list)   # [[x, y, r]] [m]
     obstacle_d_th: float = 0.08         # [m]
     safety: bool = True                 # CBF-QP on/off
+    clip_speed: bool = True             # clip v so the realized velocity meets the CBF rows
     max_neighbors: int = 16             # rows reserved in the local QP
     formation_radius: float = 0.5       # [m]
     target: Sequence[float] = (1.2, 0.6)   # [m]
@@ -211,7 +212,11 @@ class AgentCore:
             # collision constraints, so it is left free (it may be lost).
             keep = (np.linalg.norm(m_j - own.mean, axis=1)
                     <= c.sensing_range - c.connectivity_margin) if c.connectivity else None
-            res = self.filter.solve(own.mean, own.cov, law.u, m_j, C_j, keep,
+            # The robot cannot exceed v_max anyway; saturating first keeps the QP
+            # well conditioned (saturated 1/(W2 - d_th) weights give ~10 m/s nominals).
+            speed = float(np.hypot(*law.u))
+            u_in = law.u * (c.v_max / speed) if speed > c.v_max else law.u
+            res = self.filter.solve(own.mean, own.cov, u_in, m_j, C_j, keep,
                                     self.obstacles if len(self.obstacles) else None)
         else:
             u = law.u
@@ -220,5 +225,11 @@ class AgentCore:
                 u = u * (c.v_max / speed)
             res = SafetyResult(np.asarray(u, float), law.u, 'disabled', False)
         v, omega = to_unicycle(res.u, own.heading, c.k_omega, c.v_max, c.omega_max)
+        if c.safety and c.clip_speed:
+            # The unicycle moves along its heading only: clip v so that the realized
+            # velocity v (cos theta, sin theta) satisfies the same CBF rows as u.
+            lo, hi = self.filter.speed_interval((math.cos(own.heading), math.sin(own.heading)))
+            if lo <= hi:
+                v = min(max(v, lo), hi)
         self.estimator.predict(v, omega, c.dt)
         return Decision(float(v), float(omega), law.u, res, int(law.n_saturated), k)

@@ -52,6 +52,7 @@ PARAMETER_DOCS = {
     'obstacles': 'static circular obstacles, flat list x0, y0, r0, x1, ... [m]',
     'obstacle_d_th': 'clearance to obstacle surfaces [m]',
     'safety': 'CBF-QP safety filter on (false only for comparisons)',
+    'clip_speed': 'clip v so the motion along the heading meets the CBF rows',
     'max_neighbors': 'neighbour rows reserved in the local QP (closest kept beyond)',
     'formation_radius': 'circle formation radius [m]',
     'target': 'common target x, y [m] (task target)',

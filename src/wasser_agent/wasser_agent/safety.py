@@ -303,7 +303,10 @@ class SafetyResult:
         solved and ``u`` is an exact copy of ``u_nom``), ``'solved'``,
         ``'solved_inaccurate'`` (OSQP reported an inaccurate solution that
         still satisfies every constraint within ``feas_tol``: accepted),
-        ``'infeasible_fallback'`` (QP primal infeasible),
+        ``'relaxed_fallback'`` (QP infeasible because a barrier is already
+        violated; solved with the violated rows' demands scaled down, see
+        :meth:`LocalSafetyFilter._solve_relaxed`),
+        ``'infeasible_fallback'`` (QP primal infeasible even relaxed),
         ``'failed_fallback'`` (any other solver outcome even after one
         cold-start retry, or a result that fails the constraint check) or
         ``'invalid_input_fallback'`` (non-finite input).  Only the three
@@ -660,6 +663,10 @@ class LocalSafetyFilter:
                                    solve_time_us=solve_time_us, n_dropped=n_dropped)
                 self._count_active(res, Au)
                 return res
+        if infeasible:
+            relaxed = self._solve_relaxed(u_nom, min_barrier, solve_time_us, n_dropped)
+            if relaxed is not None:
+                return relaxed
         # Safe fallback: brake.  With single-integrator means u_i = 0 keeps
         # every own half-constraint satisfied wherever h >= 0.
         status = 'infeasible_fallback' if infeasible else 'failed_fallback'
@@ -667,6 +674,69 @@ class LocalSafetyFilter:
                            solve_time_us=solve_time_us, n_dropped=n_dropped)
         self._count_active(res, np.zeros(self._m))
         return res
+
+    def _solve_relaxed(self, u_nom, min_barrier, solve_time_us, n_dropped):
+        """Recover from an infeasible QP by scaling down the violated barriers' demands.
+
+        The QP can only be infeasible when some barrier is already negative
+        (h < 0 makes its row demand a strictly positive rate; every other row
+        admits u = 0).  Their lower bounds are scaled by 1/2, then 1/4, and the
+        first feasible QP is applied: it still moves the robot out of the
+        violation as fast as the other constraints allow, where braking would
+        leave it there.  With the scale at 0 the problem always admits u = 0,
+        so braking remains the last resort.  Reported as ``relaxed_fallback``.
+        """
+        lo = self._l
+        positive = lo > 0.0
+        if not positive.any():
+            return None
+        original = lo.copy()
+        try:
+            for scale in (0.5, 0.25, 0.0):
+                lo[positive] = original[positive] * scale
+                self._solver.update(l=lo)
+                out, extra_us = _solve_with_retry(self._solver, 2, self._m)
+                solve_time_us += extra_us
+                if _status_of(out.info.status_val)[0] is None:
+                    continue
+                u = np.array(out.x, dtype=float)
+                s = float((self._normals @ u).max()) / self._vbound
+                if s > 1.0:
+                    u /= s
+                Au = self._A @ u
+                tol = self.params.feas_tol
+                if np.isfinite(u).all() and (Au >= lo - tol).all() \
+                        and (Au <= self._u + tol).all():
+                    res = SafetyResult(u, u_nom, 'relaxed_fallback', True,
+                                       min_barrier=min_barrier, solve_time_us=solve_time_us,
+                                       n_dropped=n_dropped)
+                    self._count_active(res, Au)
+                    return res
+        finally:
+            lo[:] = original
+        return None
+
+    def speed_interval(self, direction) -> Tuple[float, float]:
+        """Admissible speeds ``v`` along a unit ``direction`` under the last solve's rows.
+
+        A unicycle can only move along its heading: its realized planar velocity
+        is ``v d``, not the filtered ``u``. Every row ``l <= A u <= u`` of the
+        last :meth:`solve` gives bounds on ``v``; the returned interval (which
+        always contains 0 when every barrier is non-negative) lets the caller
+        clip ``v`` so that what the robot actually does satisfies the CBF rows.
+        Returns ``(lo, hi)``; ``lo > hi`` when no speed satisfies every row.
+        """
+        d = np.asarray(direction, dtype=float).reshape(2)
+        c = self._A @ d
+        v_lo, v_hi = -math.inf, math.inf
+        pos, neg = c > 1e-12, c < -1e-12
+        if pos.any():
+            v_lo = max(v_lo, float((self._l[pos] / c[pos]).max()))
+            v_hi = min(v_hi, float((self._u[pos] / c[pos]).min()))
+        if neg.any():
+            v_lo = max(v_lo, float((self._u[neg] / c[neg]).max()))
+            v_hi = min(v_hi, float((self._l[neg] / c[neg]).min()))
+        return v_lo, v_hi
 
     def _count_active(self, res: SafetyResult, Au: np.ndarray) -> None:
         """Fill the per-kind active counts of ``res`` from ``A u``."""

@@ -75,6 +75,7 @@ class Scenario:
     boundary_margin: float = 0.1        # keep means this far inside the arena [m]
     obstacle_d_th: float = 0.08         # clearance to obstacle surfaces [m]
     safety: bool = True                 # the CBF-QP filter on/off (off: for comparisons)
+    clip_speed: bool = True             # clip v so the unicycle's motion meets the CBF rows
     collision_distance: float = 0.11    # true distance counted as a collision [m]
     # control gains
     k_consensus: float = 1.0            # gain on the consensus / formation sum
