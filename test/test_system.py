@@ -1,0 +1,75 @@
+"""The multi-process system: lockstep equivalence, an end-to-end rendezvous, SIGINT safety.
+
+Each test runs real processes (simulator, one agent per robot, recorder) on its own
+ROS domain, loopback only, and every process is ended by PID (run_team's ProcessGroup).
+"""
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from wasser_eval.bag import read_bag
+from wasser_eval.score import bag_arrays, score_bag
+from wasser_sim.reference import run_reference
+from wasser_sim.scenario import load_scenario
+from wasser_sim.team import run_team
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_lockstep_run_reproduces_the_reference_runner(tmp_path):
+    scenario = load_scenario(n_robots=3, steps=120, seed=3)
+    result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=240)
+    recorded = bag_arrays(read_bag(result.bag))
+    reference = run_reference(scenario)
+    P = recorded['P']
+    assert np.isfinite(P).all(), 'a ground-truth pose is missing from the bag'
+    assert P.shape == reference.positions.shape
+    assert np.max(np.abs(P - reference.positions)) <= 1e-9
+    # The beliefs the agents published are the reference agents' beliefs too.
+    assert np.nanmax(np.abs(recorded['covs'] - reference.covs)) <= 1e-12
+
+
+def test_five_robots_rendezvous_safely_end_to_end(tmp_path):
+    scenario = load_scenario(n_robots=5, steps=300, seed=0)
+    result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=400)
+    score = score_bag(result.bag)
+    assert score['steps'] == 300 and 'partial' not in score
+    assert score['collisions'] == 0
+    assert score['converged'], score
+    assert score['max_distance_to_centroid_final'] <= np.sqrt(5) * score['d_eff_max']
+    assert score['hcost_final'] < score['hcost_initial']
+
+
+def test_sigint_midway_leaves_a_complete_readable_bag(tmp_path):
+    out = tmp_path / 'run'
+    proc = subprocess.Popen([sys.executable, str(ROOT / 'scripts' / 'wasser'), 'run',
+                             '--robots', '3', '--steps', '5000', '--out', str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        sim_log = out / 'logs' / 'simulator.log'
+        while time.monotonic() < deadline:
+            if sim_log.exists() and b'step 100/' in sim_log.read_bytes():
+                break
+            assert proc.poll() is None, proc.stdout.read().decode()
+            time.sleep(0.2)
+        else:
+            raise AssertionError('the run never reached step 100')
+        os.killpg(proc.pid, signal.SIGINT)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert rc == 130, proc.stdout.read().decode()
+    bag = read_bag(out / 'bag')
+    assert bag.scenario['steps'] == 5000
+    assert len(bag.topic_messages('/robot_0/ground_truth')) >= 100
+    score = score_bag(out / 'bag')
+    assert score.get('partial') is True and score['steps'] >= 100
