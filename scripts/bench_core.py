@@ -1,0 +1,107 @@
+#!/usr/bin/env python3
+"""Benchmark the pure core: microseconds per call and reference-runner ms per step.
+
+Prints a table; figures are medians over repeated calls on this machine, with a
+baseline measured in the same run (a plain 2x2 numpy matrix product through the
+same Python call path) so that results from noisy, shared machines compare as
+ratios. Not a test: nothing here asserts a time.
+Usage: scripts/bench_core.py [--quick]
+"""
+import argparse
+import pathlib
+import statistics
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+for pkg in ('wasser_agent', 'wasser_sim', 'wasser_eval'):
+    sys.path.insert(0, str(ROOT / 'src' / pkg))
+
+import numpy as np  # noqa: E402
+
+from wasser_agent.agent_core import AgentCore, NeighborBelief  # noqa: E402
+from wasser_agent.belief import BeliefEstimator  # noqa: E402
+from wasser_agent.gaussian import w2  # noqa: E402
+from wasser_agent.safety import LocalSafetyFilter, SafetyParams  # noqa: E402
+from wasser_sim.reference import run_reference  # noqa: E402
+from wasser_sim.scenario import agent_config, load_scenario  # noqa: E402
+
+
+def median_us(fn, repeat: int) -> float:
+    samples = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - t0) * 1e6)
+    return statistics.median(samples)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--quick', action='store_true', help='fewer repeats and steps')
+    args = parser.parse_args()
+    repeat = 300 if args.quick else 3000
+    steps = 30 if args.quick else 100
+    rng = np.random.default_rng(0)
+
+    def spd(k):
+        a = rng.normal(size=(k, 2, 2)) * 0.05
+        return a @ np.swapaxes(a, 1, 2) + 1e-4 * np.eye(2)
+
+    a, b = np.eye(2), np.ones((2, 2))
+    base = median_us(lambda: a @ b, repeat)
+    rows = [('baseline: 2x2 numpy matmul', base)]
+    m_i, C_i = np.zeros(2), spd(1)[0]
+    m_j, C_j = rng.uniform(-1, 1, (10, 2)), spd(10)
+    rows.append(('W2 to 10 neighbours (eq. 4)', median_us(lambda: w2(m_i, C_i, m_j, C_j),
+                                                          repeat)))
+    est = BeliefEstimator([0, 0, 0], np.eye(3) * 1e-2, pos_noise_std=1e-3,
+                          heading_noise_std=1e-3, c_min=1e-6, c_max=1e-2)
+    R = np.eye(2) * 1e-3
+
+    def ekf_step():
+        est.predict(0.1, 0.2, 0.033)
+        est.update(est.mean + 0.001, R)
+    rows.append(('EKF predict + update', median_us(ekf_step, repeat)))
+    params = SafetyParams(d_th=0.15, sensing_range=1.2, bounds=(-1.6, 1.6, -1.0, 1.0),
+                          v_max=0.2, gamma=2.0)
+    filt = LocalSafetyFilter(10, 0, params)
+    ang = np.linspace(0, 2 * np.pi, 10, endpoint=False)
+    near = np.column_stack([np.cos(ang), np.sin(ang)]) * 0.2
+    covs = np.tile(1e-4 * np.eye(2), (10, 1, 1))
+    rows.append(('local CBF-QP, 10 neighbours, active',
+                 median_us(lambda: filt.solve(np.zeros(2), 1e-4 * np.eye(2),
+                                              np.array([0.2, 0.05]), near, covs), repeat)))
+    far = near * 4
+    rows.append(('local CBF-QP, 10 neighbours, skipped',
+                 median_us(lambda: filt.solve(np.zeros(2), 1e-4 * np.eye(2),
+                                              np.array([0.01, 0.0]), far, covs), repeat)))
+    scenario = load_scenario(n_robots=11)
+    core = AgentCore(0, agent_config(scenario))
+    core.on_fix([0.0, 0.0], R, 0.0, 1e-3)
+    nbrs = [NeighborBelief(j + 1, near[j], covs[j], near[j], covs[j]) for j in range(10)]
+
+    def agent_step():
+        core.on_fix(core.belief().mean, R, core.belief().heading, 1e-3)
+        core.decide(nbrs)
+    rows.append(('whole agent step (fix, law, QP, mapping)', median_us(agent_step, repeat)))
+
+    print(f'{"what":48s} {"median us":>10s} {"x baseline":>10s}')
+    for name, us in rows:
+        print(f'{name:48s} {us:10.1f} {us / base:10.0f}')
+    print()
+    print(f'{"reference runner, N":48s} {"ms/step":>10s} {"x baseline":>10s}')
+    for n in (10, 50, 100):
+        try:
+            s = load_scenario(n_robots=n, steps=steps, noise=0.01 if n > 50 else 0.05,
+                              arena=(-3.2, 3.2, -2.0, 2.0) if n > 50 else (-1.6, 1.6, -1.0, 1.0))
+        except ValueError as exc:
+            print(f'N = {n}: {exc}')
+            continue
+        traj = run_reference(s)
+        ms = traj.wall_s / steps * 1e3
+        print(f'{"N = " + str(n):48s} {ms:10.2f} {ms * 1e3 / base:10.0f}')
+
+
+if __name__ == '__main__':
+    main()
