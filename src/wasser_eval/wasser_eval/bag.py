@@ -254,7 +254,7 @@ class BagData:
         self.path = path
         #: Recorded topics by name.
         self.topics = topics
-        #: ``custom_data`` of ``metadata.yaml`` (empty for a bare ``.mcap`` file).
+        #: ``custom_data`` of ``metadata.yaml`` (of the MCAP's rosbag2 record for a bare file).
         self.custom_data = custom_data
         self._raw = raw
         self._typestore = typestore
@@ -351,6 +351,8 @@ def read_bag(path, topic_regex: str = '.*') -> BagData:
     elif path.suffix != '.mcap':
         raise BagError(f'{str(path)!r} is not a rosbag2 bag: expected a bag directory or an '
                        '.mcap file')
+    else:
+        custom_data = _custom_data_in_mcap(path)
     pattern = re.compile(topic_regex)
     try:
         with AnyReader([path], default_typestore=wasser_typestore()) as reader:
@@ -379,6 +381,19 @@ def _custom_data(path: Path) -> Dict[str, str]:
                        f'{type(err).__name__}: {err}') from None
     custom = info.get('custom_data') if isinstance(info, dict) else None
     return {str(k): str(v) for k, v in custom.items()} if isinstance(custom, dict) else {}
+
+
+def _custom_data_in_mcap(path: Path) -> Dict[str, str]:
+    """custom_data of the rosbag2 metadata record that a closed MCAP file carries."""
+    from mcap.reader import make_reader
+    try:
+        with path.open('rb') as stream:
+            for record in make_reader(stream).iter_metadata():
+                if record.name == 'rosbag2':
+                    return _custom_from_mcap_metadata(record.metadata)
+    except Exception:  # not readable: AnyReader below says why
+        pass
+    return {}
 
 
 # --------------------------------------------------------------------------- recovery

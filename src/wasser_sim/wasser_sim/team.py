@@ -19,6 +19,7 @@ from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_
 from wasser_sim.scenario import Scenario, agent_config
 
 _STEP_RE = re.compile(rb'step (\d+)/(\d+)')
+_DONE_RE = re.compile(rb'done: (\d+) steps in ([0-9.]+) s')
 
 
 class RunError(RuntimeError):
@@ -32,12 +33,14 @@ class RunResult:
     out_dir: str
     bag: Optional[str]
     steps: int
-    wall_s: float
+    wall_s: float            # whole run, start-up and discovery included [s]
     domain_id: int
+    stepping_s: float = float('nan')   # from step 0 to the last step [s]
 
     @property
     def steps_per_s(self) -> float:
-        return self.steps / self.wall_s if self.wall_s > 0 else float('nan')
+        """Steps per second of simulation proper (start-up excluded)."""
+        return self.steps / self.stepping_s if self.stepping_s > 0 else float('nan')
 
 
 def _progress(done: int, total: int, t0: float, stream=sys.stderr):
@@ -100,6 +103,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                                expected_exit=True)
             _watch(group, sim, scenario.steps, t0, limit, progress)
             wall = time.monotonic() - t0
+            with open(sim.log_path, 'rb') as handle:
+                done = _DONE_RE.findall(handle.read())
+            stepping = float(done[-1][1]) if done else float('nan')
             # The recorder closes its bag on SIGINT/SIGTERM; agents just stop.
             group.stop()
     except KeyboardInterrupt:
@@ -110,7 +116,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     finally:
         reservation.release()
     return RunResult(out_dir, bag_dir if record else None, scenario.steps, wall,
-                     reservation.domain_id)
+                     reservation.domain_id, stepping)
 
 
 def _params_file(out_dir: str, node: str, **params) -> str:
