@@ -214,6 +214,14 @@ def load_scenario(path: Optional[str] = None, **overrides) -> Scenario:
             raise ScenarioError('<file>', f'{path} must hold a mapping of fields')
         data.update(loaded)
     data.update({k: v for k, v in overrides.items() if v is not None})
+    return scenario_from_dict(data)
+
+
+def scenario_from_dict(data: dict) -> Scenario:
+    """Build a validated Scenario from plain data (YAML), naming any bad field."""
+    if not isinstance(data, dict):
+        raise ScenarioError('<file>', 'a scenario must be a mapping of fields')
+    data = dict(data)
     known = {f.name: f for f in fields(Scenario)}
     for key in data:
         if key not in known:

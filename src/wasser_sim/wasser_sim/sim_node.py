@@ -41,7 +41,7 @@ from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_msgs.msg import Detections, SafetyStatus
-from wasser_sim.scenario import load_scenario, Scenario
+from wasser_sim.scenario import load_scenario, scenario_from_dict
 from wasser_sim.world import World
 
 #: Variance reported for the pose dimensions a planar fix does not measure [m^2, rad^2].
@@ -81,7 +81,7 @@ class SimulatorNode(Node):
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"parameter 'mode' must be lockstep or realtime, not {self.mode!r}")
         if scenario_yaml:
-            self.scenario = Scenario(**_scenario_fields(yaml.safe_load(scenario_yaml)))
+            self.scenario = scenario_from_dict(yaml.safe_load(scenario_yaml))
         else:
             self.scenario = load_scenario(scenario_file or None)
         s = self.scenario
@@ -263,14 +263,6 @@ class SimulatorNode(Node):
             self.done.set_result(0)
         else:
             self._publish_step()
-
-
-def _scenario_fields(data):
-    if not isinstance(data, dict):
-        raise ValueError('scenario_yaml must hold a mapping of scenario fields')
-    if isinstance(data.get('arena'), list):
-        data['arena'] = tuple(data['arena'])
-    return data
 
 
 def main(args=None):
