@@ -146,10 +146,6 @@ class AgentCore:
                        if config.task == 'formation' else None)
         self._target = np.asarray(config.target, float)
 
-    @property
-    def initialised(self) -> bool:
-        return self.estimator is not None
-
     def on_fix(self, z, R, heading: float, heading_var: float) -> OwnBelief:
         """Fuse this step's fix (position z [m], covariance R [m^2], heading [rad]).
 

@@ -159,7 +159,7 @@ class AgentNode(Node):
         self._detections = {}     # stamp ns -> Detections
         self._beliefs = {}        # robot id -> {step: Belief}
         self._latest = {}         # robot id -> latest Belief
-        self._pending = None      # (step, Detections, wall time when ready) awaiting beliefs
+        self._pending = None      # (step, Detections) awaiting its neighbours' beliefs
         self._step_rt = 0
         self._latest_detections = None
         self._wall_start = 0.0
@@ -213,14 +213,14 @@ class AgentNode(Node):
         for old in [s for s in self._fixes if s < stamp]:
             del self._fixes[old]
         if self._fuse(fix, int(det.step)):
-            self._pending = (int(det.step), det, self.get_clock().now())
+            self._pending = (int(det.step), det)
             self._wall_start = _wall()
             self._try_finish_step()
 
     def _try_finish_step(self, force=False):
         if self._pending is None:
             return
-        step, det, _ = self._pending
+        step, det = self._pending
         missing = [j for j in det.ids if step not in self._beliefs.get(int(j), {})]
         if missing and not force:
             return

@@ -421,6 +421,17 @@ def _solve_with_retry(solver: osqp.OSQP, n: int, m: int):
     return out, (time.perf_counter() - t0) * 1e6
 
 
+def _obstacle_rows(obstacles, capacity: int) -> np.ndarray:
+    """Obstacles as a (K, 3) array of x, y, radius [m]; more than ``capacity`` raise."""
+    if obstacles is None:
+        return np.zeros((0, 3))
+    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    if obstacles.shape[0] > capacity:
+        raise ValueError(f'{obstacles.shape[0]} obstacles given, filter was built '
+                         f'for n_obstacles={capacity}')
+    return obstacles
+
+
 def _status_of(status_val) -> Tuple[Optional[str], bool]:
     """Map an OSQP status to (name if accepted else None, infeasible?)."""
     if status_val == osqp.SolverStatus.OSQP_SOLVED:
@@ -557,12 +568,7 @@ class LocalSafetyFilter:
             mask = np.zeros(n_nb, dtype=bool)
         else:
             mask = np.asarray(connect_mask, dtype=bool).reshape(n_nb)
-        if obstacles is None:
-            obstacles = np.zeros((0, 3))
-        obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-        if obstacles.shape[0] > self.n_obstacles:
-            raise ValueError(f'{obstacles.shape[0]} obstacles given, filter was built '
-                             f'for n_obstacles={self.n_obstacles}')
+        obstacles = _obstacle_rows(obstacles, self.n_obstacles)
         if not math.isfinite(m_i.sum() + C_i.sum() + u_nom.sum() + m_j.sum()
                              + C_j.sum() + obstacles.sum()):
             return SafetyResult(np.zeros(2), u_nom, 'invalid_input_fallback', True,
@@ -882,12 +888,7 @@ class CentralizedSafetyFilter:
         else:
             connect = np.asarray(connect, dtype=bool).reshape(N, N)
             con = connect[pi, pj] | connect[pj, pi]
-        if obstacles is None:
-            obstacles = np.zeros((0, 3))
-        obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
-        if obstacles.shape[0] > self.n_obstacles:
-            raise ValueError(f'{obstacles.shape[0]} obstacles given, filter was built '
-                             f'for n_obstacles={self.n_obstacles}')
+        obstacles = _obstacle_rows(obstacles, self.n_obstacles)
         if not math.isfinite(M.sum() + C.sum() + U_nom.sum() + obstacles.sum()):
             return CentralizedResult(np.zeros((N, 2)), U_nom, 'invalid_input_fallback', True,
                                      min_barrier=math.nan)
