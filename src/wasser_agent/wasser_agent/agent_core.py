@@ -22,6 +22,8 @@ from wasser_agent.safety import LocalSafetyFilter, SafetyParams, SafetyResult
 from wasser_agent.unicycle import to_unicycle
 
 BELIEF_MODES = ('ekf', 'raw')
+#: Nominal inputs are capped at this multiple of v_max before the QP (conditioning).
+NOMINAL_CAP_FACTOR = 10.0
 
 
 @dataclass(frozen=True)
@@ -35,7 +37,8 @@ class AgentConfig:
     dt: float = 0.033                   # control period [s]
     d_th: float = 0.15                  # threshold distance, eqs. (3), (6), (7) [m]
     eps: float = 0.05                   # chance-constraint level, eq. (7)
-    cbf_gain: float = 2.0               # alpha(h) = cbf_gain * h [1/s]
+    safety_buffer: float = 0.03         # added to d_th in the CBF only [m]
+    cbf_gain: float = 4.0               # alpha(h) = cbf_gain * h [1/s]
     sensing_range: float = 1.2          # R_s [m]
     connectivity: bool = True           # preserve the sensing graph's edges
     connectivity_margin: float = 0.05   # [m]
@@ -55,7 +58,7 @@ class AgentConfig:
     k_omega: float = 20.0               # Remark 2 gain [rad/m]
     v_max: float = 0.2                  # [m/s]
     omega_max: float = 3.6              # [rad/s]
-    process_noise: float = 0.002        # EKF position process noise std per step [m]
+    process_noise: float = 0.001        # EKF position process noise std per step [m]
     process_heading_noise: float = 0.005   # EKF heading process noise std per step [rad]
     c_min: float = 1e-6                 # Assumption 1 bounds [m^2]
     c_max: float = 0.01
@@ -79,7 +82,10 @@ class AgentConfig:
 
     def safety_params(self) -> SafetyParams:
         return SafetyParams(
-            d_th=self.d_th, eps=self.eps, gamma=self.cbf_gain, sensing_range=self.sensing_range,
+            # The buffer absorbs the per-step jitter of EKF means, which the
+            # continuous-time CBF analysis (m_dot = u) does not model.
+            d_th=self.d_th + self.safety_buffer, eps=self.eps, gamma=self.cbf_gain,
+            sensing_range=self.sensing_range,
             connectivity_margin=self.connectivity_margin, bounds=tuple(self.arena),
             boundary_margin=self.boundary_margin, v_max=self.v_max,
             obstacle_d_th=self.obstacle_d_th, enable_connectivity=self.connectivity)
@@ -208,10 +214,13 @@ class AgentCore:
             # collision constraints, so it is left free (it may be lost).
             keep = (np.linalg.norm(m_j - own.mean, axis=1)
                     <= c.sensing_range - c.connectivity_margin) if c.connectivity else None
-            # The robot cannot exceed v_max anyway; saturating first keeps the QP
-            # well conditioned (saturated 1/(W2 - d_th) weights give ~10 m/s nominals).
+            # Saturated 1/(W2 - d_th) weights give nominals of ~10 m/s, which OSQP
+            # solves poorly; capping at 10 v_max keeps it conditioned while keeping
+            # the direction that lets a blocked robot slide along a constraint (a
+            # cap at v_max left pairs of robots locked onto each other).
             speed = float(np.hypot(*law.u))
-            u_in = law.u * (c.v_max / speed) if speed > c.v_max else law.u
+            cap = NOMINAL_CAP_FACTOR * c.v_max
+            u_in = law.u * (cap / speed) if speed > cap else law.u
             res = self.filter.solve(own.mean, own.cov, u_in, m_j, C_j, keep,
                                     self.obstacles if len(self.obstacles) else None)
         else:

@@ -43,6 +43,7 @@ PARAMETER_DOCS = {
     'dt': 'control period [s]',
     'd_th': 'threshold distance d_th of eqs. (3), (6), (7) [m]',
     'eps': 'chance-constraint level of eq. (7)',
+    'safety_buffer': 'margin added to d_th in the CBF only, against estimation jitter [m]',
     'cbf_gain': 'gain of alpha(h) = cbf_gain * h [1/s]',
     'sensing_range': 'range-sensor reach R_s [m]',
     'connectivity': 'preserve the sensing-graph edges with the CBF-QP',

@@ -14,10 +14,11 @@ from wasser_eval.bag import BagError, read_bag
 
 
 def largest_margin(scenario: dict, covs: np.ndarray) -> float:
-    """Largest d_eff (8) over every step and pair of the run [m]."""
+    """Largest margin the CBF enforced over the run [m]: d_eff (8) plus the safety buffer."""
     lam = lambda_max_2x2(covs).max() if covs.size else 0.0
     # lambda_max(C_i + C_j) <= lambda_max(C_i) + lambda_max(C_j) <= 2 max lambda_max.
-    return scenario['d_th'] + kappa_eps(scenario['eps']) * math.sqrt(2.0 * max(lam, 0.0))
+    return (scenario['d_th'] + scenario.get('safety_buffer', 0.0)
+            + kappa_eps(scenario['eps']) * math.sqrt(2.0 * max(lam, 0.0)))
 
 
 def score_arrays(scenario: dict, P: np.ndarray, covs: np.ndarray,

@@ -61,7 +61,7 @@ class Scenario:
     noise: float = 0.05                 # largest fix standard deviation [m]
     noise_min_ratio: float = 0.2        # smallest std as a fraction of `noise`
     heading_noise: float = 0.02         # heading fix standard deviation [rad]
-    process_noise: float = 0.002        # position process noise std per step [m]
+    process_noise: float = 0.001        # position process noise std per step [m]
     process_heading_noise: float = 0.005  # heading process noise std per step [rad]
     c_min: float = 1e-6                 # Assumption 1 eigenvalue bounds [m^2]
     c_max: float = 0.01
@@ -69,7 +69,8 @@ class Scenario:
     sensing_range: float = 1.2          # R_s [m]
     d_th: float = 0.15                  # threshold distance of eqs. (3), (6), (7) [m]
     eps: float = 0.05                   # chance-constraint level of eq. (7)
-    cbf_gain: float = 2.0               # alpha(h) = cbf_gain * h [1/s]
+    safety_buffer: float = 0.03         # margin added to d_th in the CBF only [m]
+    cbf_gain: float = 4.0               # alpha(h) = cbf_gain * h [1/s]
     connectivity: bool = True           # enforce connectivity preservation
     connectivity_margin: float = 0.05   # keep ||m_i - m_j|| <= R_s - margin [m]
     boundary_margin: float = 0.1        # keep means this far inside the arena [m]
@@ -147,8 +148,8 @@ def _validate(s: Scenario):
                  'c_max', 'c_min', 'weight_floor', 'collision_distance'):
         need(name, getattr(s, name) > 0, f'must be > 0, not {getattr(s, name)}')
     for name in ('noise', 'heading_noise', 'process_noise', 'process_heading_noise',
-                 'connectivity_margin', 'boundary_margin', 'obstacle_d_th', 'k_consensus',
-                 'k_target', 'target_speed_cap', 'formation_radius'):
+                 'connectivity_margin', 'boundary_margin', 'safety_buffer', 'obstacle_d_th',
+                 'k_consensus', 'k_target', 'target_speed_cap', 'formation_radius'):
         need(name, getattr(s, name) >= 0, f'must be >= 0, not {getattr(s, name)}')
     need('noise_min_ratio', 0 < s.noise_min_ratio <= 1, 'must be in (0, 1]')
     need('c_max', s.c_min <= s.c_max, f'must be >= c_min ({s.c_min})')

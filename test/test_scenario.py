@@ -1,0 +1,52 @@
+"""Scenarios: defaults, validation with the field named, and the agents' configuration."""
+import dataclasses
+
+import pytest
+
+from wasser_agent.agent_core import AgentConfig
+from wasser_sim.scenario import ScenarioError, agent_config, load_scenario
+from wasser_sim.world import World
+
+
+def test_scenario_and_agent_defaults_agree():
+    """A node started without a parameter file behaves like the default scenario."""
+    derived = agent_config(load_scenario())
+    defaults = AgentConfig()
+    for f in dataclasses.fields(AgentConfig):
+        if f.name == 'max_neighbors':
+            continue
+        assert getattr(derived, f.name) == getattr(defaults, f.name), f.name
+
+
+@pytest.mark.parametrize('overrides, field', [
+    ({'controller': 'pid'}, 'controller'),
+    ({'sensing_range': -1.0}, 'sensing_range'),
+    ({'n_robots': 400}, 'n_robots'),
+    ({'eps': 0.7}, 'eps'),
+    ({'initial_poses': [[0, 0, 0], [0.05, 0, 0]], 'n_robots': 2}, 'initial_poses'),
+    ({'nosie': 0.1}, 'nosie'),
+])
+def test_bad_fields_are_named(overrides, field):
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(**overrides)
+    assert err.value.field == field
+    assert repr(field) in str(err.value)
+
+
+def test_bad_yaml_file_is_a_scenario_error(tmp_path):
+    path = tmp_path / 'bad.yaml'
+    path.write_text('n_robots: [1, 2\n')
+    with pytest.raises(ScenarioError):
+        load_scenario(str(path))
+
+
+@pytest.mark.parametrize('n', [2, 10, 50])
+def test_random_initial_poses_satisfy_assumption_2_and_connect(n):
+    from wasser_eval.metrics import adjacency, n_components
+    from wasser_sim.scenario import initial_separation
+    import numpy as np
+    s = load_scenario(n_robots=n, seed=7)
+    p = World(s).positions
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1) + 1e9 * np.eye(n)
+    assert d.min() >= initial_separation(s)
+    assert n_components(adjacency(p, s.sensing_range)) == 1
