@@ -13,7 +13,8 @@ import time
 import numpy as np
 
 from wasser_eval.bag import read_bag
-from wasser_eval.score import bag_arrays, score_bag
+from wasser_eval.run_data import from_bag
+from wasser_eval.score import score_bag, score_trajectory
 from wasser_sim.reference import run_reference
 from wasser_sim.scenario import load_scenario
 from wasser_sim.team import run_team
@@ -24,21 +25,23 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 def test_lockstep_run_reproduces_the_reference_runner(tmp_path):
     scenario = load_scenario(n_robots=3, steps=120, seed=3)
     result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=240)
-    recorded = bag_arrays(read_bag(result.bag))
+    recorded = from_bag(result.bag)
     reference = run_reference(scenario)
-    P = recorded['P']
+    P = recorded.positions
     assert np.isfinite(P).all(), 'a ground-truth pose is missing from the bag'
     assert P.shape == reference.positions.shape
     assert np.max(np.abs(P - reference.positions)) <= 1e-9
     # The beliefs the agents published are the reference agents' beliefs too.
-    assert np.nanmax(np.abs(recorded['covs'] - reference.covs)) <= 1e-12
+    assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12
+    # Metrics from the bag equal the reference runner's metrics (issue 5).
+    assert score_bag(result.bag) == {**score_trajectory(reference), 'bag': result.bag}
 
 
 def test_five_robots_rendezvous_safely_end_to_end(tmp_path):
     scenario = load_scenario(n_robots=5, steps=300, seed=0)
     result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=400)
     score = score_bag(result.bag)
-    assert score['steps'] == 300 and 'partial' not in score
+    assert score['steps'] == 300 and not score['partial']
     assert score['collisions'] == 0
     assert score['converged'], score
     assert score['max_distance_to_centroid_final'] <= np.sqrt(5) * score['d_eff_max']
