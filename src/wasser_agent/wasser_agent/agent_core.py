@@ -184,11 +184,14 @@ class AgentCore:
             return OwnBelief(z.copy(), R.copy(), b.heading, b.heading_var, False, z, R)
         return OwnBelief(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R)
 
-    def decide(self, neighbors: Sequence[NeighborBelief]) -> Decision:
+    def decide(self, neighbors: Sequence[NeighborBelief],
+               keep_clear: Sequence[NeighborBelief] = ()) -> Decision:
         """Compute this step's command from the neighbours' beliefs, then EKF-predict.
 
         ``neighbors`` must be the beliefs of the detected robots for this step,
         in ascending id order (the order fixes the floating-point sums).
+        ``keep_clear`` are detected robots without a current belief (silent,
+        stale): left out of the law, kept in the safety filter's collision rows.
         """
         c = self.config
         own = self.belief()
@@ -214,6 +217,12 @@ class AgentCore:
             # collision constraints, so it is left free (it may be lost).
             keep = (np.linalg.norm(m_j - own.mean, axis=1)
                     <= c.sensing_range - c.connectivity_margin) if c.connectivity else None
+            m_s, C_s = m_j, C_j
+            if keep_clear:
+                m_s = np.vstack([m_j, [nb.mean for nb in keep_clear]])
+                C_s = np.concatenate([C_j, [nb.cov for nb in keep_clear]])
+                if keep is not None:
+                    keep = np.concatenate([keep, np.zeros(len(keep_clear), bool)])
             # Saturated 1/(W2 - d_th) weights give nominals of ~10 m/s, which OSQP
             # solves poorly; capping at 10 v_max keeps it conditioned while keeping
             # the direction that lets a blocked robot slide along a constraint (a
@@ -221,7 +230,7 @@ class AgentCore:
             speed = float(np.hypot(*law.u))
             cap = NOMINAL_CAP_FACTOR * c.v_max
             u_in = law.u * (cap / speed) if speed > cap else law.u
-            res = self.filter.solve(own.mean, own.cov, u_in, m_j, C_j, keep,
+            res = self.filter.solve(own.mean, own.cov, u_in, m_s, C_s, keep,
                                     self.obstacles if len(self.obstacles) else None)
         else:
             u = law.u

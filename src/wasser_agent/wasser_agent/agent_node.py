@@ -32,6 +32,8 @@ from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, NeighborBelief
+from wasser_agent.inputs import (check_belief, check_fix, check_stamp, clean_detections,
+                                 inflate_for_age)
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
 #: Descriptions and ranges of the AgentConfig parameters (units in brackets).
@@ -69,6 +71,8 @@ PARAMETER_DOCS = {
     'c_min': 'Assumption 1 lower eigenvalue bound of C_i [m^2]',
     'c_max': 'Assumption 1 upper eigenvalue bound of C_i [m^2]',
 }
+#: Each rejection cause is logged at most once per this period [s].
+REJECT_LOG_PERIOD_S = 5.0
 _POSITIVE = ('dt', 'd_th', 'cbf_gain', 'sensing_range', 'v_max', 'omega_max', 'k_omega',
              'weight_floor', 'c_min', 'c_max')
 
@@ -138,6 +142,8 @@ class AgentNode(Node):
         ).value
         self.stale_timeout = self.declare_parameter('stale_timeout', 1.0, ParameterDescriptor(
             description='real time: neighbour beliefs older than this are dropped [s]')).value
+        self.fix_timeout = self.declare_parameter('fix_timeout', 1.0, ParameterDescriptor(
+            description='command zero velocity when no fix arrived for this long [s]')).value
         self.frame_id = self.declare_parameter('frame_id', 'world', ParameterDescriptor(
             description='world frame of fixes and beliefs', read_only=True)).value
         self.belief_topic = self.declare_parameter(
@@ -155,16 +161,20 @@ class AgentNode(Node):
         for j in range(self.config.n_robots):
             if j != self.robot_id:
                 self.create_subscription(Belief, self.belief_topic.format(id=j),
-                                         self._on_belief, qos)
+                                         lambda m, j=j: self._on_belief(j, m), qos)
         self._fixes = {}          # stamp ns -> fix message (lockstep pairing)
         self._detections = {}     # stamp ns -> Detections
-        self._beliefs = {}        # robot id -> {step: Belief}
-        self._latest = {}         # robot id -> latest Belief
+        self._beliefs = {}        # robot id -> {step: CheckedBelief}
+        self._latest = {}         # robot id -> (stamp ns, step, CheckedBelief)
         self._pending = None      # (step, Detections) awaiting its neighbours' beliefs
         self._step_rt = 0
         self._latest_detections = None
         self._wall_start = 0.0
         self.rejected = 0
+        self.rejected_by = {}     # reason -> count
+        self._reject_logged = {}  # reason -> wall time of its last log line
+        self._last_fix_wall = _wall()
+        self._stopped_for_silence = False
         self.create_timer(0.05, self._check_timeout)
         self.get_logger().info(
             f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '
@@ -173,6 +183,14 @@ class AgentNode(Node):
     # -- inputs -----------------------------------------------------------------
 
     def _on_fix(self, msg: PoseWithCovarianceStamped):
+        p = msg.pose.pose
+        reason = check_fix(msg.header.frame_id, self.frame_id, p.position.x, p.position.y,
+                           msg.pose.covariance, _yaw(p.orientation))
+        if reason is not None:
+            self._reject(reason)
+            return
+        self._last_fix_wall = _wall()
+        self._stopped_for_silence = False
         if self.lockstep:
             self._fixes[_stamp_ns(msg.header.stamp)] = msg
             self._try_start_step()
@@ -188,16 +206,34 @@ class AgentNode(Node):
         else:
             self._latest_detections = msg
 
-    def _on_belief(self, msg: Belief):
-        rid = int(msg.robot_id)
-        if rid == self.robot_id or rid >= self.config.n_robots:
-            self.rejected += 1
+    def _reject(self, reason: str):
+        self.rejected += 1
+        count = self.rejected_by.get(reason, 0) + 1
+        self.rejected_by[reason] = count
+        # Rate-limited per cause, so one flood does not hide another cause.
+        now = _wall()
+        if now - self._reject_logged.get(reason, -math.inf) >= REJECT_LOG_PERIOD_S:
+            self._reject_logged[reason] = now
+            self.get_logger().warning(f'rejected input: {reason} ({count} so far)')
+
+    def _on_belief(self, topic_id: int, msg: Belief):
+        c = self.config
+        checked, reason = check_belief(msg, topic_id, self.robot_id, c.n_robots,
+                                       self.frame_id, c.c_min, c.c_max)
+        stamp = _stamp_ns(msg.header.stamp)
+        if reason is None:
+            last = self._latest.get(topic_id)
+            reason = check_stamp(stamp, last[0] if last else None,
+                                 self.get_clock().now().nanoseconds)
+        if reason is not None:
+            self._reject(reason)
             return
-        self._latest[rid] = msg
+        rid = topic_id
+        self._latest[rid] = (stamp, int(msg.step), checked)
         if self.lockstep:
             per = self._beliefs.setdefault(rid, {})
-            per[int(msg.step)] = msg
-            for old in [s for s in per if s < int(msg.step) - 5]:
+            per[int(msg.step)] = checked
+            for old in [k for k in per if k < int(msg.step) - 5]:
                 del per[old]
             self._try_finish_step()
 
@@ -222,7 +258,8 @@ class AgentNode(Node):
         if self._pending is None:
             return
         step, det = self._pending
-        missing = [j for j in det.ids if step not in self._beliefs.get(int(j), {})]
+        ids, _ = clean_detections(det.ids, self.robot_id, self.config.n_robots)
+        missing = [j for j in ids if step not in self._beliefs.get(j, {})]
         if missing and not force:
             return
         if missing:
@@ -233,6 +270,13 @@ class AgentNode(Node):
         self._try_start_step()
 
     def _check_timeout(self):
+        if not self._stopped_for_silence and \
+                _wall() - self._last_fix_wall > self.fix_timeout:
+            # No localization: the robot must not keep its last command.
+            self.pub_cmd.publish(Twist())
+            self._stopped_for_silence = True
+            self.get_logger().warning(f'no fix for {self.fix_timeout} s: commanding zero '
+                                      'velocity until fixes resume')
         if self._pending is not None and _wall() - self._wall_start > self.neighbor_timeout:
             self._try_finish_step(force=True)
 
@@ -242,13 +286,12 @@ class AgentNode(Node):
         p = msg.pose.pose
         z = (p.position.x, p.position.y)
         R = _cov2(msg.pose.covariance)
-        heading = 2.0 * math.atan2(p.orientation.z, p.orientation.w)
+        heading = _yaw(p.orientation)
         heading_var = float(np.asarray(msg.pose.covariance).reshape(6, 6)[5, 5])
         try:
             own = self.core.on_fix(z, R, heading, heading_var)
         except ValueError as exc:
-            self.rejected += 1
-            self.get_logger().warning(f'rejected fix: {exc}', throttle_duration_sec=5.0)
+            self._reject(f'fix: {exc}')
             return False
         out = Belief()
         out.header.stamp = msg.header.stamp
@@ -266,31 +309,49 @@ class AgentNode(Node):
         return True
 
     def _neighbors(self, step, det):
+        """Beliefs for the law, and silent neighbours the safety filter keeps clear of.
+
+        A detected neighbour without a current belief (lockstep: none for this step;
+        real time: none within ``stale_timeout``) is dropped from the consensus but
+        kept in the safety filter at its last belief, inflated as it ages.
+        """
         if det is None:
-            return []
-        out = []
+            return [], []
+        c = self.config
+        ids, dropped = clean_detections(det.ids, self.robot_id, c.n_robots)
+        if dropped:
+            self._reject('invalid detection ids')
+        fresh, silent = [], []
         now = self.get_clock().now().nanoseconds
-        for j in sorted(int(i) for i in det.ids):
-            if j == self.robot_id or j >= self.config.n_robots:
-                continue
-            msg = self._beliefs.get(j, {}).get(step) if self.lockstep else None
-            if msg is None:
-                msg = self._latest.get(j)
-                if msg is None:
-                    continue
-                if not self.lockstep and now - _stamp_ns(msg.header.stamp) > \
-                        self.stale_timeout * 1e9:
-                    continue
-            out.append(NeighborBelief(
-                j, np.array([msg.x, msg.y]), np.asarray(msg.covariance, float).reshape(2, 2),
-                np.array([msg.fix_x, msg.fix_y]),
-                np.asarray(msg.fix_covariance, float).reshape(2, 2)))
-        return out
+        for j in ids:
+            last = self._latest.get(j)
+            if self.lockstep:
+                current = self._beliefs.get(j, {}).get(step)
+                age = (step - last[1]) * c.dt if last is not None else 0.0
+            else:
+                age = (now - last[0]) * 1e-9 if last is not None else 0.0
+                current = last[2] if last is not None and age <= self.stale_timeout else None
+            if current is not None:
+                fresh.append(NeighborBelief(j, current.mean, current.cov, current.fix,
+                                            current.fix_cov))
+            elif last is not None:
+                b = last[2]
+                silent.append(NeighborBelief(j, b.mean, inflate_for_age(b.cov, age, c.v_max),
+                                             b.fix, b.fix_cov))
+        return fresh, silent
 
     def _decide(self, step, det):
-        d = self.core.decide(self._neighbors(step, det))
+        fresh, silent = self._neighbors(step, det)
+        d = self.core.decide(fresh, keep_clear=silent)
+        v, omega = d.v, d.omega
+        c = self.config
+        if not (math.isfinite(v) and math.isfinite(omega)):
+            self._reject('non-finite command computed')
+            v, omega = 0.0, 0.0
+        v = min(max(v, -c.v_max), c.v_max)
+        omega = min(max(omega, -c.omega_max), c.omega_max)
         cmd = Twist()
-        cmd.linear.x, cmd.angular.z = d.v, d.omega
+        cmd.linear.x, cmd.angular.z = v, omega
         self.pub_cmd.publish(cmd)
         r = d.safety
         st = SafetyStatus()
@@ -299,7 +360,7 @@ class AgentNode(Node):
         st.robot_id, st.step = self.robot_id, step
         st.u_nominal = [float(x) for x in d.u_nom]
         st.u_applied = [float(x) for x in r.u]
-        st.linear_velocity, st.angular_velocity = d.v, d.omega
+        st.linear_velocity, st.angular_velocity = v, omega
         st.active_collision, st.active_connectivity = r.n_collision, r.n_connectivity
         st.active_obstacle, st.active_boundary = r.n_obstacle, r.n_boundary
         st.active_speed = r.n_speed
@@ -311,6 +372,10 @@ class AgentNode(Node):
         st.weight_saturations = min(d.n_saturated, 65535)
         st.rejected_messages = self.rejected
         self.pub_status.publish(st)
+
+
+def _yaw(q) -> float:
+    return 2.0 * math.atan2(q.z, q.w)
 
 
 def _stamp_ns(stamp) -> int:
