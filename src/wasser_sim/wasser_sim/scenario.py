@@ -206,7 +206,8 @@ def load_scenario(path: Optional[str] = None, **overrides) -> Scenario:
             with open(path) as handle:
                 loaded = yaml.safe_load(handle)
         except yaml.YAMLError as exc:
-            raise ScenarioError('<file>', f'{path} is not valid YAML: {exc}') from None
+            detail = ' '.join(str(exc).split())
+            raise ScenarioError('<file>', f'{path} is not valid YAML: {detail}') from None
         except OSError as exc:
             raise ScenarioError('<file>', f'cannot read {path}: {exc.strerror}') from None
         if loaded is None:
