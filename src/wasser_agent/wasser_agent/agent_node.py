@@ -26,6 +26,7 @@ import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
@@ -172,10 +173,14 @@ class AgentNode(Node):
         self._wall_start = 0.0
         self.rejected = 0
         self.rejected_by = {}     # reason -> count
+        self._silent_ids = set()  # lockstep: teammates not waited for (timed out)
         self._reject_logged = {}  # reason -> wall time of its last log line
         self._last_fix_wall = _wall()
         self._stopped_for_silence = False
-        self.create_timer(0.05, self._check_timeout)
+        # Steady clock: with use_sim_time a dead simulator stops /clock, and a
+        # sim-time timer would then never notice that the fixes stopped.
+        self.create_timer(0.05, self._check_timeout,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '
             f"{'lockstep' if self.lockstep else 'real time'}")
@@ -229,6 +234,7 @@ class AgentNode(Node):
             self._reject(reason)
             return
         rid = topic_id
+        self._silent_ids.discard(rid)
         self._latest[rid] = (stamp, int(msg.step), checked)
         if self.lockstep:
             per = self._beliefs.setdefault(rid, {})
@@ -259,10 +265,14 @@ class AgentNode(Node):
             return
         step, det = self._pending
         ids, _ = clean_detections(det.ids, self.robot_id, self.config.n_robots)
-        missing = [j for j in ids if step not in self._beliefs.get(j, {})]
+        missing = [j for j in ids if step not in self._beliefs.get(j, {})
+                   and j not in self._silent_ids]
         if missing and not force:
             return
         if missing:
+            # Not waited for again until it publishes: a dead teammate must not cost
+            # every later step a timeout.
+            self._silent_ids.update(missing)
             self.get_logger().warning(f'step {step}: no belief from robots {missing} within '
                                       f'{self.neighbor_timeout} s; using their latest')
         self._pending = None
@@ -336,8 +346,8 @@ class AgentNode(Node):
                                             current.fix_cov))
             elif last is not None:
                 b = last[2]
-                silent.append(NeighborBelief(j, b.mean, inflate_for_age(b.cov, age, c.v_max),
-                                             b.fix, b.fix_cov))
+                silent.append(NeighborBelief(
+                    j, b.mean, inflate_for_age(b.cov, age, c.v_max, c.c_max), b.fix, b.fix_cov))
         return fresh, silent
 
     def _decide(self, step, det):

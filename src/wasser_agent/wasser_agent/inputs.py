@@ -98,11 +98,17 @@ def clean_detections(ids: Sequence[int], own_id: int, n_robots: int) -> Tuple[li
     return kept, len(ids) - len(kept)
 
 
-def inflate_for_age(cov: np.ndarray, age_s: float, v_max: float) -> np.ndarray:
+def inflate_for_age(cov: np.ndarray, age_s: float, v_max: float,
+                    c_max: float = math.inf) -> np.ndarray:
     """Covariance of a belief ``age_s`` old: the robot may have moved v_max * age since.
 
     Adds (v_max * age)^2 I, so the safety filter keeps a silent neighbour at a margin
-    that grows with how long it has been silent.
+    that grows with how long it has been silent, up to Assumption 1's ``c_max`` (an
+    unbounded margin would soon make every QP near it infeasible).
     """
     grow = (v_max * max(age_s, 0.0)) ** 2
-    return cov + grow * np.eye(2)
+    grown = cov + grow * np.eye(2)
+    if math.isfinite(c_max):
+        lam, U = np.linalg.eigh(grown)
+        grown = (U * np.minimum(lam, max(c_max, float(lam.min())))) @ U.T
+    return grown

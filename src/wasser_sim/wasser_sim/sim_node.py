@@ -116,6 +116,7 @@ class SimulatorNode(Node):
         self.t_start = time.monotonic()
         self.t_step = 0.0
         self.timeouts = 0
+        self.silent = set()                 # lockstep: robots not waited for
         self._start_timer = self.create_timer(0.1, self._wait_for_team)
         self.get_logger().info(f'{self.n} robots, {s.steps} steps of {s.dt} s, {self.mode}, '
                                f'seed {s.seed}; waiting for the team')
@@ -152,6 +153,7 @@ class SimulatorNode(Node):
             else:
                 self.create_timer(self.scenario.dt, self._realtime_tick)
         elif time.monotonic() - self.t_start > self.start_timeout:
+            self._start_timer.cancel()
             self._event(f"team not connected after {self.start_timeout} s; giving up")
             self.done.set_result(2)
 
@@ -206,18 +208,24 @@ class SimulatorNode(Node):
     def _on_status(self, i: int, msg: SafetyStatus):
         if self.mode != 'lockstep' or not self.started or int(msg.step) != self.step:
             return
+        if i in self.silent:
+            self.silent.discard(i)
+            self._event(f'step {self.step}: robot {i} is commanding again')
         self.commands[i] = (float(msg.linear_velocity), float(msg.angular_velocity))
-        if len(self.commands) == self.n:
+        if len(self.commands) + len(self.silent - set(self.commands)) >= self.n:
             self._advance()
 
     def _check_command_timeout(self):
         if self.done.done() or not self.started:
             return
         if time.monotonic() - self.t_step > self.command_timeout:
-            missing = sorted(set(range(self.n)) - set(self.commands))
+            missing = sorted(set(range(self.n)) - set(self.commands) - self.silent)
             self.timeouts += len(missing)
+            # A robot silent for a whole timeout is not waited for again (it would
+            # cost every later step a timeout); it is stopped until it speaks again.
+            self.silent.update(missing)
             self._event(f'step {self.step}: no command from robots {missing} within '
-                        f'{self.command_timeout} s; treated as stopped')
+                        f'{self.command_timeout} s; stopped until they command again')
             self._advance()
 
     def _advance(self):

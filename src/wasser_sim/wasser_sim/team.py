@@ -9,8 +9,8 @@ import os
 import re
 import sys
 import time
-from dataclasses import dataclass
-from typing import Optional
+from dataclasses import dataclass, field
+from typing import List, Optional
 
 import yaml
 
@@ -36,6 +36,7 @@ class RunResult:
     wall_s: float            # whole run, start-up and discovery included [s]
     domain_id: int
     stepping_s: float = float('nan')   # from step 0 to the last step [s]
+    faults: List[str] = field(default_factory=list)   # agents that died (tolerated)
 
     @property
     def steps_per_s(self) -> float:
@@ -55,8 +56,14 @@ def _progress(done: int, total: int, t0: float, stream=sys.stderr):
 def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
              record: bool = True, domain_id: Optional[int] = None, progress: bool = True,
              command_timeout: float = 5.0, timeout_s: Optional[float] = None,
-             grace_s: float = 5.0) -> RunResult:
+             grace_s: float = 5.0, tolerate_agent_faults: bool = False,
+             agent_params: Optional[dict] = None) -> RunResult:
     """Run ``scenario`` through the ROS system and return where the bag is.
+
+    With ``tolerate_agent_faults`` an agent that dies is reported in
+    ``RunResult.faults`` and the run goes on (the simulator stops its robot);
+    otherwise any death ends the run. ``agent_params`` adds node parameters
+    (e.g. ``neighbor_timeout``) to every agent's parameter file.
 
     Raises
     ------
@@ -77,7 +84,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     params_file = os.path.join(out_dir, 'agents.yaml')
     with open(params_file, 'w') as handle:
         handle.write(agent_parameters_yaml(
-            {f.name: getattr(config, f.name) for f in dataclasses.fields(AgentConfig)}))
+            {**{f.name: getattr(config, f.name) for f in dataclasses.fields(AgentConfig)},
+             **(agent_params or {})}))
 
     reservation = DomainReservation(domain_id)
     group = ProcessGroup(env=ros_env(reservation.domain_id), log_dir=os.path.join(
@@ -101,7 +109,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                                             mode=mode, command_timeout=command_timeout,
                                             expected_subscribers=2 if record else 1),
                                expected_exit=True)
-            _watch(group, sim, scenario.steps, t0, limit, progress)
+            faults = _watch(group, sim, scenario.steps, t0, limit, progress,
+                            tolerate_agent_faults)
             wall = time.monotonic() - t0
             with open(sim.log_path, 'rb') as handle:
                 done = _DONE_RE.findall(handle.read())
@@ -116,7 +125,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     finally:
         reservation.release()
     return RunResult(out_dir, bag_dir if record else None, scenario.steps, wall,
-                     reservation.domain_id, stepping)
+                     reservation.domain_id, stepping, faults)
 
 
 def _params_file(out_dir: str, node: str, **params) -> str:
@@ -127,12 +136,25 @@ def _params_file(out_dir: str, node: str, **params) -> str:
     return path
 
 
-def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progress: bool):
-    """Wait for the simulator to finish; raise RunError if anything dies or it overruns."""
+def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progress: bool,
+           tolerate_agent_faults: bool = False) -> List[str]:
+    """Wait for the simulator to finish; raise RunError if anything dies or it overruns.
+
+    Returns the tolerated agent faults, one line each.
+    """
     last = -1
+    faults: List[str] = []
     while True:
         rc = sim.popen.poll()
         dead = group.dead()
+        if tolerate_agent_faults:
+            for m in [m for m in dead if m.name.startswith('robot_')]:
+                m.expected_exit = True      # reported once, then no longer watched
+                faults.append(f'{m.name} (pid {m.pid}) died with exit {m.popen.returncode} '
+                              f'after {time.monotonic() - t0:.1f} s')
+                if progress:
+                    sys.stderr.write(f'\nrun: FAULT: {faults[-1]}; the run goes on\n')
+            dead = [m for m in dead if not m.name.startswith('robot_')]
         if dead:
             names = ', '.join(f'{m.name} (pid {m.pid}, exit {m.popen.returncode})' for m in dead)
             detail = '\n'.join(f'--- {m.name} log ---\n{group.log_tail(m)}' for m in dead)
@@ -143,7 +165,7 @@ def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progre
             if progress:
                 _progress(steps, steps, t0)
                 sys.stderr.write('\n')
-            return
+            return faults
         if time.monotonic() - t0 > limit:
             raise RunError(f'run overran its {limit:.0f} s limit\n{group.log_tail(sim)}')
         if progress and sim.log_path and os.path.exists(sim.log_path):

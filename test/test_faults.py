@@ -1,0 +1,108 @@
+"""Process faults: a killed agent, a killed simulator; the team stays safe, the bag complete."""
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+
+from rosproc import ros_processes
+from wasser_eval.bag import read_bag
+from wasser_eval.score import score_bag
+from wasser_sim.launch import agent_parameters_yaml
+from wasser_sim.scenario import load_scenario
+from wasser_sim.team import run_team
+
+
+def _kill_agent_when_running(out_dir, name, after_step, done):
+    """SIGKILL the agent ``name`` once the simulator logs ``after_step``."""
+    log = os.path.join(out_dir, 'logs', 'simulator.log')
+    pid_file_deadline = time.monotonic() + 120
+    while time.monotonic() < pid_file_deadline and not done.is_set():
+        if os.path.exists(log) and f'step {after_step}/'.encode() in open(log, 'rb').read():
+            for entry in os.listdir('/proc'):
+                if not entry.isdigit():
+                    continue
+                try:
+                    cmd = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')
+                except OSError:
+                    continue
+                if b'wasser_agent.agent_node' in cmd and f'__ns:=/{name}'.encode() in cmd \
+                        and any(out_dir.encode() in part for part in cmd):
+                    os.kill(int(entry), signal.SIGKILL)
+                    return
+        time.sleep(0.05)
+
+
+def test_killed_agent_is_stopped_and_avoided_and_the_bag_scores(tmp_path):
+    out = str(tmp_path / 'run')
+    scenario = load_scenario(n_robots=4, steps=400, seed=1)
+    done = threading.Event()
+    killer = threading.Thread(target=_kill_agent_when_running,
+                              args=(out, 'robot_2', 100, done), daemon=True)
+    killer.start()
+    try:
+        result = run_team(scenario, out, progress=False, timeout_s=300, command_timeout=1.0,
+                          tolerate_agent_faults=True, agent_params={'neighbor_timeout': 1.0})
+    finally:
+        done.set()
+    assert len(result.faults) == 1 and result.faults[0].startswith('robot_2')
+    bag = read_bag(result.bag)
+    events = [m.msg.data for m in bag.topic_messages('/wasser/events')]
+    assert any('robots [2]' in e and 'stopped' in e for e in events), events
+    score = score_bag(result.bag)
+    assert not score['partial'] and score['steps'] == 400
+    assert score['collisions'] == 0
+    # The dead robot was stopped: its ground truth barely moves after the kill.
+    gt = [m.msg.pose.pose.position for m in bag.topic_messages('/robot_2/ground_truth')]
+    tail = np.array([(p.x, p.y) for p in gt[200:]])
+    assert np.ptp(tail, axis=0).max() < 0.05
+
+
+def test_agents_command_zero_when_the_simulator_dies(tmp_path):
+    scenario = load_scenario(n_robots=2, steps=100000, seed=0)
+    params = tmp_path / 'agents.yaml'
+    params.write_text(agent_parameters_yaml({'n_robots': 2, 'fix_timeout': 0.5}))
+    with ros_processes(tmp_path) as procs:
+        import yaml
+        sim_params = tmp_path / 'sim.yaml'
+        sim_params.write_text(yaml.safe_dump({'simulator': {'ros__parameters': {
+            'scenario_yaml': yaml.safe_dump(scenario.to_dict())}}}))
+        bag_dir = tmp_path / 'bag'
+        rec_params = tmp_path / 'rec.yaml'
+        rec_params.write_text(yaml.safe_dump({'recorder': {'ros__parameters': {
+            'output': str(bag_dir), 'topics': ['/robot_0/cmd_vel', '/robot_1/cmd_vel']}}}))
+        procs.python('recorder', 'wasser_eval.recorder_node', '--params-file', str(rec_params))
+        for i in range(2):
+            procs.python(f'robot_{i}', 'wasser_agent.agent_node', '-r', f'__ns:=/robot_{i}',
+                         '--params-file', str(params), '-p', f'robot_id:={i}',
+                         '-p', 'use_sim_time:=true')
+        # Start stepping only once the recorder listens to both command topics.
+        rec_log = tmp_path / 'logs' / 'recorder.log'
+        deadline = time.monotonic() + 60
+        while not all(f'recording /robot_{i}/cmd_vel'.encode()
+                      in (rec_log.read_bytes() if rec_log.exists() else b'') for i in range(2)):
+            assert time.monotonic() < deadline, procs.log_tail(procs.procs[0])
+            time.sleep(0.1)
+        sim = procs.python('simulator', 'wasser_sim.sim_node', '--params-file', str(sim_params),
+                           '-p', 'expected_subscribers:=1')
+        log = tmp_path / 'logs' / 'simulator.log'
+        deadline = time.monotonic() + 90
+        while b'step 200/' not in (log.read_bytes() if log.exists() else b''):
+            assert time.monotonic() < deadline, procs.log_tail(sim)
+            time.sleep(0.1)
+        kill_ns = time.time_ns()
+        procs.stop(sim, signal.SIGKILL)
+        time.sleep(2.0)
+        recorder = procs.procs[0]
+        procs.stop(recorder, signal.SIGINT)
+    bag = read_bag(bag_dir)
+    for i in range(2):
+        msgs = bag.topic_messages(f'/robot_{i}/cmd_vel')
+        assert msgs, f'robot {i} never commanded'
+        last = msgs[-1]
+        assert last.msg.linear.x == 0.0 and last.msg.angular.z == 0.0
+        assert last.log_time_ns - kill_ns <= 1.5e9, 'zero command came too late'
+        # Commands already in flight at the kill may still land just after it.
+        moving = [m for m in msgs if m.log_time_ns > kill_ns + 0.3e9 and m.msg.linear.x != 0.0]
+        assert not moving
