@@ -24,7 +24,12 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def test_lockstep_run_reproduces_the_reference_runner(tmp_path):
     scenario = load_scenario(n_robots=3, steps=120, seed=3)
-    result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=240)
+    # Generous timeouts: on a loaded machine a late command must not stop a robot
+    # (that is logged as an event and would rightly break the equivalence).
+    result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
+                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0})
+    events = [m.msg.data for m in read_bag(result.bag).topic_messages('/wasser/events')]
+    assert not events, events
     recorded = from_bag(result.bag)
     reference = run_reference(scenario)
     P = recorded.positions

@@ -23,6 +23,8 @@ setup(
     entry_points={
         'console_scripts': [
             'recorder = wasser_eval.recorder_node:main',
+            'replay = wasser_eval.replay_node:main',
+            'viz = wasser_eval.viz_node:main',
         ],
     },
 )

@@ -23,6 +23,7 @@ setup(
     entry_points={
         'console_scripts': [
             'simulator = wasser_sim.sim_node:main',
+            'bridge = wasser_sim.bridge_node:main',
         ],
     },
 )

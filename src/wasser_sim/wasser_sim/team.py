@@ -98,6 +98,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 group.python('recorder', 'wasser_eval.recorder_node', '--params-file',
                              _params_file(out_dir, 'recorder', output=bag_dir,
                                           scenario_yaml=scenario_yaml))
+                # Markers for Foxglove/RViz users who open the bag.
+                group.python('viz', 'wasser_eval.viz_node', '-p',
+                             f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
             lockstep = 'true' if mode == 'lockstep' else 'false'
             for i in range(scenario.n_robots):
                 group.python(f'robot_{i}', 'wasser_agent.agent_node',

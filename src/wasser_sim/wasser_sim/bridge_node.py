@@ -1,0 +1,456 @@
+"""Bridge node: real robots in the simulator's place, behind the same topics.
+
+The agents cannot tell it from the simulator: per robot it publishes the fix,
+the detections and the ground truth they and the recorder expect, owns
+``/clock``, and takes their ``cmd_vel``.  What lives on the robot side is read
+from the robots file (:func:`wasser_sim.bridge.load_robots_file`).
+
+Topics (``N`` robots; ``<loc>``, ``<cmd>`` ... are the robots file's names):
+
+=============================  ========================================  ===========
+``/clock``                     rosgraph_msgs/Clock (step k * dt)         out
+``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   out
+``/robot_<i>/detections``      wasser_msgs/Detections                    out
+``/robot_<i>/ground_truth``    nav_msgs/Odometry                         out
+``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (agent)
+``<localization_topic>``       nav_msgs/Odometry or PoseWithCov.Stamped  in (robot)
+``<command_topic>``            geometry_msgs/Twist or TwistStamped       out (robot)
+``<detections_topic>``         wasser_msgs/Detections (optional)         in (robot)
+``<ground_truth_topic>``       Odometry or PoseWithCov.Stamped (opt.)    in (mocap)
+``<estop_topic>``              std_msgs/Bool: true = stop until false    in
+``/wasser/scenario``           std_msgs/String (YAML, transient local)   out
+``/wasser/events``             std_msgs/String                           out
+=============================  ========================================  ===========
+
+Once every robot is localized, every base subscribes to its command topic and
+every agent is connected, step 0 goes out; then, at ``rate``, step k: the
+clock at k * dt, each robot's latest localization as its fix (only while it is
+fresher than ``localization_timeout``), its detections (computed within R_s
+from the localized positions, or the latest from its detections topic) and its
+ground truth (the ground-truth topic when one is given, else the
+localization), all stamped k * dt.  An agent's command is forwarded as it
+arrives, within the velocity limits; a robot is commanded zero each period
+while its agent is silent for ``watchdog_timeout``, while the e-stop is
+engaged, before the start, after the last step and on shutdown (SIGINT,
+SIGTERM).  Nothing can command zero after a SIGKILL: bases need a command
+timeout of their own (docs/hardware.md).
+"""
+import math
+import signal
+import time
+
+import numpy as np
+import rclpy
+import yaml
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist, TwistStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import (QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile,
+                       QoSReliabilityPolicy)
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Bool, String
+
+from wasser_agent.ros_spin import make_executor
+from wasser_msgs.msg import Detections
+from wasser_sim.bridge import (BridgeConfigError, CommandGate, detections_from_positions,
+                               load_robots_file, planar_fix, sorted_detections,
+                               start_warnings)
+from wasser_sim.scenario import scenario_from_dict
+
+_LOCALIZATION_MSG = {'odometry': Odometry, 'pose_with_covariance': PoseWithCovarianceStamped}
+_COMMAND_MSG = {'twist': Twist, 'twist_stamped': TwistStamped}
+#: Zero commands sent to every base on shutdown (reliable, a few for good measure).
+_SHUTDOWN_REPEATS = 3
+
+
+def _time(ns: int) -> Time:
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _yaw_quaternion(yaw: float):
+    return math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+class BridgeNode(Node):
+    """The real-robot bridge; see the module docstring for its topics."""
+
+    def __init__(self):
+        super().__init__('bridge')
+        p = self.declare_parameter
+        robots_file = p('robots_file', '', ParameterDescriptor(
+            description='robots file: robot ids to real topics, limits (robots.example.yaml)',
+            read_only=True)).value
+        self.steps = p('steps', 0, ParameterDescriptor(
+            description='steps to run, then stop every robot and exit; 0: until stopped',
+            integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1)],
+            read_only=True)).value
+        scenario_yaml = p('scenario_yaml', '', ParameterDescriptor(
+            description='scenario YAML text, latched on /wasser/scenario and checked against '
+                        'the start positions (empty: none)', read_only=True)).value
+        self.expected_subscribers = p('expected_subscribers', 1, ParameterDescriptor(
+            description='subscribers each robot topic needs before step 0 '
+                        '(agent, plus recorder)',
+            integer_range=[IntegerRange(from_value=1, to_value=100)])).value
+        self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
+            description='give up when the team is not connected after this [s]',
+            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=1e6)])).value
+        if not robots_file:
+            raise BridgeConfigError('<file>', "parameter 'robots_file' is required")
+        self.config = c = load_robots_file(robots_file)
+        self.scenario = scenario_from_dict(yaml.safe_load(scenario_yaml)) \
+            if scenario_yaml else None
+        if self.scenario is not None and self.scenario.n_robots != c.n_robots:
+            raise BridgeConfigError('robots', f'{c.n_robots} robots, but the scenario has '
+                                              f'n_robots {self.scenario.n_robots}')
+        self.n = c.n_robots
+        self.dt_ns = int(round(c.dt * 1e9))
+        self.gate = CommandGate(self.n, c.v_max, c.omega_max, c.watchdog_timeout)
+        self.done = Future()
+
+        agent_qos = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE)
+        # Robot-side state may come best effort or reliable: a best-effort
+        # subscription matches both.  Commands go out reliable, which serves both.
+        sensor_qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.BEST_EFFORT,
+                                history=QoSHistoryPolicy.KEEP_LAST)
+        command_qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
+                             durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub_clock = self.create_publisher(Clock, '/clock', agent_qos)
+        self.pub_events = self.create_publisher(String, '/wasser/events', agent_qos)
+        if scenario_yaml:
+            self.pub_scenario = self.create_publisher(String, '/wasser/scenario', latched)
+            self.pub_scenario.publish(String(data=scenario_yaml))
+        self.pub_fix, self.pub_det, self.pub_gt, self.pub_cmd = [], [], [], []
+        for spec in c.robots:
+            i, ns = spec.robot_id, f'/robot_{spec.robot_id}'
+            self.pub_fix.append(self.create_publisher(PoseWithCovarianceStamped, f'{ns}/fix',
+                                                      agent_qos))
+            self.pub_det.append(self.create_publisher(Detections, f'{ns}/detections',
+                                                      agent_qos))
+            self.pub_gt.append(self.create_publisher(Odometry, f'{ns}/ground_truth', agent_qos))
+            self.pub_cmd.append(self.create_publisher(_COMMAND_MSG[spec.command_type],
+                                                      spec.command_topic, command_qos))
+            self.create_subscription(Twist, f'{ns}/cmd_vel',
+                                     lambda m, i=i: self._on_agent_command(i, m), agent_qos)
+            self.create_subscription(_LOCALIZATION_MSG[spec.localization_type],
+                                     spec.localization_topic,
+                                     lambda m, i=i: self._on_localization(i, m), sensor_qos)
+            if spec.detections_topic:
+                self.create_subscription(Detections, spec.detections_topic,
+                                         lambda m, i=i: self._on_detections(i, m), sensor_qos)
+            if spec.ground_truth_topic:
+                self.create_subscription(_LOCALIZATION_MSG[spec.ground_truth_type],
+                                         spec.ground_truth_topic,
+                                         lambda m, i=i: self._on_truth(i, m), sensor_qos)
+        if c.estop_topic:
+            self.create_subscription(Bool, c.estop_topic, self._on_estop, QoSProfile(
+                depth=10, reliability=QoSReliabilityPolicy.RELIABLE))
+        self.localization = [None] * self.n   # (PlanarFix, monotonic receipt time)
+        self.truth = [None] * self.n          # (x, y, heading)
+        self.external = [None] * self.n       # (ids, ranges) from a detections topic
+        self.sent = [(0.0, 0.0)] * self.n     # last command sent to each base
+        self.rejected = [0] * self.n
+        self.step = 0
+        self.t_start = time.monotonic()
+        self.t_run = None
+        self._last_report = self.t_start
+        # Steady-clock timers: this node publishes /clock and must never wait on it.
+        self._steady = RosClock(clock_type=ClockType.STEADY_TIME)
+        self._start_timer = self.create_timer(0.1, self._wait_for_team, clock=self._steady)
+        self._tick_timer = None
+        self.get_logger().info(
+            f'{self.n} robots from {robots_file}: R_s {c.sensing_range} m, v_max {c.v_max} m/s, '
+            f'omega_max {c.omega_max} rad/s, watchdog {c.watchdog_timeout} s, {c.rate} Hz, '
+            f'frame {c.frame or "(any)"}, e-stop on {c.estop_topic or "(none)"}, '
+            f'{self.steps or "unlimited"} steps; waiting for the team')
+
+    # -- robot side in -------------------------------------------------------------
+
+    def _frame_ok(self, i: int, topic: str, frame_id: str) -> bool:
+        if not self.config.frame or not frame_id or frame_id == self.config.frame:
+            return True
+        self.rejected[i] += 1
+        self.get_logger().warning(f'{topic}: frame {frame_id!r} is not the common frame '
+                                  f'{self.config.frame!r}; ignored', throttle_duration_sec=5.0)
+        return False
+
+    def _planar(self, i: int, topic: str, msg):
+        if not self._frame_ok(i, topic, msg.header.frame_id):
+            return None
+        pose = msg.pose.pose
+        try:
+            return planar_fix((pose.position.x, pose.position.y),
+                              (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+                               pose.orientation.w), msg.pose.covariance,
+                              self.config.min_position_std, self.config.min_heading_std)
+        except ValueError as exc:
+            self.rejected[i] += 1
+            self.get_logger().warning(f'{topic}: rejected: {exc}', throttle_duration_sec=5.0)
+            return None
+
+    def _on_localization(self, i: int, msg):
+        fix = self._planar(i, self.config.robots[i].localization_topic, msg)
+        if fix is not None:
+            self.localization[i] = (fix, time.monotonic())
+
+    def _on_truth(self, i: int, msg):
+        fix = self._planar(i, self.config.robots[i].ground_truth_topic, msg)
+        if fix is not None:
+            self.truth[i] = (fix.x, fix.y, fix.heading)
+
+    def _on_detections(self, i: int, msg: Detections):
+        try:
+            self.external[i] = sorted_detections(i, msg.ids, msg.ranges, self.n)
+        except ValueError as exc:
+            self.rejected[i] += 1
+            self.get_logger().warning(f'{self.config.robots[i].detections_topic}: rejected: '
+                                      f'{exc}', throttle_duration_sec=5.0)
+
+    # -- agent side in -------------------------------------------------------------
+
+    def _on_agent_command(self, i: int, msg: Twist):
+        cmd, resumed = self.gate.on_command(i, float(msg.linear.x), float(msg.angular.z),
+                                            time.monotonic())
+        if resumed:
+            self._event(f'robot {i}: agent commands again; watchdog released')
+        if cmd is not None:
+            self._send(i, *cmd)
+
+    def _on_estop(self, msg: Bool):
+        if self.gate.set_estop(msg.data):
+            if msg.data:
+                self._event('e-stop engaged: every robot commanded zero until released')
+                for i in range(self.n):
+                    self._send(i, 0.0, 0.0)
+            else:
+                self._event('e-stop released: agent commands go through again')
+
+    # -- outputs -------------------------------------------------------------------
+
+    def _send(self, i: int, v: float, omega: float):
+        spec = self.config.robots[i]
+        twist = Twist()
+        twist.linear.x, twist.angular.z = float(v), float(omega)
+        if spec.command_type == 'twist_stamped':
+            msg = TwistStamped()
+            # The robot side runs on system time (this node's clock), not on /clock.
+            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.header.frame_id = spec.command_frame
+            msg.twist = twist
+        else:
+            msg = twist
+        self.pub_cmd[i].publish(msg)
+        self.sent[i] = (float(v), float(omega))
+
+    def stop_all(self):
+        """Command zero to every robot now (also before the start and after the end)."""
+        for i in range(self.n):
+            self._send(i, 0.0, 0.0)
+
+    def _event(self, text: str):
+        self.get_logger().warning(text)
+        self.pub_events.publish(String(data=text))
+
+    def _publish_step(self):
+        """Clock, fixes, detections and ground truth of ``self.step``."""
+        stamp = _time(self.step * self.dt_ns)
+        self.pub_clock.publish(Clock(clock=stamp))
+        now = time.monotonic()
+        c = self.config
+        fresh = [loc is not None and now - loc[1] <= c.localization_timeout
+                 for loc in self.localization]
+        positions = np.full((self.n, 2), np.nan)
+        for i, loc in enumerate(self.localization):
+            if fresh[i]:
+                positions[i] = loc[0].x, loc[0].y
+        computed = detections_from_positions(positions, c.sensing_range)
+        for i, spec in enumerate(c.robots):
+            self.pub_gt[i].publish(self._ground_truth(i, stamp))
+            det = Detections()
+            det.header.stamp, det.header.frame_id = stamp, c.frame
+            det.robot_id, det.step = i, self.step
+            det.sensing_range = float(c.sensing_range)
+            ids, ranges = computed[i]
+            if spec.detections_topic:
+                ids, ranges = self.external[i] if self.external[i] is not None else ([], [])
+            det.ids, det.ranges = ids, ranges
+            self.pub_det[i].publish(det)
+            if fresh[i]:
+                self.pub_fix[i].publish(self._fix(self.localization[i][0], stamp))
+            elif self.step % max(1, int(c.rate)) == 0:
+                self.get_logger().warning(
+                    f'robot {i}: no localization on {spec.localization_topic} for more than '
+                    f'{c.localization_timeout} s; no fix sent', throttle_duration_sec=5.0)
+
+    def _fix(self, fix, stamp) -> PoseWithCovarianceStamped:
+        msg = PoseWithCovarianceStamped()
+        msg.header.stamp, msg.header.frame_id = stamp, self.config.frame
+        pose = msg.pose.pose
+        pose.position.x, pose.position.y = fix.x, fix.y
+        pose.orientation.z, pose.orientation.w = _yaw_quaternion(fix.heading)
+        msg.pose.covariance = fix.covariance36()
+        return msg
+
+    def _ground_truth(self, i: int, stamp) -> Odometry:
+        if self.truth[i] is not None:
+            x, y, th = self.truth[i]
+        else:
+            fix = self.localization[i][0]
+            x, y, th = fix.x, fix.y, fix.heading
+        odom = Odometry()
+        odom.header.stamp, odom.header.frame_id = stamp, self.config.frame
+        odom.child_frame_id = f'robot_{i}/base_link'
+        odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
+        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = _yaw_quaternion(th)
+        odom.twist.twist.linear.x, odom.twist.twist.angular.z = self.sent[i]
+        return odom
+
+    # -- start-up ------------------------------------------------------------------
+
+    def _missing(self):
+        """What the team still lacks before step 0, one line per missing piece."""
+        need, extra = self.expected_subscribers, self.expected_subscribers - 1
+        now = time.monotonic()
+        out = []
+        for i, spec in enumerate(self.config.robots):
+            loc = self.localization[i]
+            if loc is None or now - loc[1] > self.config.localization_timeout:
+                out.append(f'robot {i}: no localization on {spec.localization_topic} as '
+                           f'{spec.localization_type} in frame {self.config.frame or "(any)"} '
+                           f'(wrong topic, type or frame?)')
+            if spec.ground_truth_topic and self.truth[i] is None:
+                out.append(f'robot {i}: no ground truth on {spec.ground_truth_topic}')
+            if self.pub_cmd[i].get_subscription_count() < 1:
+                out.append(f'robot {i}: nothing subscribes to {spec.command_topic} as '
+                           f'{spec.command_type} (wrong topic or type? base driver down?)')
+            ns = f'/robot_{i}'
+            if self.pub_fix[i].get_subscription_count() < need or \
+                    self.pub_det[i].get_subscription_count() < need or \
+                    self.count_publishers(f'{ns}/cmd_vel') < 1 or \
+                    self.count_subscribers(f'{ns}/belief') < self.n - 1 + extra or \
+                    self.count_subscribers(f'{ns}/safety_status') < extra or \
+                    self.count_subscribers(f'{ns}/cmd_vel') < 1 + extra or \
+                    self.pub_gt[i].get_subscription_count() < extra:
+                out.append(f'robot {i}: agent {ns} (or the recorder) not connected yet')
+        return out
+
+    def _wait_for_team(self):
+        if self.done.done():
+            return
+        now = time.monotonic()
+        missing = self._missing()
+        if not missing:
+            self._start_timer.cancel()
+            self._start(now)
+            return
+        self.stop_all()     # hold every base still while waiting
+        if now - self.t_start > self.start_timeout:
+            self._event(f'team not connected after {self.start_timeout} s; giving up: '
+                        + '; '.join(missing))
+            self._start_timer.cancel()
+            self.done.set_result(2)
+        elif now - self._last_report > 5.0:
+            self._last_report = now
+            self.get_logger().info('waiting for: ' + '; '.join(missing))
+
+    def _start(self, now: float):
+        self.get_logger().info(f'team connected after {now - self.t_start:.1f} s; step 0')
+        if self.scenario is not None:
+            positions = [(loc[0].x, loc[0].y) for loc in self.localization]
+            for text in start_warnings(positions, self.scenario):
+                self._event(f'start check: {text}')
+        self.t_run = now
+        self.gate.start(now)
+        self._publish_step()
+        self._tick_timer = self.create_timer(self.config.dt, self._tick, clock=self._steady)
+
+    # -- running -------------------------------------------------------------------
+
+    def _tick(self):
+        if self.done.done():
+            return
+        now = time.monotonic()
+        held, tripped = self.gate.tick(now)
+        for i in tripped:
+            self._event(f'robot {i}: no command from its agent for more than '
+                        f'{self.config.watchdog_timeout} s; commanding zero')
+        for i in held:
+            self._send(i, 0.0, 0.0)
+        self.step += 1
+        if self.step % 100 == 0:
+            rate = self.step / max(now - self.t_run, 1e-9)
+            total = self.steps or 'unlimited'
+            self.get_logger().info(f'step {self.step}/{total} ({rate:.1f} steps/s)')
+        if self.steps and self.step >= self.steps:
+            self.gate.finish()
+            self.stop_all()
+            stamp = _time(self.step * self.dt_ns)
+            self.pub_clock.publish(Clock(clock=stamp))
+            for i in range(self.n):
+                self.pub_gt[i].publish(self._ground_truth(i, stamp))
+            elapsed = now - self.t_run
+            self.get_logger().info(f'done: {self.step} steps in {elapsed:.1f} s '
+                                   f'({self.step / max(elapsed, 1e-9):.1f} steps/s); '
+                                   f'every robot commanded zero')
+            self.done.set_result(0)
+        else:
+            self._publish_step()
+
+
+def main(args=None):
+    """Run the bridge for its steps (or until SIGINT/SIGTERM); every robot is left at zero."""
+    # Our own SIGINT/SIGTERM handlers: rclpy's would shut the context down before
+    # the zero commands could go out.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = {'signal': None}
+
+    def on_signal(signum, _frame):
+        stop['signal'] = signum
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = None
+    status = 1
+    try:
+        try:
+            node = BridgeNode()
+        except ValueError as exc:   # a bad robots file or scenario: say which field
+            get_logger('bridge').fatal(str(exc))
+            raise SystemExit(2) from None
+        executor = make_executor(node)
+        # Bounded slices (ros_spin: the EventsExecutor hangs without a timeout); a
+        # signal is noticed within one slice.
+        while rclpy.ok() and not node.done.done() and stop['signal'] is None:
+            executor.spin_until_future_complete(node.done, timeout_sec=0.1)
+        if node.done.done():
+            status = node.done.result()
+        else:
+            status = 130
+            node.gate.finish()
+            node._event(f'stopping on signal {stop["signal"]}: every robot commanded zero')
+        for _ in range(_SHUTDOWN_REPEATS):
+            node.stop_all()
+            deadline = time.monotonic() + 0.1
+            while time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.02)
+        node.get_logger().info(f'zero sent to every robot {_SHUTDOWN_REPEATS} times; '
+                               'shutting down')
+    except (KeyboardInterrupt, ExternalShutdownException):
+        status = 130
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    raise SystemExit(status)
+
+
+if __name__ == '__main__':
+    main()
