@@ -17,7 +17,9 @@ step k and the step-k beliefs of every robot it detects have arrived (or after
 ``neighbor_timeout``); in real-time mode it acts on each fix with the latest
 beliefs it has. The decision itself is :class:`wasser_agent.agent_core.AgentCore`.
 """
+import collections
 import math
+import random
 import time
 from dataclasses import fields
 
@@ -150,6 +152,19 @@ class AgentNode(Node):
         self.belief_topic = self.declare_parameter(
             'neighbor_belief_topic', '/robot_{id}/belief', ParameterDescriptor(
                 description='topic of teammate {id} belief', read_only=True)).value
+        # Communication-fault injection in the receive path (tests and experiments).
+        self.belief_loss = self.declare_parameter('belief_loss', 0.0, ParameterDescriptor(
+            description='drop this fraction of received teammate beliefs (fault injection)',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)],
+            read_only=True)).value
+        self.belief_delay = self.declare_parameter('belief_delay', 0.0, ParameterDescriptor(
+            description='deliver received teammate beliefs this much later [s] '
+                        '(fault injection)', read_only=True)).value
+        self._fault_rng = random.Random(self.declare_parameter(
+            'fault_seed', 0, ParameterDescriptor(description='seed of the injected loss',
+                                                 read_only=True)).value)
+        self._delayed = collections.deque()   # (due wall time, robot id, Belief)
+        self.dropped = 0
         self.config = config_from_parameters(self)
         self.core = AgentCore(self.robot_id, self.config)
 
@@ -162,7 +177,7 @@ class AgentNode(Node):
         for j in range(self.config.n_robots):
             if j != self.robot_id:
                 self.create_subscription(Belief, self.belief_topic.format(id=j),
-                                         lambda m, j=j: self._on_belief(j, m), qos)
+                                         lambda m, j=j: self._receive_belief(j, m), qos)
         self._fixes = {}          # stamp ns -> fix message (lockstep pairing)
         self._detections = {}     # stamp ns -> Detections
         self._beliefs = {}        # robot id -> {step: CheckedBelief}
@@ -181,6 +196,9 @@ class AgentNode(Node):
         # sim-time timer would then never notice that the fixes stopped.
         self.create_timer(0.05, self._check_timeout,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if self.belief_delay > 0.0:
+            self.create_timer(0.005, self._deliver_delayed,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '
             f"{'lockstep' if self.lockstep else 'real time'}")
@@ -220,6 +238,21 @@ class AgentNode(Node):
         if now - self._reject_logged.get(reason, -math.inf) >= REJECT_LOG_PERIOD_S:
             self._reject_logged[reason] = now
             self.get_logger().warning(f'rejected input: {reason} ({count} so far)')
+
+    def _receive_belief(self, topic_id: int, msg: Belief):
+        if self.belief_loss > 0.0 and self._fault_rng.random() < self.belief_loss:
+            self.dropped += 1
+            return
+        if self.belief_delay > 0.0:
+            self._delayed.append((_wall() + self.belief_delay, topic_id, msg))
+            return
+        self._on_belief(topic_id, msg)
+
+    def _deliver_delayed(self):
+        now = _wall()
+        while self._delayed and self._delayed[0][0] <= now:
+            _, topic_id, msg = self._delayed.popleft()
+            self._on_belief(topic_id, msg)
 
     def _on_belief(self, topic_id: int, msg: Belief):
         c = self.config
@@ -408,6 +441,10 @@ def main(args=None):
         pass
     finally:
         if node is not None:
+            if node.dropped or node.rejected:
+                print(f'agent {node.robot_id}: {node.dropped} beliefs dropped by fault '
+                      f'injection, {node.rejected} inputs rejected {node.rejected_by}',
+                      flush=True)
             node.destroy_node()
         rclpy.try_shutdown()
 
