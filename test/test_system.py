@@ -81,3 +81,15 @@ def test_sigint_midway_leaves_a_complete_readable_bag(tmp_path):
     assert len(bag.topic_messages('/robot_0/ground_truth')) >= 100
     score = score_bag(out / 'bag')
     assert score.get('partial') is True and score['steps'] >= 100
+
+
+def test_agents_sharing_processes_give_the_same_run(tmp_path):
+    """agents_per_process only changes how agents are packed, not what they compute."""
+    scenario = load_scenario(n_robots=4, steps=60, seed=4)
+    result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
+                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0},
+                      agents_per_process=2)
+    logs = sorted(p.name for p in (tmp_path / 'run' / 'logs').iterdir())
+    assert 'robots_0-1.log' in logs and 'robots_2-3.log' in logs
+    assert np.max(np.abs(from_bag(result.bag).positions
+                         - run_reference(scenario).positions)) <= 1e-9

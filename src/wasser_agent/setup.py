@@ -23,6 +23,7 @@ setup(
     entry_points={
         'console_scripts': [
             'agent = wasser_agent.agent_node:main',
+            'agent_team = wasser_agent.team_node:main',
             'belief_check = wasser_agent.belief_check_node:main',
         ],
     },

@@ -131,8 +131,10 @@ def _cov2(flat6x6, i0=0):
 class AgentNode(Node):
     """One robot's agent; see the module docstring for its topics."""
 
-    def __init__(self):
-        super().__init__('agent')
+    def __init__(self, robot_id=None, namespace=None):
+        # robot_id / namespace: when several agents share one process (team_node).
+        overrides = [Parameter('robot_id', value=int(robot_id))] if robot_id is not None else []
+        super().__init__('agent', namespace=namespace, parameter_overrides=overrides)
         self.robot_id = self.declare_parameter('robot_id', 0, ParameterDescriptor(
             description='this robot id (its circle slot and its teammates see it as such)',
             read_only=True)).value

@@ -57,13 +57,16 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
              record: bool = True, domain_id: Optional[int] = None, progress: bool = True,
              command_timeout: float = 5.0, timeout_s: Optional[float] = None,
              grace_s: float = 5.0, tolerate_agent_faults: bool = False,
-             agent_params: Optional[dict] = None) -> RunResult:
+             agent_params: Optional[dict] = None,
+             agents_per_process: int = 1) -> RunResult:
     """Run ``scenario`` through the ROS system and return where the bag is.
 
     With ``tolerate_agent_faults`` an agent that dies is reported in
     ``RunResult.faults`` and the run goes on (the simulator stops its robot);
     otherwise any death ends the run. ``agent_params`` adds node parameters
     (e.g. ``neighbor_timeout``) to every agent's parameter file.
+    ``agents_per_process`` > 1 runs that many agents per process (``team_node``):
+    each is still its own node in its own namespace, at a fraction of the memory.
 
     Raises
     ------
@@ -102,11 +105,18 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 group.python('viz', 'wasser_eval.viz_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
             lockstep = 'true' if mode == 'lockstep' else 'false'
-            for i in range(scenario.n_robots):
-                group.python(f'robot_{i}', 'wasser_agent.agent_node',
-                             '-r', f'__ns:=/robot_{i}', '--params-file', params_file,
-                             '-p', f'robot_id:={i}', '-p', f'lockstep:={lockstep}',
-                             '-p', 'use_sim_time:=true')
+            common = ['--params-file', params_file, '-p', f'lockstep:={lockstep}',
+                      '-p', 'use_sim_time:=true']
+            k = max(1, int(agents_per_process))
+            for first in range(0, scenario.n_robots, k):
+                ids = list(range(first, min(first + k, scenario.n_robots)))
+                if k == 1:
+                    group.python(f'robot_{first}', 'wasser_agent.agent_node',
+                                 '-r', f'__ns:=/robot_{first}', '-p', f'robot_id:={first}',
+                                 *common)
+                else:
+                    group.python(f'robots_{ids[0]}-{ids[-1]}', 'wasser_agent.team_node',
+                                 '-p', f'robot_ids:={ids}', *common)
             sim = group.python('simulator', 'wasser_sim.sim_node', '--params-file',
                                _params_file(out_dir, 'simulator', scenario_yaml=scenario_yaml,
                                             mode=mode, command_timeout=command_timeout,
@@ -151,13 +161,13 @@ def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progre
         rc = sim.popen.poll()
         dead = group.dead()
         if tolerate_agent_faults:
-            for m in [m for m in dead if m.name.startswith('robot_')]:
+            for m in [m for m in dead if m.name.startswith('robot')]:
                 m.expected_exit = True      # reported once, then no longer watched
                 faults.append(f'{m.name} (pid {m.pid}) died with exit {m.popen.returncode} '
                               f'after {time.monotonic() - t0:.1f} s')
                 if progress:
                     sys.stderr.write(f'\nrun: FAULT: {faults[-1]}; the run goes on\n')
-            dead = [m for m in dead if not m.name.startswith('robot_')]
+            dead = [m for m in dead if not m.name.startswith('robot')]
         if dead:
             names = ', '.join(f'{m.name} (pid {m.pid}, exit {m.popen.returncode})' for m in dead)
             detail = '\n'.join(f'--- {m.name} log ---\n{group.log_tail(m)}' for m in dead)
