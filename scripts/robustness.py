@@ -85,7 +85,7 @@ def ros_faults():
                 os.kill(int(pid), signal.SIGKILL)
     threading.Thread(target=killer, daemon=True).start()
     r = run_team(load_scenario(n_robots=4, steps=400, seed=1), str(out), progress=False,
-                 command_timeout=1.0, tolerate_agent_faults=True,
+                 command_timeout=3.0, tolerate_agent_faults=True,
                  agent_params={'neighbor_timeout': 1.0})
     s = score_bag(r.bag)
     events = [m.msg.data for m in read_bag(r.bag).topic_messages('/wasser/events')]

@@ -42,14 +42,17 @@ def test_killed_agent_is_stopped_and_avoided_and_the_bag_scores(tmp_path):
                               args=(out, 'robot_2', 100, done), daemon=True)
     killer.start()
     try:
-        result = run_team(scenario, out, progress=False, timeout_s=300, command_timeout=1.0,
+        result = run_team(scenario, out, progress=False, timeout_s=300, command_timeout=3.0,
                           tolerate_agent_faults=True, agent_params={'neighbor_timeout': 1.0})
     finally:
         done.set()
     assert len(result.faults) == 1 and result.faults[0].startswith('robot_2')
     bag = read_bag(result.bag)
     events = [m.msg.data for m in bag.topic_messages('/wasser/events')]
-    assert any('robots [2]' in e and 'stopped' in e for e in events), events
+    # Robot 2 is reported (on a loaded machine others may be late once too, and resume).
+    assert any('no command from robots' in e and '2' in e.split('[')[1].split(']')[0]
+               for e in events), events
+    assert not any('robot 2 is commanding again' in e for e in events)
     score = score_bag(result.bag)
     assert not score['partial'] and score['steps'] == 400
     assert score['collisions'] == 0
@@ -85,7 +88,7 @@ def test_agents_command_zero_when_the_simulator_dies(tmp_path):
             assert time.monotonic() < deadline, procs.log_tail(procs.procs[0])
             time.sleep(0.1)
         sim = procs.python('simulator', 'wasser_sim.sim_node', '--params-file', str(sim_params),
-                           '-p', 'expected_subscribers:=1')
+                           '-p', 'record_node:=')
         log = tmp_path / 'logs' / 'simulator.log'
         deadline = time.monotonic() + 90
         while b'step 200/' not in (log.read_bytes() if log.exists() else b''):

@@ -90,7 +90,7 @@ def test_rendezvous_across_two_hosts(two_hosts, tmp_path):
                    '-p', 'use_sim_time:=true', suffix=f'_{i}')
             sim = on(sim_host, 'wasser_sim.sim_node', '--params-file',
                      _params_file(out, 'simulator', scenario_yaml=scenario_yaml,
-                                  expected_subscribers=2, start_timeout=90.0),
+                                  record_node='recorder', start_timeout=90.0),
                      expected_exit=True)
             deadline = time.monotonic() + 240
             while sim.popen.poll() is None:

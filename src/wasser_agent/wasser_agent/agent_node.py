@@ -142,8 +142,9 @@ class AgentNode(Node):
             description='wait for every detected neighbour belief of the step before acting',
             read_only=True)).value
         self.neighbor_timeout = self.declare_parameter(
-            'neighbor_timeout', 5.0, ParameterDescriptor(
-                description='lockstep: act without missing neighbour beliefs after this [s]')
+            'neighbor_timeout', 2.0, ParameterDescriptor(
+                description='lockstep: act without missing neighbour beliefs after this [s]; '
+                            "keep it below the simulator's command_timeout")
         ).value
         self.stale_timeout = self.declare_parameter('stale_timeout', 1.0, ParameterDescriptor(
             description='real time: neighbour beliefs older than this are dropped [s]')).value

@@ -12,7 +12,6 @@ Discovery: on a reserved private domain (``domain_id`` None) it stays on the
 loopback, as a simulated run does (tests, a fake fleet); with the robots'
 ``domain_id`` it uses the network, where real robots are.
 """
-import dataclasses
 import os
 import shutil
 import sys
@@ -20,14 +19,11 @@ import time
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
-import yaml
-
-from wasser_agent.agent_core import AgentConfig
 from wasser_sim.bridge import BridgeConfig, bridge_scenario, load_robots_file, recorded_topics
-from wasser_sim.launch import (DomainReservation, Managed, ProcessGroup, agent_parameters_yaml,
-                               ros_env)
-from wasser_sim.scenario import Scenario, agent_config
-from wasser_sim.team import _DONE_RE, RunError, RunResult, _params_file, _watch
+from wasser_sim.launch import DomainReservation, Managed, ProcessGroup, ros_env
+from wasser_sim.scenario import Scenario
+from wasser_sim.team import (_DONE_RE, RunError, RunResult, _params_file, _watch,
+                             prepare_run_dir, start_agents)
 
 __all__ = ['BridgeRun', 'RunError', 'prepare_bridge_run', 'run_bridge_team',
            'start_bridge_team']
@@ -65,18 +61,7 @@ def prepare_bridge_run(scenario: Scenario, robots_file: str, out_dir: str, *,
     """
     config = load_robots_file(robots_file)
     scenario, notes = bridge_scenario(scenario, config, duration_s)
-    os.makedirs(out_dir, exist_ok=True)
-    bag_dir = os.path.join(out_dir, 'bag')
-    if record and os.path.exists(bag_dir) and os.listdir(bag_dir):
-        raise RunError(f'{bag_dir} already holds a bag; choose another --out')
-    scenario_yaml = yaml.safe_dump(scenario.to_dict(), sort_keys=True)
-    with open(os.path.join(out_dir, 'scenario.yaml'), 'w') as handle:
-        handle.write(scenario_yaml)
-    agents = agent_config(scenario)
-    agents_file = os.path.join(out_dir, 'agents.yaml')
-    with open(agents_file, 'w') as handle:
-        handle.write(agent_parameters_yaml(
-            {f.name: getattr(agents, f.name) for f in dataclasses.fields(AgentConfig)}))
+    bag_dir, scenario_yaml, agents_file = prepare_run_dir(scenario, out_dir, record)
     robots_copy = os.path.join(out_dir, 'robots.yaml')
     if os.path.abspath(robots_file) != os.path.abspath(robots_copy):
         shutil.copyfile(robots_file, robots_copy)
@@ -115,11 +100,7 @@ def start_bridge_team(group: ProcessGroup, run: BridgeRun, *,
             'recorder', 'wasser_eval.recorder_node', '--params-file',
             _params_file(run.out_dir, 'recorder', output=run.bag,
                          scenario_yaml=run.scenario_yaml, topics=run.topics))
-    for i in range(run.scenario.n_robots):
-        started[f'robot_{i}'] = group.python(
-            f'robot_{i}', 'wasser_agent.agent_node', '-r', f'__ns:=/robot_{i}',
-            '--params-file', run.agents_file, '-p', f'robot_id:={i}', '-p', 'lockstep:=false',
-            '-p', 'use_sim_time:=true')
+    started.update(start_agents(group, run.scenario.n_robots, run.agents_file, lockstep=False))
     for name, argv in extra_processes or ():
         started[name] = group.start(name, list(argv))
     started['bridge'] = group.python(

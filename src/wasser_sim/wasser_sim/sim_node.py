@@ -71,9 +71,9 @@ class SimulatorNode(Node):
             read_only=True)).value
         self.command_timeout = p('command_timeout', 5.0, ParameterDescriptor(
             description='a robot silent this long is stopped for the step [s]')).value
-        self.expected_subscribers = p('expected_subscribers', 1, ParameterDescriptor(
-            description='subscribers each robot topic needs before step 0 '
-                        '(agent, plus recorder)')).value
+        self.record_node = p('record_node', '', ParameterDescriptor(
+            description='name of the recorder node that must listen to every topic '
+                        'before step 0 (empty: none)', read_only=True)).value
         self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
             description='give up when the team is not connected after this [s]')).value
         self.frame_id = p('frame_id', 'world', ParameterDescriptor(
@@ -123,21 +123,36 @@ class SimulatorNode(Node):
 
     # -- start-up ----------------------------------------------------------------
 
+    def _endpoints(self, topic: str, publishers: bool = False) -> set:
+        infos = (self.get_publishers_info_by_topic(topic) if publishers
+                 else self.get_subscriptions_info_by_topic(topic))
+        return {(e.node_namespace, e.node_name) for e in infos}
+
     def _team_connected(self) -> bool:
-        need = self.expected_subscribers
+        """Every agent and the recorder are matched on every topic of the run, by name.
+
+        Counting subscribers is not enough: a visualiser listening to a topic would
+        stand in for a missing recorder, and the bag would lack the first steps.
+        """
+        rec = {('/', self.record_node)} if self.record_node else set()
+
+        def agent(j):
+            return (f'/robot_{j}', 'agent')
+        if rec and not rec <= self._endpoints('/clock'):
+            return False
         for i in range(self.n):
-            if self.pub_fix[i].get_subscription_count() < need or \
-                    self.pub_det[i].get_subscription_count() < need:
+            ns = f'/robot_{i}'
+            for topic in ('fix', 'detections'):
+                if not {agent(i)} | rec <= self._endpoints(f'{ns}/{topic}'):
+                    return False
+            mates = {agent(j) for j in range(self.n) if j != i}
+            if not mates | rec <= self._endpoints(f'{ns}/belief'):
                 return False
-            if self.count_publishers(f'/robot_{i}/safety_status') < 1:
+            if agent(i) not in self._endpoints(f'{ns}/safety_status', publishers=True):
                 return False
-            # Every teammate listens to robot i's belief; a recorder listens to everything.
-            extra = need - 1
-            if self.count_subscribers(f'/robot_{i}/belief') < self.n - 1 + extra or \
-                    self.count_subscribers(f'/robot_{i}/safety_status') < 1 + extra or \
-                    self.count_subscribers(f'/robot_{i}/cmd_vel') < 1 + extra or \
-                    self.pub_gt[i].get_subscription_count() < extra:
-                return False
+            for topic in ('ground_truth', 'safety_status', 'cmd_vel'):
+                if not rec <= self._endpoints(f'{ns}/{topic}'):
+                    return False
         return True
 
     def _wait_for_team(self):

@@ -76,19 +76,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     """
     if mode not in ('lockstep', 'realtime'):
         raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
-    os.makedirs(out_dir, exist_ok=True)
-    bag_dir = os.path.join(out_dir, 'bag')
-    if record and os.path.exists(bag_dir) and os.listdir(bag_dir):
-        raise RunError(f'{bag_dir} already holds a bag; choose another --out')
-    scenario_yaml = yaml.safe_dump(scenario.to_dict(), sort_keys=True)
-    with open(os.path.join(out_dir, 'scenario.yaml'), 'w') as handle:
-        handle.write(scenario_yaml)
-    config = agent_config(scenario)
-    params_file = os.path.join(out_dir, 'agents.yaml')
-    with open(params_file, 'w') as handle:
-        handle.write(agent_parameters_yaml(
-            {**{f.name: getattr(config, f.name) for f in dataclasses.fields(AgentConfig)},
-             **(agent_params or {})}))
+    bag_dir, scenario_yaml, params_file = prepare_run_dir(scenario, out_dir, record,
+                                                          agent_params)
 
     reservation = DomainReservation(domain_id)
     group = ProcessGroup(env=ros_env(reservation.domain_id), log_dir=os.path.join(
@@ -104,23 +93,12 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 # Markers for Foxglove/RViz users who open the bag.
                 group.python('viz', 'wasser_eval.viz_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
-            lockstep = 'true' if mode == 'lockstep' else 'false'
-            common = ['--params-file', params_file, '-p', f'lockstep:={lockstep}',
-                      '-p', 'use_sim_time:=true']
-            k = max(1, int(agents_per_process))
-            for first in range(0, scenario.n_robots, k):
-                ids = list(range(first, min(first + k, scenario.n_robots)))
-                if k == 1:
-                    group.python(f'robot_{first}', 'wasser_agent.agent_node',
-                                 '-r', f'__ns:=/robot_{first}', '-p', f'robot_id:={first}',
-                                 *common)
-                else:
-                    group.python(f'robots_{ids[0]}-{ids[-1]}', 'wasser_agent.team_node',
-                                 '-p', f'robot_ids:={ids}', *common)
+            start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
+                         agents_per_process)
             sim = group.python('simulator', 'wasser_sim.sim_node', '--params-file',
                                _params_file(out_dir, 'simulator', scenario_yaml=scenario_yaml,
                                             mode=mode, command_timeout=command_timeout,
-                                            expected_subscribers=2 if record else 1),
+                                            record_node='recorder' if record else ''),
                                expected_exit=True)
             faults = _watch(group, sim, scenario.steps, t0, limit, progress,
                             tolerate_agent_faults)
@@ -139,6 +117,49 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
         reservation.release()
     return RunResult(out_dir, bag_dir if record else None, scenario.steps, wall,
                      reservation.domain_id, stepping, faults)
+
+
+def prepare_run_dir(scenario: Scenario, out_dir: str, record: bool,
+                    agent_params: Optional[dict] = None):
+    """Create the run folder with scenario.yaml and agents.yaml; refuse an existing bag.
+
+    Returns ``(bag_dir, scenario_yaml, agents_file)``.
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    bag_dir = os.path.join(out_dir, 'bag')
+    if record and os.path.exists(bag_dir) and os.listdir(bag_dir):
+        raise RunError(f'{bag_dir} already holds a bag; choose another --out')
+    scenario_yaml = yaml.safe_dump(scenario.to_dict(), sort_keys=True)
+    with open(os.path.join(out_dir, 'scenario.yaml'), 'w') as handle:
+        handle.write(scenario_yaml)
+    config = agent_config(scenario)
+    agents_file = os.path.join(out_dir, 'agents.yaml')
+    with open(agents_file, 'w') as handle:
+        handle.write(agent_parameters_yaml(
+            {**{f.name: getattr(config, f.name) for f in dataclasses.fields(AgentConfig)},
+             **(agent_params or {})}))
+    return bag_dir, scenario_yaml, agents_file
+
+
+def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep: bool,
+                 agents_per_process: int = 1) -> dict:
+    """Start the agents of robots 0..n-1 (``agents_per_process`` per process); by name."""
+    common = ['--params-file', agents_file, '-p', f'lockstep:={str(lockstep).lower()}',
+              '-p', 'use_sim_time:=true']
+    k = max(1, int(agents_per_process))
+    started = {}
+    for first in range(0, n_robots, k):
+        ids = list(range(first, min(first + k, n_robots)))
+        if k == 1:
+            name = f'robot_{first}'
+            started[name] = group.python(name, 'wasser_agent.agent_node',
+                                         '-r', f'__ns:=/robot_{first}',
+                                         '-p', f'robot_id:={first}', *common)
+        else:
+            name = f'robots_{ids[0]}-{ids[-1]}'
+            started[name] = group.python(name, 'wasser_agent.team_node',
+                                         '-p', f'robot_ids:={ids}', *common)
+    return started
 
 
 def _params_file(out_dir: str, node: str, **params) -> str:
