@@ -19,6 +19,8 @@ from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_
 from wasser_sim.scenario import Scenario, agent_config
 
 _STEP_RE = re.compile(rb'step (\d+)/(\d+)')
+#: Most agent processes a run starts by default (see run_team's agents_per_process).
+MAX_AGENT_PROCESSES = 24
 _DONE_RE = re.compile(rb'done: (\d+) steps in ([0-9.]+) s')
 
 
@@ -58,7 +60,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
              command_timeout: float = 5.0, timeout_s: Optional[float] = None,
              grace_s: float = 5.0, tolerate_agent_faults: bool = False,
              agent_params: Optional[dict] = None,
-             agents_per_process: int = 1) -> RunResult:
+             agents_per_process: Optional[int] = None) -> RunResult:
     """Run ``scenario`` through the ROS system and return where the bag is.
 
     With ``tolerate_agent_faults`` an agent that dies is reported in
@@ -67,6 +69,10 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     (e.g. ``neighbor_timeout``) to every agent's parameter file.
     ``agents_per_process`` > 1 runs that many agents per process (``team_node``):
     each is still its own node in its own namespace, at a fraction of the memory.
+    By default teams of more than MAX_AGENT_PROCESSES robots are packed so that at
+    most that many agent processes run: with loopback-only discovery Fast DDS was
+    seen to find no more than 32 participants on a host (a 50-robot team of one
+    process each never connected).
 
     Raises
     ------
@@ -93,6 +99,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 # Markers for Foxglove/RViz users who open the bag.
                 group.python('viz', 'wasser_eval.viz_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
+            if agents_per_process is None:
+                agents_per_process = -(-scenario.n_robots // MAX_AGENT_PROCESSES)
             start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
                          agents_per_process)
             sim = group.python('simulator', 'wasser_sim.sim_node', '--params-file',

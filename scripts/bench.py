@@ -1,0 +1,737 @@
+#!/usr/bin/env python3
+"""Benchmark Wasser end to end and print one table (issue 8).
+
+Sections, each with a baseline measured in the same run so that figures from a
+noisy, shared machine compare as ratios:
+
+1. safety filter: one local QP with 10 neighbours (us), then, on the same random
+   dense team configurations at N = 10, 20, 50, 100, ms per step of (a) our N
+   local QPs, (b) our centralized OSQP QP (11) and (c) the Robotarium's
+   centralized barrier certificate (``wasser_agent.robotarium_barrier``, CVXOPT),
+   with the speed-ups (c)/(a) and (c)/(b);
+2. the reference runner (whole loop in one process): ms per step;
+3. the ROS system in lockstep: steps/s, real-time factor, CPU and memory per
+   agent process, sampled from /proc;
+4. real-time mode: latency from a fix being published to the command computed
+   from it arriving, measured by a harness node against real agent processes.
+
+Not a test: nothing here asserts a time.  See docs/performance.md.
+Usage: scripts/bench.py [--quick] [--full] [--profile] [--only SECTIONS]
+"""
+import argparse
+import cProfile
+import json
+import math
+import os
+import pathlib
+import pstats
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / 'scripts'))
+
+from bench_core import median_us  # noqa: E402  (also puts src/* on sys.path)
+
+import numpy as np  # noqa: E402
+
+from wasser_agent.agent_core import AgentConfig  # noqa: E402
+from wasser_agent.safety import CentralizedSafetyFilter, LocalSafetyFilter  # noqa: E402
+from wasser_sim.reference import run_reference  # noqa: E402
+from wasser_sim.scenario import load_scenario  # noqa: E402
+
+DT = 0.033                  # control period of every scenario here [s]
+BIG_ARENA = (-3.2, 3.2, -2.0, 2.0)
+AREA_PER_ROBOT = 0.16       # the Robotarium's 3.2 m x 2 m with 40 robots [m^2]
+MIN_SEPARATION = 0.22       # of the random team configurations [m]
+NOMINAL_GAIN = 1.0          # nominal u = gain (centroid - x), as a rendezvous [1/s]
+NOMINAL_CAP = 2.0           # ... capped like AgentCore's 10 v_max [m/s]
+CONFIG_NOISE = 0.01         # largest belief std of the random configurations [m]
+
+
+def scenario_for(n: int, steps: int):
+    """The benchmark scenario at team size ``n``: bigger arena, less noise from N = 50."""
+    if n >= 50:
+        return load_scenario(n_robots=n, steps=steps, noise=0.01, arena=BIG_ARENA)
+    return load_scenario(n_robots=n, steps=steps)
+
+
+class Table:
+    """Rows of (what, value, unit, ratio) printed in sections."""
+
+    def __init__(self):
+        self.sections = []
+
+    def section(self, title: str, ratio_name: str):
+        self.sections.append((title, ratio_name, []))
+
+    def row(self, what: str, value: float, unit: str, ratio: str = ''):
+        self.sections[-1][2].append((what, value, unit, ratio))
+        print(f'  {what}: {_fmt(value)} {unit} {ratio}', file=sys.stderr, flush=True)
+
+    def print(self):
+        for title, ratio_name, rows in self.sections:
+            print()
+            print(f'## {title}')
+            print(f'| {"what":58s} | {"value":>10s} | {"unit":10s} | {ratio_name:>22s} |')
+            print(f'|{"-" * 60}|{"-" * 12}|{"-" * 12}|{"-" * 24}|')
+            for what, value, unit, ratio in rows:
+                print(f'| {what:58s} | {_fmt(value):>10s} | {unit:10s} | {ratio:>22s} |')
+
+
+def _fmt(value) -> str:
+    if isinstance(value, str):
+        return value
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return 'n/a'
+    if abs(value) >= 100:
+        return f'{value:.0f}'
+    if abs(value) >= 10:
+        return f'{value:.1f}'
+    return f'{value:.2f}'
+
+
+# -- 1. safety filter -----------------------------------------------------------------
+
+
+def random_team(n: int, rng: np.random.Generator):
+    """A random dense team: positions, covariances and nominals toward the centroid.
+
+    Positions are uniform in a 1.6:1 arena of ``AREA_PER_ROBOT`` m^2 per robot
+    (the same density at every N), at least ``MIN_SEPARATION`` apart (dart
+    throwing), so every barrier starts non-negative; nominal inputs point at
+    the centroid, ``NOMINAL_GAIN (centroid - x)`` capped at ``NOMINAL_CAP``, so
+    that the speed limit binds as it does in a rendezvous.
+    """
+    width = math.sqrt(n * AREA_PER_ROBOT * 1.6)
+    height = width / 1.6
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform((-width / 2, -height / 2), (width / 2, height / 2))
+        if all((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 >= MIN_SEPARATION ** 2 for q in pts):
+            pts.append(p)
+    X = np.array(pts)
+    std = rng.uniform(0.2, 1.0, (n, 2)) * CONFIG_NOISE
+    rot = rng.uniform(0, np.pi, n)
+    c, s = np.cos(rot), np.sin(rot)
+    Rm = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    C = Rm @ (std[:, :, None] ** 2 * np.eye(2)) @ np.swapaxes(Rm, 1, 2)
+    U = NOMINAL_GAIN * (X.mean(axis=0) - X)
+    speed = np.linalg.norm(U, axis=1, keepdims=True)
+    U = U * np.minimum(1.0, NOMINAL_CAP / np.maximum(speed, 1e-9))
+    arena = (-width / 2 - 0.3, width / 2 + 0.3, -height / 2 - 0.3, height / 2 + 0.3)
+    return X, C, U, arena
+
+
+def bench_safety(table: Table, quick: bool, base_us: float):
+    from wasser_agent.robotarium_barrier import RobotariumBarrier, RobotariumParams
+
+    repeat = 300 if quick else 3000
+    config = AgentConfig(n_robots=11, max_neighbors=10)
+    params = config.safety_params()
+    filt = LocalSafetyFilter(10, 0, params)
+    ang = np.linspace(0, 2 * np.pi, 10, endpoint=False)
+    ring = np.column_stack([np.cos(ang), np.sin(ang)]) * 0.25
+    covs = np.tile(1e-4 * np.eye(2), (10, 1, 1))
+    C0 = 1e-4 * np.eye(2)
+    u_act = np.array([0.2, 0.05])
+    res = filt.solve(np.zeros(2), C0, u_act, ring, covs)
+    us = median_us(lambda: filt.solve(np.zeros(2), C0, u_act, ring, covs), repeat)
+    table.row(f'local QP, 10 neighbours, active ({res.status})', us, 'us/robot',
+              f'{us / base_us:.0f}')
+    us = median_us(lambda: filt.solve(np.zeros(2), C0, np.array([0.01, 0.0]), ring * 4, covs),
+                   repeat)
+    table.row('local QP, 10 neighbours, nominal safe (skipped)', us, 'us/robot',
+              f'{us / base_us:.0f}')
+
+    rparams = RobotariumParams()
+    n_configs = 5 if quick else 20
+    summary = {}
+    for n in (10, 20, 50, 100):
+        rng = np.random.default_rng(n)
+        teams = [random_team(n, rng) for _ in range(n_configs)]
+        cfg = AgentConfig(n_robots=n, max_neighbors=min(n - 1, 24), arena=teams[0][3])
+        sp = cfg.safety_params()
+        local = [LocalSafetyFilter(cfg.max_neighbors, 0, sp) for _ in range(n)]
+        central = CentralizedSafetyFilter(n, sp)
+        robo = RobotariumBarrier(n, rparams)
+        robo_loop = RobotariumBarrier(n, rparams, python_loop=True)
+        t = {key: [] for key in ('a', 'b', 'c', 'c_loop')}
+        each = []
+        solved = fallbacks = active_a = active_c = 0
+        statuses_b, statuses_c = [], []
+        for r in range(2 if n >= 50 else 4):
+            for X, C, U, _ in teams:
+                dist = np.linalg.norm(X[:, None] - X[None], axis=-1)
+                adj = (dist <= sp.sensing_range) & ~np.eye(n, dtype=bool)
+                nbrs = [np.flatnonzero(adj[i]) for i in range(n)]
+                out = []
+                for i in range(n):
+                    t0 = time.perf_counter()
+                    out.append(local[i].solve(X[i], C[i], U[i], X[nbrs[i]], C[nbrs[i]]))
+                    each.append(time.perf_counter() - t0)
+                t['a'].append(sum(each[-n:]))
+                t0 = time.perf_counter()
+                rb = central.solve(X, C, U, adj)
+                t['b'].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                rc = robo.solve(X, U)
+                t['c'].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                robo_loop.solve(X, U)
+                t['c_loop'].append(time.perf_counter() - t0)
+                if r == 0:
+                    solved += sum(o.status != 'skipped' for o in out)
+                    fallbacks += sum(o.fallback for o in out)
+                    active_a += sum(o.n_collision for o in out)
+                    slack = rc.h - rc.G @ rc.U.reshape(-1)
+                    active_c += int((slack <= 1e-3 * (1.0 + np.abs(rc.h))).sum())
+                    statuses_b.append(rb.status)
+                    statuses_c.append(rc.status)
+        ms = {key: statistics.median(v) * 1e3 for key, v in t.items()}
+        ms['a_p50'] = float(np.percentile(each, 50)) * 1e3
+        ms['a_p99'] = float(np.percentile(each, 99)) * 1e3
+        summary[n] = ms
+        a, b, c = ms['a'], ms['b'], ms['c']
+
+        def x_base(value):
+            return f'{value * 1e3 / base_us:.0f}'
+        table.row(f'N = {n:3d}: (a) our {n} local QPs, sum ({solved / (n * n_configs):.0%} '
+                  f'solved, {fallbacks} fallb.)', a, 'ms/step', x_base(a))
+        table.row(f'N = {n:3d}: (a) one robot\'s local QP, median / p99', ms['a_p50'],
+                  'ms', f'p99 {ms["a_p99"]:.2f} ms')
+        table.row(f'N = {n:3d}: (b) our centralized OSQP QP (11) [{_mode(statuses_b)}]', b,
+                  'ms/step', x_base(b))
+        table.row(f'N = {n:3d}: (c) Robotarium barrier, CVXOPT [{_mode(statuses_c)}]', c,
+                  'ms/step', x_base(c))
+        table.row(f'N = {n:3d}: (c) same, upstream Python-loop build', ms['c_loop'], 'ms/step',
+                  x_base(ms['c_loop']))
+        table.row(f'N = {n:3d}: active collision rows per config, ours / Robotarium',
+                  f'{active_a / n_configs / 2:.0f} pairs', '', f'{active_c / n_configs:.0f} pairs')
+        table.row(f'N = {n:3d}: speed-up (c)/(a) sum; (c)/(b) ->', f'{c / a:.1f}x', '',
+                  f'{c / b:.1f}x')
+        table.row(f'N = {n:3d}: speed-up (c)/(a) one robot, median; p99 ->',
+                  f'{c / ms["a_p50"]:.0f}x', '', f'{c / ms["a_p99"]:.0f}x')
+    return summary
+
+
+def _mode(values) -> str:
+    return max(set(values), key=values.count) if values else ''
+
+
+# -- 2. reference runner ----------------------------------------------------------------
+
+
+def bench_reference(table: Table, quick: bool, base_us: float, sizes):
+    steps = 20 if quick else 100
+    out = {}
+    for n in sizes:
+        s = scenario_for(n, steps)
+        ms = run_reference(s).wall_s / steps * 1e3
+        out[n] = ms
+        if n in (10, 50, 100):
+            table.row(f'reference runner, N = {n}', ms, 'ms/step', f'{ms * 1e3 / base_us:.0f}')
+    return out
+
+
+def profile_reference(n: int = 50, steps: int = 20, top: int = 25):
+    """Print cProfile's top functions (by own time) of ``run_reference`` at N = ``n``."""
+    s = scenario_for(n, steps)
+    prof = cProfile.Profile()
+    prof.enable()
+    run_reference(s)
+    prof.disable()
+    print(f'\n## cProfile: run_reference N = {n}, {steps} steps, top {top} by own time')
+    stats = pstats.Stats(prof, stream=sys.stdout)
+    stats.sort_stats('tottime').print_stats(top)
+    stats.sort_stats('cumulative').print_stats(top)
+
+
+# -- 3. ROS lockstep --------------------------------------------------------------------
+
+_DONE_RATE_RE = re.compile(rb'done: (\d+) steps in ([0-9.]+) s \(([0-9.]+) steps/s\)')
+_CLK_TCK = os.sysconf('SC_CLK_TCK')
+
+
+def _children():
+    """(pid, role) of this process's children that are Wasser nodes."""
+    me = os.getpid()
+    out = []
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/stat') as handle:
+                rest = handle.read().rsplit(')', 1)[1].split()
+            if int(rest[1]) != me:
+                continue
+            with open(f'/proc/{entry}/cmdline', 'rb') as handle:
+                cmd = handle.read()
+        except (OSError, IndexError, ValueError):
+            continue
+        if b'wasser_agent.agent_node' in cmd:
+            out.append((int(entry), 'agent'))
+        elif b'wasser_sim.sim_node' in cmd:
+            out.append((int(entry), 'sim'))
+    return out
+
+
+def _proc_sample(pid: int):
+    """(cpu s, RSS MiB, PSS MiB) of ``pid`` from /proc, or None when it is gone.
+
+    RSS (``status: VmRSS``) counts every shared page (libraries, the Python
+    runtime) in full in every process; PSS (``smaps_rollup: Pss``) splits
+    shared pages between the processes that map them, so PSS sums to the
+    team's real footprint.
+    """
+    try:
+        with open(f'/proc/{pid}/stat') as handle:
+            rest = handle.read().rsplit(')', 1)[1].split()
+        ticks = int(rest[11]) + int(rest[12])      # utime + stime
+        rss = pss = math.nan
+        with open(f'/proc/{pid}/status') as handle:
+            for line in handle:
+                if line.startswith('VmRSS:'):
+                    rss = int(line.split()[1]) / 1024.0
+        try:
+            with open(f'/proc/{pid}/smaps_rollup') as handle:
+                for line in handle:
+                    if line.startswith('Pss:'):
+                        pss = int(line.split()[1]) / 1024.0
+        except OSError:
+            pass
+        return ticks / _CLK_TCK, rss, pss
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class ProcSampler(threading.Thread):
+    """Sample CPU time and RSS of the run's node processes over its stepping window.
+
+    The window opens at the first sample after the simulator logs
+    ``team connected`` (step 0) and closes at the last sample before it logs
+    ``done:``, so process start-up and DDS discovery are excluded.
+    """
+
+    def __init__(self, sim_log: str, period: float = 0.2):
+        super().__init__(daemon=True)
+        self.sim_log, self.period = sim_log, period
+        self.first = {}     # pid -> (t, cpu s, rss, pss)
+        self.last = {}
+        self.roles = {}
+        self.stop_event = threading.Event()
+
+    def _log(self) -> bytes:
+        try:
+            with open(self.sim_log, 'rb') as handle:
+                return handle.read()
+        except OSError:
+            return b''
+
+    def run(self):
+        while not self.stop_event.is_set():
+            text = self._log()
+            if b'done:' in text:
+                return
+            if b'team connected' in text:
+                now = time.monotonic()
+                for pid, role in _children():
+                    sample = _proc_sample(pid)
+                    if sample is None:
+                        continue
+                    self.roles[pid] = role
+                    self.first.setdefault(pid, (now, *sample))
+                    self.last[pid] = (now, *sample)
+            self.stop_event.wait(self.period)
+
+    def stats(self, role: str):
+        """Median CPU % of one core, median RSS and PSS MiB, total CPU s/s of ``role``."""
+        cpu, rss, pss = [], [], []
+        for pid, r in self.roles.items():
+            if r != role or pid not in self.first:
+                continue
+            (t0, c0, *_), (t1, c1, m1, p1) = self.first[pid], self.last[pid]
+            if t1 - t0 > 0.5:
+                cpu.append((c1 - c0) / (t1 - t0))
+                rss.append(m1)
+                pss.append(p1)
+        if not cpu:
+            return math.nan, math.nan, math.nan, math.nan
+        return (100 * statistics.median(cpu), statistics.median(rss), statistics.median(pss),
+                sum(cpu))
+
+
+def _with_start_timeout(params_file, start_timeout: float):
+    """Wrap team._params_file so that the simulator waits ``start_timeout`` for the team.
+
+    run_team does not expose the simulator's ``start_timeout`` (60 s), which a
+    50-robot team on two shared cores can need more than for DDS discovery.
+    """
+    def wrapped(out_dir, node, **params):
+        if node == 'simulator':
+            params.setdefault('start_timeout', float(start_timeout))
+        return params_file(out_dir, node, **params)
+    return wrapped
+
+
+#: Fast DDS with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST was seen to discover only 32
+#: participants on one host (an observer saw robots 0..31 of 50, for good), so larger
+#: teams use SUBNET discovery here; the reserved domain id still isolates the run.
+LOCALHOST_MAX_PARTICIPANTS = 32
+
+
+def _subnet_env(ros_env):
+    """Wrap launch.ros_env to use SUBNET instead of LOCALHOST automatic discovery."""
+    def wrapped(domain_id, localhost_only=True, base=None):
+        env = ros_env(domain_id, False, base)
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+        return env
+    return wrapped
+
+
+def bench_ros(table: Table, quick: bool, full: bool, ref_ms: dict):
+    from wasser_sim import team
+
+    plan = {5: 300, 10: 200, 20: 100} if quick else {5: 600, 10: 600, 20: 300}
+    if full:
+        plan[50] = 60 if quick else 150
+    out = {}
+    for n, steps in plan.items():
+        s = scenario_for(n, steps)
+        tmp = tempfile.mkdtemp(prefix='wasser-bench-')
+        sampler = ProcSampler(os.path.join(tmp, 'logs', 'simulator.log'))
+        sampler.start()
+        start_timeout = 60.0 + 4.0 * n
+        original, original_env = team._params_file, team.ros_env
+        team._params_file = _with_start_timeout(original, start_timeout)
+        subnet = n + 2 > LOCALHOST_MAX_PARTICIPANTS      # agents + simulator + margin
+        if subnet:
+            team.ros_env = _subnet_env(original_env)
+        try:
+            # One agent per process, so the /proc figures are per agent.
+            res = team.run_team(s, tmp, record=False, progress=False, agents_per_process=1,
+                                timeout_s=start_timeout + 2.0 * steps + 60.0)
+            sampler.stop_event.set()
+            sampler.join()
+            with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
+                done = _DONE_RATE_RE.findall(handle.read())
+            rate = float(done[-1][2]) if done else res.steps_per_s
+        except Exception as exc:  # a failed run is reported, the benchmark goes on
+            sampler.stop_event.set()
+            table.row(f'ROS lockstep N = {n}: failed ({type(exc).__name__})', math.nan, '')
+            print(exc, file=sys.stderr)
+            continue
+        finally:
+            team._params_file, team.ros_env = original, original_env
+            shutil.rmtree(tmp, ignore_errors=True)
+        cpu, rss, pss, total = sampler.stats('agent')
+        sim_cpu, sim_rss, sim_pss, _ = sampler.stats('sim')
+        ms = 1e3 / rate
+        ratio = ms / ref_ms[n] if n in ref_ms else math.nan
+        out[n] = (rate, cpu, rss)
+        table.row(f'ROS lockstep N = {n}: steps/s ({steps} steps; start+stop '
+                  f'{res.wall_s - steps / rate:.0f} s{"; SUBNET" if subnet else ""})', rate,
+                  'steps/s',
+                  f'{ratio:.0f}x ref. ms/step')
+        table.row(f'ROS lockstep N = {n}: real-time factor (dt = {DT} s)', rate * DT, 'x', '')
+        table.row(f'ROS lockstep N = {n}: CPU per agent (team {total:.2f} cores)', cpu,
+                  '% of core', '')
+        table.row(f'ROS lockstep N = {n}: CPU time per agent per step',
+                  total / n / rate * 1e3 if rate > 0 else math.nan, 'ms',
+                  f'{total / n / rate * 1e3 / ref_ms[n] * n:.1f}x ref. per robot'
+                  if n in ref_ms and rate > 0 else '')
+        table.row(f'ROS lockstep N = {n}: RSS per agent (simulator {sim_rss:.0f} MiB, '
+                  f'{sim_cpu:.0f}% core)', rss, 'MiB', f'PSS {pss:.0f} MiB')
+    return out
+
+
+# -- 4. real-time latency -----------------------------------------------------------------
+
+
+def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float):
+    from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_yaml, \
+        ros_env
+    from wasser_sim.scenario import agent_config
+    import dataclasses
+
+    sizes = (1, 4) if quick else (1, 2, 4, 8)
+    duration = 4.0 if quick else 12.0
+    for n in sizes:
+        tmp = tempfile.mkdtemp(prefix='wasser-latency-')
+        reservation = DomainReservation()
+        try:
+            config = agent_config(load_scenario(n_robots=n))
+            params_file = os.path.join(tmp, 'agents.yaml')
+            with open(params_file, 'w') as handle:
+                handle.write(agent_parameters_yaml(
+                    {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}))
+            result = os.path.join(tmp, 'latency.json')
+            group = ProcessGroup(env=ros_env(reservation.domain_id),
+                                 log_dir=os.path.join(tmp, 'logs'), grace_s=3.0)
+            with group:
+                for i in range(n):
+                    group.python(f'robot_{i}', 'wasser_agent.agent_node',
+                                 '-r', f'__ns:=/robot_{i}', '--params-file', params_file,
+                                 '-p', f'robot_id:={i}', '-p', 'lockstep:=false',
+                                 '-p', 'use_sim_time:=false')
+                harness = group.start('harness', [
+                    sys.executable, __file__, '--latency-harness', str(n),
+                    '--duration', str(duration), '--result', result], expected_exit=True)
+                deadline = time.monotonic() + 60.0 + duration
+                while not os.path.exists(result) and time.monotonic() < deadline:
+                    if group.dead() or harness.popen.poll() not in (None, 0):
+                        break
+                    time.sleep(0.2)
+                time.sleep(0.3)
+                ok = os.path.exists(result)
+                tail = '' if ok else group.log_tail(harness)
+            if not ok:
+                table.row(f'real time N = {n}: harness failed', math.nan, '', '')
+                print(tail, file=sys.stderr)
+                continue
+            with open(result) as handle:
+                data = json.load(handle)
+        finally:
+            reservation.release()
+            shutil.rmtree(tmp, ignore_errors=True)
+        cmd = np.array(data['cmd_ms'])
+        st = np.array(data['status_ms'])
+        if cmd.size == 0:
+            table.row(f'real time N = {n}: no command arrived', math.nan, '', '')
+            continue
+        med, p99 = float(np.median(cmd)), float(np.percentile(cmd, 99))
+        table.row(f'real time N = {n}: fix -> cmd_vel, median ({cmd.size} fixes)', med, 'ms',
+                  f'{med * 1e3 / agent_step_us:.1f}x agent step')
+        table.row(f'real time N = {n}: fix -> cmd_vel, p99', p99, 'ms',
+                  f'{p99 * 1e3 / agent_step_us:.1f}x agent step')
+        if st.size:
+            table.row(f'real time N = {n}: fix -> safety_status, median', float(
+                np.median(st)), 'ms', f'{data["sent"] - data["statuses"]} of {data["sent"]} '
+                f'unanswered')
+
+
+def latency_harness(n: int, duration: float, result: str):
+    """Publish fixes and detections to ``n`` real-time agents; time their commands.
+
+    Robots sit still on a row 0.3 m apart, each detecting every other one.  At
+    30 Hz the harness publishes, for every robot, its detections and then a
+    fix stamped with the ROS time, noting ``perf_counter()`` at the fix's
+    publish.  A fix yields one ``cmd_vel`` and then one ``safety_status``
+    stamped with the fix's stamp (a Twist has no stamp): a status is matched
+    to its fix by stamp, and the command that arrived since the robot's
+    previous status is that fix's command.  The first second is warm-up and
+    is discarded.
+    """
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+    from rclpy.node import Node
+    from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+    from rclpy.task import Future
+    from wasser_agent.ros_spin import make_executor, spin_until
+    from wasser_msgs.msg import Detections, SafetyStatus
+
+    rclpy.init()
+    node = Node('latency_harness')
+    qos = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
+                     history=QoSHistoryPolicy.KEEP_LAST)
+    pub_fix = [node.create_publisher(PoseWithCovarianceStamped, f'/robot_{i}/fix', qos)
+               for i in range(n)]
+    pub_det = [node.create_publisher(Detections, f'/robot_{i}/detections', qos)
+               for i in range(n)]
+    sent = [0] * n
+    by_stamp = [{} for _ in range(n)]      # stamp ns -> perf_counter at the fix's publish
+    last_cmd = [None] * n                  # arrival of the latest cmd_vel not yet claimed
+    cmd_ms, status_ms, unmatched = [], [], [0]
+    counts = {'cmds': [0] * n, 'statuses': [0] * n}
+    measuring = [False]
+
+    def on_cmd(i):
+        def cb(_msg):
+            last_cmd[i] = time.perf_counter()
+            counts['cmds'][i] += 1
+        return cb
+
+    def on_status(i):
+        def cb(msg):
+            t = time.perf_counter()
+            counts['statuses'][i] += 1
+            key = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            t_pub = by_stamp[i].pop(key, None)
+            t_cmd, last_cmd[i] = last_cmd[i], None
+            if t_pub is None or t_cmd is None or t_cmd < t_pub:
+                unmatched[0] += 1
+            elif measuring[0]:
+                status_ms.append((t - t_pub) * 1e3)
+                cmd_ms.append((t_cmd - t_pub) * 1e3)
+        return cb
+
+    for i in range(n):
+        node.create_subscription(Twist, f'/robot_{i}/cmd_vel', on_cmd(i), qos)
+        node.create_subscription(SafetyStatus, f'/robot_{i}/safety_status', on_status(i), qos)
+    xs = 0.3 * (np.arange(n) - (n - 1) / 2)
+    step = [0]
+    phase = {'t0': None}
+    done = Future()
+
+    def connected() -> bool:
+        for i in range(n):
+            if pub_fix[i].get_subscription_count() < 1 or \
+                    pub_det[i].get_subscription_count() < 1 or \
+                    node.count_publishers(f'/robot_{i}/cmd_vel') < 1 or \
+                    node.count_subscribers(f'/robot_{i}/belief') < n - 1:
+                return False
+        return True
+
+    def tick():
+        now = time.perf_counter()
+        if phase['t0'] is None:
+            if not connected():
+                return
+            phase['t0'] = now
+        elapsed = now - phase['t0']
+        if elapsed > 1.0 and not measuring[0]:
+            measuring[0] = True
+        if elapsed > 1.0 + duration:
+            done.set_result(True)
+            return
+        stamp = node.get_clock().now().to_msg()
+        for i in range(n):
+            det = Detections()
+            det.header.stamp = stamp
+            det.header.frame_id = 'world'
+            det.robot_id, det.step = i, step[0]
+            det.sensing_range = 1.2
+            det.ids = [j for j in range(n) if j != i]
+            pub_det[i].publish(det)
+            fix = PoseWithCovarianceStamped()
+            fix.header.stamp = stamp
+            fix.header.frame_id = 'world'
+            fix.pose.pose.position.x, fix.pose.pose.position.y = float(xs[i]), 0.0
+            fix.pose.pose.orientation.w = 1.0
+            cov = np.zeros((6, 6))
+            cov[0, 0] = cov[1, 1] = 1e-4
+            cov[5, 5] = 1e-4
+            fix.pose.covariance = cov.reshape(-1).tolist()
+            by_stamp[i][stamp.sec * 1_000_000_000 + stamp.nanosec] = time.perf_counter()
+            pub_fix[i].publish(fix)
+            sent[i] += 1
+        step[0] += 1
+
+    node.create_timer(DT, tick)
+    executor = make_executor(node)
+    spin_until(executor, done)
+    # Let the last commands arrive.
+    settle = Future()
+    node.create_timer(0.3, lambda: settle.set_result(True))
+    spin_until(executor, settle)
+    tmp = result + '.tmp'
+    with open(tmp, 'w') as handle:
+        json.dump({'cmd_ms': cmd_ms, 'status_ms': status_ms, 'unmatched': unmatched[0],
+                   'sent': sum(sent), 'lost': sum(len(b) for b in by_stamp), **{
+                       k: sum(v) for k, v in counts.items()}}, handle)
+    os.replace(tmp, result)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+# -- main ---------------------------------------------------------------------------------
+
+
+def machine() -> str:
+    model = 'unknown CPU'
+    try:
+        with open('/proc/cpuinfo') as handle:
+            for line in handle:
+                if line.startswith('model name'):
+                    model = line.split(':', 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        from importlib.metadata import version
+        rclpy_v = version('ros-jazzy-rclpy')
+    except Exception:
+        rclpy_v = '?'
+    load = os.getloadavg()[0]
+    return (f'{os.cpu_count()} CPUs ({model}), Python {sys.version.split()[0]}, '
+            f'rclpy {rclpy_v}, load average {load:.1f} at start')
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--quick', action='store_true', help='fewer repeats (< 3 min)')
+    parser.add_argument('--full', action='store_true', help='also the ROS system at N = 50')
+    parser.add_argument('--profile', action='store_true',
+                        help='also print cProfile of run_reference at N = 50, 20 steps')
+    parser.add_argument('--only', default='safety,reference,ros,latency',
+                        help='comma-separated sections to run')
+    parser.add_argument('--latency-harness', type=int, help=argparse.SUPPRESS)
+    parser.add_argument('--duration', type=float, default=5.0, help=argparse.SUPPRESS)
+    parser.add_argument('--result', help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.latency_harness:
+        latency_harness(args.latency_harness, args.duration, args.result)
+        return
+    only = set(args.only.split(','))
+    t_start = time.monotonic()
+    print(f'machine: {machine()}', file=sys.stderr)
+    a, b = np.eye(2), np.ones((2, 2))
+    base_us = median_us(lambda: a @ b, 300 if args.quick else 3000)
+    table = Table()
+    table.section('Baseline', 'x baseline')
+    table.row('baseline: 2x2 numpy matmul', base_us, 'us', '1')
+    if 'safety' in only:
+        table.section('Safety filter (same random dense teams for a, b, c)', 'x baseline / note')
+        try:
+            bench_safety(table, args.quick, base_us)
+        except ModuleNotFoundError as exc:     # cvxopt: the Robotarium baseline's solver
+            table.row(f'skipped: {exc} (.venv/bin/pip install -r requirements.txt)', math.nan,
+                      '')
+    ref_ms = {}
+    if 'reference' in only or 'ros' in only:
+        table.section('Reference runner, whole loop in one process', 'x baseline')
+        sizes = sorted({10, 50, 100} | ({5, 10, 20, 50} if 'ros' in only else set()))
+        ref_ms = bench_reference(table, args.quick, base_us, sizes)
+    if 'ros' in only:
+        table.section('ROS system, lockstep (no recording)', 'ratio')
+        bench_ros(table, args.quick, args.full, ref_ms)
+    if 'latency' in only:
+        from wasser_agent.agent_core import AgentCore, NeighborBelief
+        from wasser_sim.scenario import agent_config
+
+        core = AgentCore(0, agent_config(load_scenario(n_robots=4)))
+        R = 1e-4 * np.eye(2)
+        core.on_fix([0.0, 0.0], R, 0.0, 1e-4)
+        nbrs = [NeighborBelief(j, np.array([0.3 * j, 0.0]), R, np.array([0.3 * j, 0.0]), R)
+                for j in (1, 2, 3)]
+
+        def agent_step():
+            core.on_fix([0.0, 0.0], R, 0.0, 1e-4)
+            core.decide(nbrs)
+        step_us = median_us(agent_step, 300)
+        table.section('Real-time mode latency (harness node, agents lockstep:=false)', 'ratio')
+        table.row('agent core step, 3 neighbours (fix + law + QP), in-process', step_us, 'us',
+                  '1.0x agent step')
+        bench_latency(table, args.quick, args.full, step_us)
+    print(f'# Wasser benchmark ({"quick" if args.quick else "normal"}'
+          f'{", full" if args.full else ""})')
+    print(f'machine: {machine()}')
+    table.print()
+    print(f'\ntotal benchmark time {time.monotonic() - t_start:.0f} s')
+    if args.profile:
+        profile_reference()
+
+
+if __name__ == '__main__':
+    try:
+        main()
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except subprocess.SubprocessError as exc:
+        sys.exit(f'bench: {exc}')
