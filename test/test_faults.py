@@ -87,8 +87,7 @@ def test_agents_command_zero_when_the_simulator_dies(tmp_path):
                       in (rec_log.read_bytes() if rec_log.exists() else b'') for i in range(2)):
             assert time.monotonic() < deadline, procs.log_tail(procs.procs[0])
             time.sleep(0.1)
-        sim = procs.python('simulator', 'wasser_sim.sim_node', '--params-file', str(sim_params),
-                           '-p', 'record_node:=')
+        sim = procs.python('simulator', 'wasser_sim.sim_node', '--params-file', str(sim_params))
         log = tmp_path / 'logs' / 'simulator.log'
         deadline = time.monotonic() + 90
         while b'step 200/' not in (log.read_bytes() if log.exists() else b''):
