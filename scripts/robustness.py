@@ -144,4 +144,6 @@ def main():
 
 
 if __name__ == '__main__':
+    from wasser_env import reexec_in_env
+    reexec_in_env()    # the ROS runs' processes need the workspace environment
     main()
