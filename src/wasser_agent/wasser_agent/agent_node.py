@@ -37,6 +37,7 @@ from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, NeighborBelief
 from wasser_agent.inputs import (check_belief, check_fix, check_stamp, clean_detections,
                                  inflate_for_age)
+from wasser_agent.stamps import planar_yaw, stamp_ns
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
 #: Descriptions and ranges of the AgentConfig parameters (units in brackets).
@@ -211,14 +212,14 @@ class AgentNode(Node):
     def _on_fix(self, msg: PoseWithCovarianceStamped):
         p = msg.pose.pose
         reason = check_fix(msg.header.frame_id, self.frame_id, p.position.x, p.position.y,
-                           msg.pose.covariance, _yaw(p.orientation))
+                           msg.pose.covariance, planar_yaw(p.orientation))
         if reason is not None:
             self._reject(reason)
             return
         self._last_fix_wall = _wall()
         self._stopped_for_silence = False
         if self.lockstep:
-            self._fixes[_stamp_ns(msg.header.stamp)] = msg
+            self._fixes[stamp_ns(msg.header.stamp)] = msg
             self._try_start_step()
             return
         if self._fuse(msg, self._step_rt):
@@ -227,7 +228,7 @@ class AgentNode(Node):
 
     def _on_detections(self, msg: Detections):
         if self.lockstep:
-            self._detections[_stamp_ns(msg.header.stamp)] = msg
+            self._detections[stamp_ns(msg.header.stamp)] = msg
             self._try_start_step()
         else:
             self._latest_detections = msg
@@ -261,7 +262,7 @@ class AgentNode(Node):
         c = self.config
         checked, reason = check_belief(msg, topic_id, self.robot_id, c.n_robots,
                                        self.frame_id, c.c_min, c.c_max)
-        stamp = _stamp_ns(msg.header.stamp)
+        stamp = stamp_ns(msg.header.stamp)
         if reason is None:
             last = self._latest.get(topic_id)
             reason = check_stamp(stamp, last[0] if last else None,
@@ -332,7 +333,7 @@ class AgentNode(Node):
         p = msg.pose.pose
         z = (p.position.x, p.position.y)
         R = _cov2(msg.pose.covariance)
-        heading = _yaw(p.orientation)
+        heading = planar_yaw(p.orientation)
         heading_var = float(np.asarray(msg.pose.covariance).reshape(6, 6)[5, 5])
         try:
             own = self.core.on_fix(z, R, heading, heading_var)
@@ -418,14 +419,6 @@ class AgentNode(Node):
         st.weight_saturations = min(d.n_saturated, 65535)
         st.rejected_messages = self.rejected
         self.pub_status.publish(st)
-
-
-def _yaw(q) -> float:
-    return 2.0 * math.atan2(q.z, q.w)
-
-
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _wall() -> float:

@@ -41,6 +41,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_eval.markers import MarkerSettings, step_markers
+from wasser_agent.stamps import stamp_ns
 from wasser_msgs.msg import Belief, Detections
 
 #: Most steps kept waiting for their messages; older ones are drawn as they are.
@@ -59,10 +60,6 @@ class _Step:
 
     def complete(self, n: int) -> bool:
         return len(self.poses) >= n and len(self.means) >= n and len(self.detections) >= n
-
-
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _yaw(q) -> float:
@@ -156,7 +153,7 @@ class VizNode(Node):
             self._subscribed.add(i)
 
     def _step(self, stamp) -> Optional[_Step]:
-        key = _stamp_ns(stamp)
+        key = stamp_ns(stamp)
         if key <= self._last_drawn:
             self.dropped += 1
             return None
@@ -196,7 +193,7 @@ class VizNode(Node):
 
     def _maybe_draw(self, stamp, step: _Step):
         if self.n_robots and step.complete(self.n_robots):
-            self._draw_up_to(_stamp_ns(stamp))
+            self._draw_up_to(stamp_ns(stamp))
 
     def _flush_stale(self):
         now = self._now()

@@ -35,14 +35,12 @@ engaged, before the start, after the last step and on shutdown (SIGINT,
 SIGTERM).  Nothing can command zero after a SIGKILL: bases need a command
 timeout of their own (docs/hardware.md).
 """
-import math
 import signal
 import time
 
 import numpy as np
 import rclpy
 import yaml
-from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseWithCovarianceStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -59,6 +57,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, String
 
 from wasser_agent.ros_spin import make_executor
+from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections
 from wasser_sim.bridge import (BridgeConfigError, CommandGate, detections_from_positions,
                                load_robots_file, planar_fix, sorted_detections,
@@ -69,14 +68,6 @@ _LOCALIZATION_MSG = {'odometry': Odometry, 'pose_with_covariance': PoseWithCovar
 _COMMAND_MSG = {'twist': Twist, 'twist_stamped': TwistStamped}
 #: Zero commands sent to every base on shutdown (reliable, a few for good measure).
 _SHUTDOWN_REPEATS = 3
-
-
-def _time(ns: int) -> Time:
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-
-
-def _yaw_quaternion(yaw: float):
-    return math.sin(yaw / 2.0), math.cos(yaw / 2.0)
 
 
 class BridgeNode(Node):
@@ -261,7 +252,7 @@ class BridgeNode(Node):
 
     def _publish_step(self):
         """Clock, fixes, detections and ground truth of ``self.step``."""
-        stamp = _time(self.step * self.dt_ns)
+        stamp = time_msg(self.step * self.dt_ns)
         self.pub_clock.publish(Clock(clock=stamp))
         now = time.monotonic()
         c = self.config
@@ -295,7 +286,7 @@ class BridgeNode(Node):
         msg.header.stamp, msg.header.frame_id = stamp, self.config.frame
         pose = msg.pose.pose
         pose.position.x, pose.position.y = fix.x, fix.y
-        pose.orientation.z, pose.orientation.w = _yaw_quaternion(fix.heading)
+        pose.orientation.z, pose.orientation.w = yaw_quaternion(fix.heading)
         msg.pose.covariance = fix.covariance36()
         return msg
 
@@ -309,7 +300,7 @@ class BridgeNode(Node):
         odom.header.stamp, odom.header.frame_id = stamp, self.config.frame
         odom.child_frame_id = f'robot_{i}/base_link'
         odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
-        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = _yaw_quaternion(th)
+        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = yaw_quaternion(th)
         odom.twist.twist.linear.x, odom.twist.twist.angular.z = self.sent[i]
         return odom
 
@@ -392,7 +383,7 @@ class BridgeNode(Node):
         if self.steps and self.step >= self.steps:
             self.gate.finish()
             self.stop_all()
-            stamp = _time(self.step * self.dt_ns)
+            stamp = time_msg(self.step * self.dt_ns)
             self.pub_clock.publish(Clock(clock=stamp))
             for i in range(self.n):
                 self.pub_gt[i].publish(self._ground_truth(i, stamp))

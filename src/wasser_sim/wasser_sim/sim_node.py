@@ -23,12 +23,10 @@ Modes:
 - **realtime**: a timer at 1/dt integrates the latest ``cmd_vel`` of each robot
   (zero when none arrived within ``command_timeout``), as a real robot would.
 """
-import math
 import time
 
 import rclpy
 import yaml
-from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
@@ -40,20 +38,13 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
+from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
 from wasser_sim.scenario import load_scenario, scenario_from_dict
 from wasser_sim.world import World
 
 #: Variance reported for the pose dimensions a planar fix does not measure [m^2, rad^2].
 UNMEASURED_VARIANCE = 1e6
-
-
-def _time(ns: int) -> Time:
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-
-
-def _yaw_quaternion(yaw: float):
-    return math.sin(yaw / 2.0), math.cos(yaw / 2.0)
 
 
 class SimulatorNode(Node):
@@ -176,7 +167,7 @@ class SimulatorNode(Node):
 
     def _publish_step(self):
         """Publish the clock, fixes, detections and ground truth of ``self.step``."""
-        stamp = _time(self.step * self.dt_ns)
+        stamp = time_msg(self.step * self.dt_ns)
         self.pub_clock.publish(Clock(clock=stamp))
         fx = self.world.fixes()
         sens = self.world.sensing()
@@ -185,7 +176,7 @@ class SimulatorNode(Node):
             fix.header.stamp, fix.header.frame_id = stamp, self.frame_id
             pose = fix.pose.pose
             pose.position.x, pose.position.y = float(fx.z[i, 0]), float(fx.z[i, 1])
-            pose.orientation.z, pose.orientation.w = _yaw_quaternion(float(fx.heading[i]))
+            pose.orientation.z, pose.orientation.w = yaw_quaternion(float(fx.heading[i]))
             cov = [0.0] * 36
             cov[0], cov[1] = float(fx.R[i, 0, 0]), float(fx.R[i, 0, 1])
             cov[6], cov[7] = float(fx.R[i, 1, 0]), float(fx.R[i, 1, 1])
@@ -210,7 +201,7 @@ class SimulatorNode(Node):
         odom.child_frame_id = f'robot_{i}/base_link'
         x, y, th = self.world.poses[i]
         odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
-        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = _yaw_quaternion(float(th))
+        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = yaw_quaternion(float(th))
         odom.twist.twist.linear.x, odom.twist.twist.angular.z = self.last_cmd[i]
         return odom
 
@@ -275,7 +266,7 @@ class SimulatorNode(Node):
             self.get_logger().info(f'step {self.step}/{self.scenario.steps} '
                                    f'({rate:.0f} steps/s)')
         if self.step >= self.scenario.steps:
-            stamp = _time(self.step * self.dt_ns)
+            stamp = time_msg(self.step * self.dt_ns)
             self.pub_clock.publish(Clock(clock=stamp))
             for i in range(self.n):
                 self.pub_gt[i].publish(self._odometry(i, stamp))
