@@ -416,6 +416,13 @@ def _worker_init():
     # Out of the terminal's process group: a Ctrl-C reaches the parent alone, which stops
     # the workers itself (OSQP would swallow the SIGINT and carry on).
     os.setpgrp()
+    # And die with the parent: a sweep killed by SIGTERM/SIGKILL left its workers
+    # computing orphaned cells at full CPU (Linux prctl PR_SET_PDEATHSIG).
+    try:
+        import ctypes
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
 
 
 def _stop_workers(pool: futures.ProcessPoolExecutor, stop: int, grace_s: float = 60.0):
