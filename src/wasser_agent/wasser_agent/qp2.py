@@ -1,0 +1,398 @@
+"""Exact, vectorised solver for the two-variable safety QP.
+
+Every robot's CBF-QP (paper eq. (10) with connectivity, arena boundary and
+speed-polygon rows) has only its own planar input ``u`` as variable:
+
+    min_u  1/2 ||u - u0||^2    s.t.   a_k^T u >= b_k,   k = 1..m.      (QP2)
+
+In the plane a strictly convex QP has at most two rows in its active set, so
+the optimum is one of finitely many candidates: ``u0`` itself, the
+projection of ``u0`` on one constraint line, or the intersection of two
+lines.  This module enumerates them and picks the optimum exactly.
+
+Facts used, with unit rows and ``r_k = a_k^T u0 - b_k``:
+
+* Single row ``v``: the projection ``p_v = u0 + e_v a_v`` (``e_v = -r_v``)
+  has multiplier ``e_v``, so only rows violated at ``u0`` can be active
+  alone.
+* Pair ``(i, j)``: the multipliers solve ``G lam = -r`` with the Gram matrix
+  ``G``.  If neither row were violated (``r >= 0``), ``lam^T G lam =
+  -lam^T r <= 0`` with ``G`` positive definite would force ``lam = 0``; so one
+  of them, ``v``, is violated at ``u0``.  Walking from ``p_v`` along line
+  ``v`` (unit direction ``t_v``) to line ``j`` gives ``u = p_v + tau t_v``,
+  ``tau = -r_j(p_v) / s`` with ``s = a_v x a_j``, and the multipliers
+  ``lam_j = tau / s = -r_j(p_v) / s^2`` and ``lam_v = e_v - (a_v^T a_j)
+  lam_j``: row ``j`` must be violated at ``p_v``.
+* Weak duality: a candidate with multipliers ``>= 0`` is the optimum of the
+  relaxation that keeps only its own rows, so its cost is a lower bound on
+  the optimal cost ``f*`` and, by strong convexity, ``||u - u*||^2 <= 2 (f*
+  - f(u))``.  The optimum is therefore the candidate of *largest* cost among
+  those with non-negative multipliers that satisfy every row (a cheaper one
+  that passes the feasibility tolerance is a slightly infeasible relaxation,
+  e.g. a projection on one of two nearly parallel lines).  If no candidate
+  satisfies every row the feasible set is empty: exact detection.
+
+Two implementations of these same steps, with the same floating-point
+operations in the same order and so bit-identical results: a NumPy one
+vectorised over any leading batch dimensions (a team of robots), and a
+scalar one with Python floats for one small problem (one robot), where NumPy's
+per-call overhead would dominate.
+"""
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ['QP2Result', 'solve_qp2', 'drop_implied']
+
+# A row with |a| below this is the constant constraint 0 >= b.
+_ZERO_ROW = 1e-12
+# Two unit rows with |sin(angle)| below this count as parallel: their
+# intersection is skipped (the projection on either covers a duplicate).  An
+# optimum lost this way lies at least tol / _PARALLEL from both projections.
+_PARALLEL = 1e-12
+# Single problems with at most this many rows take the scalar path (it is
+# faster than the batched one up to about 150-200 rows).
+_SCALAR_MAX_ROWS = 128
+
+
+class QP2Result(NamedTuple):
+    """Solution of (QP2).
+
+    Attributes
+    ----------
+    u : numpy.ndarray, shape (..., 2)
+        Optimal input [units of ``u0``]; ``u0`` unchanged where infeasible
+        (the caller decides what to apply).
+    feasible : numpy.ndarray of bool, shape (...)
+        Whether some ``u`` satisfies every row within the tolerance.
+    active : numpy.ndarray of bool, shape (..., m)
+        Rows of the chosen active set (the one or two lines ``u`` lies on).
+    lam : numpy.ndarray, shape (..., m)
+        KKT multipliers in the caller's row scaling, ``>= 0`` and zero off the
+        active set: ``u - u0 = sum_k lam_k a_k`` (those of the objective
+        ``||u - u0||^2`` are twice these).
+    """
+
+    u: np.ndarray
+    feasible: np.ndarray
+    active: np.ndarray
+    lam: np.ndarray
+
+
+def solve_qp2(A, b, u0, tol=1e-9) -> QP2Result:
+    """Solve ``min ||u - u0||^2  s.t.  A u >= b`` exactly (QP2).
+
+    Parameters
+    ----------
+    A : array_like, shape (..., m, 2)
+        Row normals ``a_k`` in any scaling; a row with ``|a_k| < 1e-12`` is
+        the constant constraint ``0 >= b_k``.
+    b : array_like, shape (..., m)
+        Lower bounds ``b_k`` [units of ``a_k^T u``]; ``-inf`` marks a padding
+        row, ignored whatever its ``A``.  Any other row with a NaN or
+        infinite entry makes its problem infeasible.
+    u0 : array_like, shape (..., 2)
+        Unconstrained target, e.g. the nominal velocity [m/s]; a non-finite
+        ``u0`` gives an infeasible result.
+    tol : float, optional
+        Relative feasibility tolerance: row ``k`` holds at ``u`` if
+        ``(a_k^T u - b_k) / |a_k| >= -tol (1 + |b_k| / |a_k| + |u|)``.
+
+    Returns
+    -------
+    QP2Result
+        Optimal ``u``, feasibility, active set and multipliers over the
+        broadcast leading (batch) dimensions of the inputs.
+
+    Notes
+    -----
+    ``u0`` is returned when it satisfies every row.  Otherwise the candidates
+    are the projections ``p_v`` on rows violated at ``u0`` and the
+    intersections ``p_v + tau t_v`` with rows violated at ``p_v`` whose
+    multipliers are ``>= -tol``; the optimum is the one of largest cost
+    ``||u - u0||^2`` that satisfies every row (module docstring), ties going
+    to the lowest row indices.
+    """
+    A = np.asarray(A, dtype=float)
+    b = np.asarray(b, dtype=float)
+    u0 = np.asarray(u0, dtype=float)
+    if A.ndim < 2 or A.shape[-1] != 2 or u0.shape[-1:] != (2,) or b.shape[-1:] != A.shape[-2:-1]:
+        raise ValueError(f'expected A (..., m, 2), b (..., m), u0 (..., 2); got A '
+                         f'{A.shape}, b {b.shape}, u0 {u0.shape}')
+    m = A.shape[-2]
+    if A.ndim == 2 and b.ndim == 1 and u0.ndim == 1 and m <= _SCALAR_MAX_ROWS:
+        return _solve_one(A, b, u0, tol)
+    batch = np.broadcast_shapes(A.shape[:-2], b.shape[:-1], u0.shape[:-1])
+    n = math.prod(batch)
+    if A.shape[:-2] != batch:
+        A = np.broadcast_to(A, batch + (m, 2))
+    if b.shape[:-1] != batch:
+        b = np.broadcast_to(b, batch + (m,))
+    if u0.shape[:-1] != batch:
+        u0 = np.broadcast_to(u0, batch + (2,))
+    u, feasible, active, lam = _solve_batch(A.reshape(n, m, 2), b.reshape(n, m),
+                                            u0.reshape(n, 2), tol)
+    return QP2Result(u.reshape(batch + (2,)), feasible.reshape(batch),
+                     active.reshape(batch + (m,)), lam.reshape(batch + (m,)))
+
+
+# ----------------------------------------------------------------------------- batched path
+
+def _unit_rows(A, b, tol):
+    """Scale rows to unit normals: ``a = A / |A|``, ``c = b / |A|``.
+
+    Padding rows (``b = -inf``) and zero rows become ``a = 0, c = -inf``, which
+    every ``u`` satisfies.  A zero row with ``b > tol``, and any other row
+    with a NaN or infinite entry, makes its problem infeasible: a corrupt
+    constraint is never dropped silently.
+
+    Returns
+    -------
+    a : numpy.ndarray, shape (n, m, 2)
+        Unit normals (0 for ignored rows).
+    c : numpy.ndarray, shape (n, m)
+        Offsets [units of u], ``-inf`` for ignored rows.
+    norm : numpy.ndarray, shape (n, m)
+        ``|a_k|`` of the caller's rows (1 for ignored rows).
+    bad : numpy.ndarray of bool, shape (n,)
+        A zero row that no input satisfies.
+    """
+    norm = np.sqrt(A[..., 0] * A[..., 0] + A[..., 1] * A[..., 1])
+    keep = (norm >= _ZERO_ROW) & (norm < np.inf) & (b > -np.inf) & (b < np.inf)
+    if keep.all():
+        return A / norm[..., None], b / norm, norm, np.zeros(b.shape[0], bool)
+    harmless = (b == -np.inf) | ((norm < _ZERO_ROW) & (b <= tol))
+    bad = (~keep & ~harmless).any(-1)
+    norm = np.where(keep, norm, 1.0)
+    a = np.where(keep[..., None], A / norm[..., None], 0.0)
+    c = np.where(keep, b / norm, -np.inf)
+    return a, c, norm, bad
+
+
+def _residual(a, c, u):
+    """Row residuals ``a_k^T u - c_k``: a (N, m, 2), c (N, m), u (N, 2) -> (N, m)."""
+    return a[..., 0] * u[:, 0, None] + a[..., 1] * u[:, 1, None] - c
+
+
+def _holds(res, slack, u, tol):
+    """Scale-aware feasibility: every ``res_k >= -(tol (1 + |c_k|) + tol |u|)``.
+
+    ``slack = tol (1 + |c|)`` per row, shape (N, m); returns (N,) bool.
+    """
+    tu = tol * np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
+    return (res >= -(slack + tu[:, None])).all(-1)
+
+
+class _Candidates(NamedTuple):
+    """Flat list of candidate optima (one entry per candidate)."""
+
+    prob: np.ndarray    # problem index
+    key: np.ndarray     # tie-break order: v (m + 1) for p_v, v (m + 1) + 1 + j for pairs
+    v: np.ndarray       # row projected on
+    j: np.ndarray       # second row (= v for a projection)
+    u: np.ndarray       # (N, 2) the point
+    lam_v: np.ndarray   # multiplier of row v (unit rows)
+    lam_j: np.ndarray   # multiplier of row j (0 for a projection)
+    cost: np.ndarray    # ||u - u0||^2
+    good: np.ndarray    # satisfies every row
+
+
+def _candidates(a, c, slack, u0, r, todo, tol):
+    """Candidate optima of the unsolved problems, checked against every row.
+
+    Projections ``p_v = u0 + e_v a_v`` on violated rows (``e_v = -r_v > 0``)
+    and intersections ``p_v + tau t_v``, ``t_v = (-a_v1, a_v0)``, with rows
+    ``j`` violated at ``p_v`` that are not parallel to ``v`` and give ``lam_v
+    >= -tol`` (module docstring).  Costs: ``e_v^2`` and ``e_v^2 + tau^2``.
+    """
+    m = c.shape[1]
+    q, v = np.nonzero((r < 0.0) & todo[:, None])
+    e = -r[q, v]
+    av0, av1 = a[q, v, 0], a[q, v, 1]
+    p = u0[q] + e[:, None] * a[q, v]
+    aq, cq, sq = a[q], c[q], slack[q]
+    res_p = _residual(aq, cq, p)
+    s = av0[:, None] * aq[..., 1] - av1[:, None] * aq[..., 0]
+    i, j = np.nonzero((res_p < 0.0) & (np.abs(s) > _PARALLEL))
+    s_ij = s[i, j]
+    tau = -res_p[i, j] / s_ij
+    lam_j = tau / s_ij
+    lam_v = e[i] - (av0[i] * aq[i, j, 0] + av1[i] * aq[i, j, 1]) * lam_j
+    keep = lam_v >= -tol
+    i, j, tau, lam_j, lam_v = i[keep], j[keep], tau[keep], lam_j[keep], lam_v[keep]
+    x = np.stack((p[i, 0] + tau * -av1[i], p[i, 1] + tau * av0[i]), -1)
+    res_x = _residual(aq[i], cq[i], x)
+    good = np.concatenate((_holds(res_p, sq, p, tol), _holds(res_x, sq[i], x, tol)))
+    return _Candidates(
+        prob=np.concatenate((q, q[i])),
+        key=np.concatenate((v * (m + 1), v[i] * (m + 1) + 1 + j)),
+        v=np.concatenate((v, v[i])),
+        j=np.concatenate((v, j)),
+        u=np.concatenate((p, x)),
+        lam_v=np.concatenate((e, lam_v)),
+        lam_j=np.concatenate((np.zeros_like(e), lam_j)),
+        cost=np.concatenate((e * e, e[i] * e[i] + tau * tau)),
+        good=good)
+
+
+def _best(cand):
+    """Index into ``cand`` of each problem's feasible candidate of largest cost.
+
+    Returns ``(prob, idx)``: the problems that have a feasible candidate and
+    the chosen entry; ties go to the smallest ``key``.
+    """
+    idx = np.flatnonzero(cand.good)
+    order = idx[np.lexsort((cand.key[idx], -cand.cost[idx], cand.prob[idx]))]
+    prob = cand.prob[order]
+    first = np.ones(prob.shape, bool)
+    first[1:] = prob[1:] != prob[:-1]
+    return prob[first], order[first]
+
+
+def _solve_batch(A, b, u0, tol):
+    """(QP2) for a flat batch: A (n, m, 2), b (n, m), u0 (n, 2)."""
+    n, m = b.shape
+    a, c, norm, bad = _unit_rows(A, b, tol)
+    slack = tol * (1.0 + np.abs(c))
+    r = _residual(a, c, u0)
+    at_u0 = ~bad & _holds(r, slack, u0, tol)
+    u = u0.copy()
+    active = np.zeros((n, m), bool)
+    lam = np.zeros((n, m))
+    todo = ~at_u0 & ~bad
+    if not todo.any():
+        return u, at_u0, active, lam
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        cand = _candidates(a, c, slack, u0, r, todo, tol)
+    prob, k = _best(cand)
+    v, j = cand.v[k], cand.j[k]
+    u[prob] = cand.u[k]
+    lam[prob, v] = cand.lam_v[k]
+    lam[prob, j] += cand.lam_j[k]
+    active[prob, v] = active[prob, j] = True
+    feasible = at_u0.copy()
+    feasible[prob] = True
+    return u, feasible, active, np.maximum(lam, 0.0) / norm
+
+
+# ----------------------------------------------------------------------------- scalar path
+
+def _solve_one(A, b, u0, tol):
+    """(QP2) for one problem with Python floats: the steps of :func:`_solve_batch`.
+
+    Same operations in the same order (``math.sqrt`` and ``np.sqrt`` are both
+    correctly rounded), candidates visited in ``key`` order with a strict
+    ``>`` on the cost, so the result is bit-identical to the batched path.
+    """
+    m = b.shape[0]
+    ux, uy = u0.tolist()
+    tu = tol * math.sqrt(ux * ux + uy * uy)
+    rows = []   # (k, a0, a1, c, slack, |A_k|) of the rows that constrain u
+    r = []      # their residuals at u0
+    bad = False
+    at_u0 = True
+    for k, ((x, y), bk) in enumerate(zip(A.tolist(), b.tolist())):
+        nk = math.sqrt(x * x + y * y)
+        if _ZERO_ROW <= nk < math.inf and -math.inf < bk < math.inf:
+            a0, a1, ck = x / nk, y / nk, bk / nk
+            sk = tol * (1.0 + abs(ck))
+            rk = a0 * ux + a1 * uy - ck
+            rows.append((k, a0, a1, ck, sk, nk))
+            r.append(rk)
+            at_u0 = at_u0 and rk >= -(sk + tu)
+        elif not (bk == -math.inf or (nk < _ZERO_ROW and bk <= tol)):
+            bad = True     # as in _unit_rows: 0 >= b > tol, or a NaN / inf entry
+    u = np.array((ux, uy))
+    active = np.zeros(m, bool)
+    lam = np.zeros(m)
+    if bad or at_u0:
+        return QP2Result(u, np.array(not bad), active, lam)
+
+    best = None
+    best_cost = -math.inf
+    for rv, (kv, av0, av1, _, _, nv) in zip(r, rows):
+        if not rv < 0.0:
+            continue
+        e = -rv
+        px, py = ux + e * av0, uy + e * av1
+        # One pass over the rows at p_v: its feasibility, and the rows it
+        # violates (the only possible partners j, in row order).
+        tp = tol * math.sqrt(px * px + py * py)
+        holds = True
+        partners = []
+        for row in rows:
+            rj = row[1] * px + row[2] * py - row[3]
+            if rj < 0.0:
+                partners.append((rj, row))
+                holds = holds and rj >= -(row[4] + tp)
+        cost = e * e
+        if holds and cost > best_cost:
+            best, best_cost = (px, py, kv, nv, e, kv, nv, 0.0), cost
+        for rj, (kj, a0, a1, _, _, nj) in partners:
+            s = av0 * a1 - av1 * a0
+            if not abs(s) > _PARALLEL:
+                continue
+            tau = -rj / s
+            lam_j = tau / s
+            lam_v = e - (av0 * a0 + av1 * a1) * lam_j
+            cost = e * e + tau * tau
+            if lam_v >= -tol and cost > best_cost:
+                x, y = px + tau * -av1, py + tau * av0
+                tx = tol * math.sqrt(x * x + y * y)
+                if all(b0 * x + b1 * y - cb >= -(sb + tx) for _, b0, b1, cb, sb, _ in rows):
+                    best, best_cost = (x, y, kv, nv, lam_v, kj, nj, lam_j), cost
+    if best is None:
+        return QP2Result(u, np.array(False), active, lam)
+    x, y, kv, nv, lam_v, kj, nj, lam_j = best
+    if kj == kv:
+        lam[kv] = max(lam_v + lam_j, 0.0) / nv
+    else:
+        lam[kv] = max(lam_v, 0.0) / nv
+        lam[kj] = max(lam_j, 0.0) / nj
+    active[kv] = active[kj] = True
+    return QP2Result(np.array((x, y)), np.array(True), active, lam)
+
+
+# ----------------------------------------------------------------------------- pre-filter
+
+def drop_implied(A, b, vertices, tol=1e-6):
+    """Rows that cannot bind inside a convex polygon.
+
+    Row ``k`` is implied by the polygon ``conv(vertices)`` (for example the
+    speed polygon ``|u| <= v_max``, whose facet rows
+    ``-c_k^T u >= -v_max cos(pi / n)`` are themselves rows of ``A``) if
+
+        min_v a_k^T v >= b_k + tol (|a_k| (1 + max_v |v|) + |b_k|),
+
+    a linear function attaining its minimum over a polygon at a vertex.
+    Dropping such rows leaves the solution of :func:`solve_qp2` unchanged as
+    long as the polygon's own rows are kept; ``tol`` should stay well above
+    the solver's feasibility tolerance so that a dropped row is never within
+    tolerance of binding.
+
+    Parameters
+    ----------
+    A : array_like, shape (..., m, 2)
+        Row normals.
+    b : array_like, shape (..., m)
+        Lower bounds; ``-inf`` padding rows are reported as implied.
+    vertices : array_like, shape (..., p, 2)
+        Polygon vertices [units of u].
+    tol : float, optional
+        Relative margin (dimensionless).
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (..., m)
+        True for rows that can be dropped.
+    """
+    A = np.asarray(A, dtype=float)
+    b = np.asarray(b, dtype=float)
+    vertices = np.asarray(vertices, dtype=float)
+    low = (A @ np.swapaxes(vertices, -1, -2)).min(-1)
+    radius = np.sqrt((vertices * vertices).sum(-1)).max(-1)[..., None]
+    margin = tol * (np.sqrt((A * A).sum(-1)) * (1.0 + radius) + np.abs(b))
+    with np.errstate(invalid='ignore'):
+        return (low - b >= margin) | (b == -np.inf)
