@@ -42,7 +42,8 @@ from bench_core import median_us  # noqa: E402  (also puts src/* on sys.path)
 import numpy as np  # noqa: E402
 
 from wasser_agent.agent_core import AgentConfig  # noqa: E402
-from wasser_agent.safety import CentralizedSafetyFilter, LocalSafetyFilter  # noqa: E402
+from wasser_agent.centralized_qp import CentralizedSafetyFilter  # noqa: E402
+from wasser_agent.safety import LocalSafetyFilter  # noqa: E402
 from wasser_sim.reference import run_reference  # noqa: E402
 from wasser_sim.scenario import load_scenario  # noqa: E402
 

@@ -116,18 +116,18 @@ def test_filter_beats_raw_fixes():
     assert rmse_filter < 0.7 * rmse_fix
 
 
-def test_clamp_upper_after_long_predict():
+def test_covariance_above_c_max_is_reported_not_cut():
     c_min, c_max = 1e-4, 0.05
     est = _make([0, 0, 0], np.eye(3) * 1e-3, c_min=c_min, c_max=c_max)
-    assert not est.belief().clamped and est.n_clamped == 0
+    assert not est.belief().clamped and est.n_clamped == 0 and not est.above_c_max
     for _ in range(2000):
         est.predict(1.0, 0.2, 0.1)
     b = est.belief()
     lam = np.linalg.eigvalsh(b.cov)
-    assert np.all(lam >= c_min - 1e-12) and np.all(lam <= c_max + 1e-12)
-    assert b.clamped and est.clamped
-    assert np.max(np.linalg.eigvalsh(est.raw_cov)) > c_max   # filter stays honest
-    assert est.n_clamped > 0
+    assert lam[-1] > c_max                        # the margin keeps the real uncertainty
+    np.testing.assert_allclose(b.cov, est.raw_cov, rtol=0, atol=1e-15)
+    assert b.clamped and est.clamped and est.above_c_max
+    assert est.n_above_c_max > 0 and est.n_clamped >= est.n_above_c_max
     assert np.allclose(b.cov, b.cov.T)
 
 
@@ -136,14 +136,14 @@ def test_clamp_after_huge_R_and_tiny_R():
     est = _make([0, 0, 0], np.diag([0.1, 0.1, 0.1]), c_min=c_min, c_max=c_max)
     est.update([0.0, 0.0], np.eye(2) * 1e8)   # almost no information
     b = est.belief()
-    assert b.clamped
-    assert np.allclose(np.linalg.eigvalsh(b.cov), c_max)
+    assert b.clamped and est.above_c_max
+    np.testing.assert_allclose(b.cov, est.raw_cov, rtol=0, atol=1e-15)
     n = est.n_clamped
     for _ in range(50):
         est.update([0.0, 0.0], np.eye(2) * 1e-10)   # near-perfect fixes
     b = est.belief()
-    assert b.clamped and est.n_clamped > n
-    assert np.all(np.linalg.eigvalsh(b.cov) >= c_min - 1e-15)
+    assert b.clamped and est.n_clamped > n and not est.above_c_max
+    assert np.all(np.linalg.eigvalsh(b.cov) >= c_min - 1e-15)   # lifted: a larger margin
     assert np.min(np.linalg.eigvalsh(est.raw_cov)) < c_min
 
 

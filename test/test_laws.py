@@ -5,9 +5,14 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from wasser_agent.gaussian import w2
+from wasser_agent.packing import hex_packing_radius
 from wasser_agent.laws import (CONTROLLERS, TASKS, LawGains, circle_distances,
                                circle_positions, guarded_weights, nominal_control,
                                target_attraction)
+
+#: The paper's laws as written (the default 'spacing' law is tested below).
+PAPER = LawGains(law='paper')
 
 
 def random_cov(rng, n, scale=0.05):
@@ -49,7 +54,7 @@ def loop_law(controller, task, mi, Ci, mj, Cj, d_th, d_des, target, g):
 @pytest.mark.parametrize('task', TASKS)
 def test_against_loop(controller, task):
     rng = np.random.default_rng(10 * CONTROLLERS.index(controller) + TASKS.index(task))
-    g = LawGains(k_consensus=0.7, k_target=0.8, target_speed_cap=0.15)
+    g = LawGains(law='paper', k_consensus=0.7, k_target=0.8, target_speed_cap=0.15)
     for _ in range(50):
         K = int(rng.integers(0, 9))
         mi = rng.uniform(-1.5, 1.5, 2)
@@ -73,10 +78,10 @@ def test_equal_covariances_wasserstein_equals_distance():
     Cj = np.broadcast_to(C, (K, 2, 2))
     d_des = rng.uniform(0.3, 0.8, K)
     for task in ('rendezvous', 'formation', 'target'):
-        a = nominal_control('wasserstein', task, mi, C, mj, Cj, d_th=0.05, d_des=d_des,
-                            target=np.zeros(2))
-        b = nominal_control('distance', task, mi, C, mj, Cj, d_th=0.05, d_des=d_des,
-                            target=np.zeros(2))
+        a = nominal_control('wasserstein', task, mi, C, mj, Cj, gains=PAPER, d_th=0.05,
+                            d_des=d_des, target=np.zeros(2))
+        b = nominal_control('distance', task, mi, C, mj, Cj, gains=PAPER, d_th=0.05,
+                            d_des=d_des, target=np.zeros(2))
         assert np.array_equal(a.u, b.u)
         assert np.array_equal(a.distances, b.distances)
 
@@ -85,8 +90,8 @@ def test_wasserstein_distances_exceed_euclidean():
     rng = np.random.default_rng(2)
     mi, mj = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, (5, 2))
     Ci, Cj = random_cov(rng, 1)[0], random_cov(rng, 5)
-    a = nominal_control('wasserstein', 'rendezvous', mi, Ci, mj, Cj, d_th=0.0)
-    b = nominal_control('distance', 'rendezvous', mi, Ci, mj, Cj, d_th=0.0)
+    a = nominal_control('wasserstein', 'rendezvous', mi, Ci, mj, Cj, gains=PAPER, d_th=0.0)
+    b = nominal_control('distance', 'rendezvous', mi, Ci, mj, Cj, gains=PAPER, d_th=0.0)
     assert np.all(a.distances >= b.distances)
     assert np.all(a.weights <= b.weights)
 
@@ -114,13 +119,13 @@ def test_saturation_counted_by_nominal_control():
     for controller in ('distance', 'wasserstein'):
         C = np.zeros((2, 2)) if controller == 'wasserstein' else None
         Cj = np.zeros((3, 2, 2)) if controller == 'wasserstein' else None
-        res = nominal_control(controller, 'rendezvous', mi, C, mj, Cj, d_th=0.1)
+        res = nominal_control(controller, 'rendezvous', mi, C, mj, Cj, gains=PAPER, d_th=0.1)
         assert res.n_saturated == 2
         assert np.all(np.isfinite(res.u)) and np.all(res.weights > 0)
-        res = nominal_control(controller, 'formation', mi, C, mj, Cj, d_th=0.1,
+        res = nominal_control(controller, 'formation', mi, C, mj, Cj, gains=PAPER, d_th=0.1,
                               d_des=np.full(3, 0.5))
         assert res.n_saturated == 2 and np.all(np.isfinite(res.u))
-    res = nominal_control('gps', 'rendezvous', mi, None, mj, None, d_th=0.1)
+    res = nominal_control('gps', 'rendezvous', mi, None, mj, None, gains=PAPER, d_th=0.1)
     assert res.n_saturated == 0 and np.array_equal(res.weights, np.ones(3))
 
 
@@ -129,15 +134,15 @@ def test_no_neighbours_zero_consensus():
     for controller in CONTROLLERS:
         for task in ('rendezvous', 'formation'):
             res = nominal_control(controller, task, np.ones(2), np.eye(2) * 1e-3, empty,
-                                  emptyC, d_th=0.1, d_des=np.zeros(0))
+                                  emptyC, gains=PAPER, d_th=0.1, d_des=np.zeros(0))
             assert np.array_equal(res.u, np.zeros(2)) and res.n_saturated == 0
     res = nominal_control('wasserstein', 'target', np.ones(2), np.eye(2) * 1e-3, empty,
                           emptyC, d_th=0.1, target=np.array([1.0, 2.0]),
-                          gains=LawGains(k_target=0.05))
+                          gains=LawGains(law='paper', k_target=0.05))
     np.testing.assert_allclose(res.u, [0.0, 0.05])
 
 
-def all_controls(controller, m, C, adj, d_th, gains=LawGains()):
+def all_controls(controller, m, C, adj, d_th, gains=PAPER):
     u = np.zeros_like(m)
     for i in range(len(m)):
         nb = np.flatnonzero(adj[i])
@@ -168,7 +173,7 @@ def test_formation_circle_equilibrium():
         for i in range(n):
             nb = np.array([j for j in range(n) if j != i])
             res = nominal_control(controller, 'formation', p[i], zero[i], p[nb], zero[nb],
-                                  d_th=0.1, d_des=D[i, nb])
+                                  gains=PAPER, d_th=0.1, d_des=D[i, nb])
             np.testing.assert_allclose(res.u, 0.0, atol=1e-12)
 
 
@@ -183,13 +188,13 @@ def test_circle_distances():
 
 def test_formation_coincident_means_finite():
     res = nominal_control('distance', 'formation', np.zeros(2), None, np.zeros((1, 2)), None,
-                          d_th=0.1, d_des=np.array([0.5]))
+                          gains=PAPER, d_th=0.1, d_des=np.array([0.5]))
     assert np.all(np.isfinite(res.u))
 
 
 def test_target_term_points_at_target():
     rng = np.random.default_rng(4)
-    g = LawGains(k_target=2.0, target_speed_cap=0.1)
+    g = LawGains(law='paper', k_target=2.0, target_speed_cap=0.1)
     for _ in range(100):
         m, t = rng.uniform(-2, 2, (2, 2))
         a = target_attraction(m, t, g.k_target, g.target_speed_cap)
@@ -236,18 +241,162 @@ def test_euler_rendezvous_converges(controller):
 def test_bad_names_raise():
     with pytest.raises(ValueError, match='wasserstein, distance, gps'):
         nominal_control('euclid', 'rendezvous', np.zeros(2), None, np.zeros((0, 2)), None,
-                        d_th=0.1)
+                        gains=PAPER, d_th=0.1)
     with pytest.raises(ValueError, match='rendezvous, formation, target'):
         nominal_control('gps', 'flocking', np.zeros(2), None, np.zeros((0, 2)), None,
-                        d_th=0.1)
+                        gains=PAPER, d_th=0.1)
     with pytest.raises(ValueError):
         nominal_control('gps', 'formation', np.zeros(2), None, np.zeros((1, 2)), None,
-                        d_th=0.1)
+                        gains=PAPER, d_th=0.1)
     with pytest.raises(ValueError):
         nominal_control('gps', 'target', np.zeros(2), None, np.zeros((1, 2)), None,
-                        d_th=0.1)
+                        gains=PAPER, d_th=0.1)
     with pytest.raises(ValueError):
         nominal_control('wasserstein', 'rendezvous', np.zeros(2), None, np.zeros((1, 2)),
-                        None, d_th=0.1)
+                        None, gains=PAPER, d_th=0.1)
     with pytest.raises(ValueError):
-        LawGains(weight_floor=0.0)
+        LawGains(law='paper', weight_floor=0.0)
+
+
+# ----------------------------------------------------------------------------- 'spacing' law
+
+SPACING = LawGains(law='spacing', k_spacing=3.0, k_target=1.5, v_max=0.2)
+
+
+def loop_spacing(controller, task, mi, Ci, mj, Cj, spacing, slots, target, g):
+    """Eqs. (S1), (S3) and the target drift, one neighbour at a time (no contacts)."""
+    u = np.zeros(2)
+    K = len(mj)
+    for k in range(K):
+        diff = mi - mj[k]
+        e = math.hypot(*diff)
+        D = float(w2(mi, Ci, mj[k:k + 1], Cj[k:k + 1])[0]) if controller == 'wasserstein' else e
+        if task == 'formation':
+            u += ((mj[k] - slots[1][k]) - (mi - slots[0])) / K
+        elif D > spacing[k]:
+            u -= (D - spacing[k]) * diff / e
+    u *= g.k_spacing
+    if task == 'target':
+        u = u if math.hypot(*u) <= g.v_max else u * g.v_max / math.hypot(*u)
+        c = (mi + mj.sum(axis=0)) / (K + 1)
+        gap = math.hypot(*(target - c))
+        rest = 0.5 * hex_packing_radius(K + 1, float(np.mean(spacing))) if K else 0.0
+        if gap > rest:
+            drift = g.k_target * (gap - rest) * (target - c) / gap
+            n = math.hypot(*drift)
+            u = u + (drift if n <= g.v_max else drift * g.v_max / n)
+    n = math.hypot(*u)
+    return u if n <= g.v_max else u * g.v_max / n
+
+
+@pytest.mark.parametrize('controller', CONTROLLERS)
+@pytest.mark.parametrize('task', TASKS)
+def test_spacing_law_against_loop(controller, task):
+    rng = np.random.default_rng(100 + 10 * CONTROLLERS.index(controller) + TASKS.index(task))
+    n_capped = n_free = 0
+    for _ in range(60):
+        K = int(rng.integers(0, 7))
+        mi = rng.uniform(-0.6, 0.6, 2)
+        mj = mi + rng.uniform(-0.4, 0.4, (K, 2))
+        mj = mj[np.linalg.norm(mj - mi, axis=1) > 0.1]
+        K = len(mj)
+        Ci, Cj = random_cov(rng, 1)[0], random_cov(rng, K)
+        # Rest lengths below every pair distance: no neighbour touches, no rolling.
+        spacing = np.linalg.norm(mj - mi, axis=1) - rng.uniform(0.03, 0.1, K)
+        # Slots near the robots' current offsets, off by up to 0.01..0.3 m.
+        off = rng.uniform(0.01, 0.3)
+        slots = (mi + rng.uniform(-off, off, 2), mj + rng.uniform(-off, off, (K, 2)))
+        target = rng.uniform(-1.0, 1.0, 2)
+        res = nominal_control(controller, task, mi, Ci, mj, Cj, gains=SPACING, d_th=0.05,
+                              target=target, spacing=spacing, slots=slots)
+        ref = loop_spacing(controller, task, mi, Ci, mj, Cj, spacing, slots, target, SPACING)
+        np.testing.assert_allclose(res.u, ref, rtol=1e-9, atol=1e-12)
+        speed = math.hypot(*res.u)
+        assert speed <= SPACING.v_max + 1e-12
+        n_capped += speed > SPACING.v_max - 1e-9
+        n_free += 1e-6 < speed < SPACING.v_max - 1e-9
+    assert n_capped and n_free   # both regimes exercised
+
+
+def test_spacing_law_vanishes_at_and_inside_the_spacing():
+    """A team whose pairs are all within their rest length gets no pull at all."""
+    mi = np.zeros(2)
+    mj = np.array([[0.2, 0.0], [0.0, 0.15], [-0.1, -0.1]])
+    C = np.broadcast_to(np.eye(2) * 1e-4, (3, 2, 2))
+    spacing = np.linalg.norm(mj, axis=1) + np.array([0.0, 0.01, 0.05])
+    for controller in ('distance', 'gps'):
+        res = nominal_control(controller, 'rendezvous', mi, C[0], mj, C, gains=SPACING,
+                              d_th=0.15, spacing=spacing)
+        assert np.array_equal(res.u, np.zeros(2)) and np.all(res.weights == 0.0)
+    # One pair stretched by 5 cm: a pull of k * 5 cm toward that neighbour only.
+    spacing[0] -= 0.05
+    res = nominal_control('distance', 'rendezvous', mi, C[0], mj, C, gains=SPACING,
+                          d_th=0.15, spacing=spacing)
+    np.testing.assert_allclose(res.u, [SPACING.k_spacing * 0.05, 0.0], atol=1e-15)
+
+
+def test_spacing_law_wasserstein_pulls_where_distance_does_not():
+    """The Bures term makes W2 > ||m_i - m_j||: at one rest length only W2 is stretched."""
+    mi, mj = np.zeros(2), np.array([[0.3, 0.0]])
+    Ci, Cj = np.diag([1e-2, 1e-4]), np.diag([1e-4, 1e-2])[None]
+    a = nominal_control('wasserstein', 'rendezvous', mi, Ci, mj, Cj, gains=SPACING, d_th=0.1,
+                        spacing=0.3)
+    b = nominal_control('distance', 'rendezvous', mi, Ci, mj, Cj, gains=SPACING, d_th=0.1,
+                        spacing=0.3)
+    assert np.array_equal(b.u, np.zeros(2)) and a.u[0] > 1e-3
+
+
+def test_jammed_outlier_rolls_around_its_contacts():
+    """Eq. (S2): pulled straight into two touching neighbours, an outlier gets a sideways pull;
+    the same robot inside the packing radius, or with a free path, does not."""
+    s = 0.2
+    # Robot i far left of a packed cluster, touching two robots at +-30 degrees.
+    mi = np.array([-0.4, 0.0])
+    touch = mi + s * np.array([[np.cos(0.5), np.sin(0.5)], [np.cos(-0.5), np.sin(-0.5)]])
+    far = np.array([[0.3, 0.0], [0.4, 0.2], [0.4, -0.2], [0.6, 0.0]])
+    mj = np.vstack([touch, far])
+    spacing = np.full(len(mj), s)
+    res = nominal_control('distance', 'rendezvous', mi, None, mj, None, gains=SPACING,
+                          d_th=0.1, spacing=spacing)
+    pull = SPACING.k_spacing * -(spacing_weights_ref(mi, mj, spacing) @ (mi - mj))
+    assert pull[0] > 0 and abs(pull[1]) < 1e-12          # straight into the wedge
+    assert res.u[1] > 0.1 * SPACING.v_max                  # counter-clockwise detour
+    # No contacts: the plain pull.
+    res = nominal_control('distance', 'rendezvous', mi, None, far, None, gains=SPACING,
+                          d_th=0.1, spacing=np.full(len(far), s))
+    assert abs(res.u[1]) < 1e-12
+
+
+def spacing_weights_ref(mi, mj, spacing):
+    d = np.linalg.norm(mj - mi, axis=1)
+    return np.maximum(d - spacing, 0.0) / d
+
+
+def test_pulled_into_an_obstacle_the_robot_slides_around_it():
+    """Eq. (S4): the component into a touched obstacle becomes a tangential one."""
+    obstacles = np.array([[0.3, 0.0, 0.29]])
+    mi = np.zeros(2)
+    res = nominal_control('distance', 'target', mi, None, np.zeros((0, 2)), None, gains=SPACING,
+                          d_th=0.1, target=np.array([1.0, 0.01]), obstacles=obstacles)
+    assert res.u[0] <= 1e-12 and abs(res.u[1]) > 0.1      # slides, does not push
+    res = nominal_control('distance', 'target', mi, None, np.zeros((0, 2)), None, gains=SPACING,
+                          d_th=0.1, target=np.array([-1.0, 0.0]), obstacles=obstacles)
+    assert res.u[0] < -0.1 and abs(res.u[1]) < 1e-12     # away from it: unchanged
+
+
+def test_spacing_formation_reaches_the_shape_over_a_chain():
+    """Eq. (S3) is linear consensus on m_i - o_i: a path graph is enough (no rigidity)."""
+    n = 6
+    slots = circle_positions(n, 0.5)
+    rng = np.random.default_rng(3)
+    m = rng.uniform(-1, 1, (n, 2))
+    g = LawGains(law='spacing', k_spacing=2.0, v_max=10.0)
+    for _ in range(3000):
+        u = np.zeros((n, 2))
+        for i in range(n):
+            nb = [j for j in (i - 1, i + 1) if 0 <= j < n]
+            u[i] = nominal_control('distance', 'formation', m[i], None, m[nb], None, gains=g,
+                                   d_th=0.1, slots=(slots[i], slots[nb])).u
+        m = m + 0.02 * u
+    err = (m - m.mean(0)) - (slots - slots.mean(0))
+    assert np.abs(err).max() < 1e-6

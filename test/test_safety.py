@@ -12,8 +12,8 @@ import pytest
 from scipy.optimize import minimize
 from scipy.stats import norm
 
+from wasser_agent.centralized_qp import CentralizedSafetyFilter
 from wasser_agent.safety import (
-    CentralizedSafetyFilter,
     LocalSafetyFilter,
     SafetyParams,
     d_eff,
@@ -377,14 +377,11 @@ def test_obstacle_and_boundary_hold():
 
 
 def test_infeasible_scenes_fall_back_without_making_violations_worse():
-    """An infeasible QP falls back (never NaN, never u_nom) to the relaxed QP or braking.
-
-    Whatever the fallback applies, no already-violated barrier may get worse.
-    """
+    """An infeasible QP recovers (never NaN, never u_nom); no violated barrier gets worse."""
     p = PARAMS
     C = 1e-3 * np.eye(2)
     u_nom = np.array([0.3, 0.2])
-    fallbacks = ('relaxed_fallback', 'infeasible_fallback')
+    fallbacks = ('recovery',)
     # Inside an obstacle's margin while pressed against the left wall.
     filt = LocalSafetyFilter(2, 1, p)
     x_wall = p.bounds[0] + p.boundary_margin
@@ -398,12 +395,59 @@ def test_infeasible_scenes_fall_back_without_making_violations_worse():
                      np.tile(C, (2, 1, 1)))
     assert res.fallback and res.status in fallbacks
     assert abs(res.u[0]) <= 1e-6 and np.all(np.isfinite(res.u))
-    # Deep violation that the speed limit cannot recover from in one step: move away.
+    # Deep violation that the speed limit cannot recover from in one step: move away,
+    # at a strictly positive rate (never 'u = 0 and wait').
     res = filt.solve((0.0, 0.0), C, u_nom, obstacles=np.array([[0.05, 0.0, 1.5]]))
-    assert res.fallback and res.u[0] <= 1e-6
+    assert res.fallback and res.u[0] < -1e-3 and 0.0 < res.recovery_rate < 1.0
     # The filter recovers on the next, feasible scene.
     res = filt.solve((0.0, 0.0), C, u_nom)
     assert res.status == 'skipped' and np.array_equal(res.u, u_nom)
+
+
+def _max_recovery_rate(A, b):
+    """Largest t with A_v u >= t b_v (violated rows, b > 0) and A_r u >= b_r: an LP."""
+    from scipy.optimize import linprog
+    v = b > 0
+    # Variables (u_x, u_y, t); maximise t <=> minimise -t.
+    A_ub = np.vstack([np.column_stack((-A[v], b[v])),
+                      np.column_stack((-A[~v], np.zeros((~v).sum())))])
+    b_ub = np.concatenate((np.zeros(v.sum()), -b[~v]))
+    out = linprog([0, 0, -1], A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 2 + [(0, 1)])
+    assert out.status == 0
+    return out.x[2]
+
+
+def test_recovery_makes_every_violated_barrier_rise_at_the_largest_rate():
+    """Random scenes with violated collision barriers: the recovery's rate t is the LP optimum
+    (within the 2^-12 bisection), every violated row rises at >= t times its demand and every
+    other row keeps its full CBF condition."""
+    p = dataclasses.replace(PARAMS, enable_connectivity=False)
+    rng = np.random.default_rng(7)
+    normals, vbound = speed_polygon(p.v_max, p.n_speed_sides)
+    n_rec = n_pos = 0
+    for _ in range(300):
+        K = int(rng.integers(2, 6))
+        m_j = rng.uniform(-0.6, 0.6, (K, 2))
+        C_i, C_j = random_spd(rng, 1e-4, 4e-3), np.array([random_spd(rng, 1e-4, 4e-3)
+                                                          for _ in range(K)])
+        filt = LocalSafetyFilter(K, 0, p)
+        res = filt.solve((0.0, 0.0), C_i, rng.uniform(-1, 1, 2), m_j, C_j)
+        if res.status != 'recovery':
+            continue
+        n_rec += 1
+        dist = np.linalg.norm(m_j, axis=1)
+        a = -m_j / dist[:, None]
+        h = dist - np.array([ref_deff(p, C_i, C_j[k]) for k in range(K)])
+        A = np.vstack((a, -normals))
+        b = np.concatenate((-0.5 * p.gamma * h, np.full(len(normals), -vbound)))
+        t_star = _max_recovery_rate(A, b)
+        assert t_star - 2.0 ** -12 - 1e-9 <= res.recovery_rate <= t_star + 1e-9
+        Au = A @ res.u
+        v = b > 0
+        assert np.all(Au[v] >= res.recovery_rate * b[v] - 1e-9)
+        assert np.all(Au[~v] >= b[~v] - 1e-9)
+        n_pos += res.recovery_rate > 0
+    assert n_rec >= 30 and n_pos >= 0.5 * n_rec
 
 
 def test_speed_interval_keeps_the_unicycle_motion_safe():

@@ -91,3 +91,32 @@ def test_step_batched():
     # Straight line for omega = 0.
     out = unicycle_step(np.array([0.0, 0.0, 0.0]), 0.2, 0.0, 0.5)
     np.testing.assert_allclose(out, [0.1, 0.0, 0.0])
+
+
+def test_lookahead_point_moves_at_u_exactly():
+    """With l >= v_max / omega_max every |u| <= v_max is realized exactly by the point, and
+    one Euler step of eq. (1) moves it by dt u up to lookahead_step_error."""
+    from wasser_agent.barriers import lookahead_step_error
+    from wasser_agent.unicycle import lookahead_to_unicycle
+    rng = np.random.default_rng(3)
+    v_max, w_max, dt = 0.2, 3.6, 0.033
+    la = v_max / w_max
+    bound = lookahead_step_error(la, w_max, dt)
+    worst = 0.0
+    for _ in range(2000):
+        u = rng.normal(size=2)
+        u *= rng.uniform(0, v_max) / np.linalg.norm(u)
+        theta = rng.uniform(-np.pi, np.pi)
+        v, w, realized = lookahead_to_unicycle(u, theta, la, v_max, w_max)
+        np.testing.assert_allclose(realized, u, atol=1e-15)
+        assert abs(v) <= v_max and abs(w) <= w_max + 1e-12
+        pose = np.array([0.3, -0.2, theta])
+        nxt = unicycle_step(pose, v, w, dt)
+        point = lambda q: q[:2] + la * np.array([np.cos(q[2]), np.sin(q[2])])  # noqa: E731
+        err = np.linalg.norm(point(nxt) - point(pose) - dt * u)
+        assert err <= bound + 1e-15
+        worst = max(worst, err)
+    assert worst > 0.5 * bound   # the bound is tight, not vacuous
+    # A turn faster than omega_max is clipped: the realized velocity says so.
+    v, w, realized = lookahead_to_unicycle(np.array([0.0, 0.2]), 0.0, 0.02, v_max, w_max)
+    assert w == w_max and realized[1] == pytest.approx(0.02 * w_max)

@@ -10,6 +10,7 @@ the same numbers:
    (sorted by id): nominal law, CBF-QP, Remark 2 mapping, then the EKF predict
    with the command it returns.
 """
+import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from typing import List, NamedTuple, Optional, Sequence
@@ -17,12 +18,16 @@ from typing import List, NamedTuple, Optional, Sequence
 import numpy as np
 
 from wasser_agent.belief import BeliefEstimator
-from wasser_agent.laws import CONTROLLERS, TASKS, LawGains, circle_distances, nominal_control
+from wasser_agent.laws import (CONTROLLERS, LAWS, TASKS, LawGains, circle_distances,
+                               circle_positions, nominal_control)
+from wasser_agent.barriers import (kappa_eps, lambda_max_2x2, lookahead_step_error,
+                                   resolve_buffer)
 from wasser_agent.safety import LocalSafetyFilter, SafetyParams, SafetyResult
-from wasser_agent.unicycle import to_unicycle
+from wasser_agent.unicycle import MAPPINGS, lookahead_to_unicycle, to_unicycle
 
 BELIEF_MODES = ('ekf', 'raw')
-#: Nominal inputs are capped at this multiple of v_max before the QP (conditioning).
+#: The paper's law's nominal is capped at this multiple of v_max before the filter
+#: (its saturated weights give ~10 m/s; the 'spacing' law is capped at v_max itself).
 NOMINAL_CAP_FACTOR = 10.0
 
 
@@ -33,11 +38,14 @@ class AgentConfig:
     controller: str = 'wasserstein'     # wasserstein | distance | gps
     task: str = 'rendezvous'            # rendezvous | formation | target
     belief: str = 'ekf'                 # ekf: filtered beliefs; raw: the fix itself
+    law: str = 'spacing'                # spacing: weights vanish at the safe spacing; paper
     n_robots: int = 10                  # team size (circle formation slots)
     dt: float = 0.033                   # control period [s]
     d_th: float = 0.15                  # threshold distance, eqs. (3), (6), (7) [m]
     eps: float = 0.05                   # chance-constraint level, eq. (7)
-    safety_buffer: float = 0.03         # added to d_th in the CBF only [m]
+    safety_buffer: float = -1.0         # added to d_th in the CBF [m]; < 0: derived (eq. B1)
+    barrier_sigmas: float = 3.0         # std devs of belief jitter the derived buffer absorbs
+    spacing_slack: float = 0.0          # 'spacing' law rest length beyond the CBF margin [m]
     cbf_gain: float = 4.0               # alpha(h) = cbf_gain * h [1/s]
     sensing_range: float = 1.2          # R_s [m]
     connectivity: bool = True           # preserve the sensing graph's edges
@@ -51,11 +59,14 @@ class AgentConfig:
     max_neighbors: int = 16             # rows reserved in the local QP
     formation_radius: float = 0.5       # [m]
     target: Sequence[float] = (1.2, 0.6)   # [m]
-    k_consensus: float = 1.0
+    k_consensus: float = 1.0            # paper law gain
+    k_spacing: float = 2.0              # 'spacing' law spring gain [1/s]
     k_target: float = 1.0               # [1/s]
     target_speed_cap: float = 0.1       # [m/s]
     weight_floor: float = 1e-3          # [m]
     k_omega: float = 20.0               # Remark 2 gain [rad/m]
+    unicycle_mapping: str = 'lookahead'  # lookahead: control a point ahead; remark2: paper
+    lookahead: float = 0.01             # look-ahead distance l [m]
     v_max: float = 0.2                  # [m/s]
     omega_max: float = 3.6              # [rad/s]
     process_noise: float = 0.001        # EKF position process noise std per step [m]
@@ -69,30 +80,56 @@ class AgentConfig:
                              f"not {self.controller!r}")
         if self.task not in TASKS:
             raise ValueError(f"task must be one of {', '.join(TASKS)}, not {self.task!r}")
+        for name, valid in (('law', LAWS), ('unicycle_mapping', MAPPINGS)):
+            if getattr(self, name) not in valid:
+                raise ValueError(f"{name} must be one of {', '.join(valid)}, "
+                                 f"not {getattr(self, name)!r}")
         if self.belief not in BELIEF_MODES:
             raise ValueError(f"belief must be one of {', '.join(BELIEF_MODES)}, "
                              f"not {self.belief!r}")
         for name in ('n_robots', 'max_neighbors'):
             if getattr(self, name) < 1:
                 raise ValueError(f'{name} must be >= 1')
+        if not self.lookahead > 0.0:
+            raise ValueError(f'lookahead must be > 0, not {self.lookahead!r}')
 
     @classmethod
     def field_names(cls) -> List[str]:
         return [f.name for f in fields(cls)]
 
+    @property
+    def control_lookahead(self) -> float:
+        """Distance [m] of the controlled point ahead of the wheel axis (0: the centre)."""
+        return self.lookahead if self.unicycle_mapping == 'lookahead' else 0.0
+
+    @property
+    def buffer(self) -> float:
+        """CBF buffer on d_th [m]: ``safety_buffer``, or derived from the model (eq. B1)."""
+        return resolve_buffer(
+            self.safety_buffer, self.process_noise, self.cbf_gain, self.dt, self.barrier_sigmas,
+            lookahead_step_error(self.control_lookahead, self.omega_max, self.dt))
+
     def safety_params(self) -> SafetyParams:
+        """The filter's parameters, for the controlled points.
+
+        With a look-ahead ``l`` the barriers hold between points ``l`` ahead of
+        the robots, so every margin grows by what it takes for the robots
+        themselves: ``2 l`` between two robots, ``l`` to an obstacle or a wall.
+        """
+        la = self.control_lookahead
         return SafetyParams(
             # The buffer absorbs the per-step jitter of EKF means, which the
-            # continuous-time CBF analysis (m_dot = u) does not model.
-            d_th=self.d_th + self.safety_buffer, eps=self.eps, gamma=self.cbf_gain,
-            sensing_range=self.sensing_range,
-            connectivity_margin=self.connectivity_margin, bounds=tuple(self.arena),
-            boundary_margin=self.boundary_margin, v_max=self.v_max,
-            obstacle_d_th=self.obstacle_d_th, enable_connectivity=self.connectivity)
+            # mean dynamics m(k+1) = m(k) + dt u of the CBF rows do not model.
+            d_th=self.d_th + self.buffer + 2.0 * la, buffer=self.buffer, eps=self.eps,
+            gamma=self.cbf_gain, sensing_range=self.sensing_range,
+            connectivity_margin=self.connectivity_margin + 2.0 * la, bounds=tuple(self.arena),
+            boundary_margin=self.boundary_margin + la, v_max=self.v_max,
+            obstacle_d_th=self.obstacle_d_th + la, enable_connectivity=self.connectivity)
 
     def gains(self) -> LawGains:
         return LawGains(k_consensus=self.k_consensus, k_target=self.k_target,
-                        target_speed_cap=self.target_speed_cap, weight_floor=self.weight_floor)
+                        target_speed_cap=self.target_speed_cap, weight_floor=self.weight_floor,
+                        law=self.law, v_max=self.v_max, k_spacing=self.k_spacing)
 
 
 class OwnBelief(NamedTuple):
@@ -115,6 +152,7 @@ class NeighborBelief(NamedTuple):
     cov: np.ndarray           # (2, 2) [m^2]
     fix: np.ndarray           # (2,) [m]
     fix_cov: np.ndarray       # (2, 2) [m^2]
+    heading: float = 0.0      # [rad]: places the neighbour's look-ahead point
 
 
 class Decision(NamedTuple):
@@ -126,6 +164,12 @@ class Decision(NamedTuple):
     safety: SafetyResult
     n_saturated: int
     n_neighbors: int
+
+
+def _heading_vectors(headings) -> np.ndarray:
+    """Unit vectors (K, 2) along headings [rad]."""
+    th = np.asarray(headings, float)
+    return np.column_stack((np.cos(th), np.sin(th))).reshape(-1, 2)
 
 
 class AgentCore:
@@ -142,7 +186,8 @@ class AgentCore:
     def __init__(self, robot_id: int, config: AgentConfig):
         self.robot_id = int(robot_id)
         self.config = config
-        self.gains = config.gains()
+        self.gains = dataclasses.replace(config.gains(),
+                                         roll_sign=1.0 if self.robot_id % 2 == 0 else -1.0)
         self.estimator: Optional[BeliefEstimator] = None
         self.last_fix = None
         self.obstacles = np.asarray(config.obstacles, float).reshape(-1, 3)
@@ -151,6 +196,9 @@ class AgentCore:
         self._d_des = (circle_distances(config.n_robots, config.formation_radius)
                        if config.task == 'formation' else None)
         self._target = np.asarray(config.target, float)
+        self._slots = (circle_positions(config.n_robots, config.formation_radius)
+                       if config.task == 'formation' else None)
+        self._kappa = kappa_eps(config.eps)
 
     def on_fix(self, z, R, heading: float, heading_var: float) -> OwnBelief:
         """Fuse this step's fix (position z [m], covariance R [m^2], heading [rad]).
@@ -196,41 +244,52 @@ class AgentCore:
         c = self.config
         own = self.belief()
         k = len(neighbors)
+        la = c.control_lookahead
         if k:
             m_j = np.array([nb.mean for nb in neighbors], float)
             C_j = np.array([nb.cov for nb in neighbors], float)
+            ahead_j = la * _heading_vectors([nb.heading for nb in neighbors])
         else:
-            m_j, C_j = np.zeros((0, 2)), np.zeros((0, 2, 2))
+            m_j, C_j, ahead_j = np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2))
+        # Everything is decided for the controlled points, l ahead of the robots.
+        ahead_i = la * np.array((math.cos(own.heading), math.sin(own.heading)))
+        q_i, q_j = own.mean + ahead_i, m_j + ahead_j
         if c.controller == 'gps':
             # [24]: consensus on the raw fixes, taken as exact.
-            p_i = own.fix
-            p_j = (np.array([nb.fix for nb in neighbors], float) if k else np.zeros((0, 2)))
+            p_i = own.fix + ahead_i
+            p_j = (np.array([nb.fix for nb in neighbors], float) + ahead_j if k
+                   else np.zeros((0, 2)))
         else:
-            p_i, p_j = own.mean, m_j
+            p_i, p_j = q_i, q_j
         d_des = (self._d_des[self.robot_id, [nb.robot_id for nb in neighbors]]
                  if self._d_des is not None else None)
+        slots = None
+        if self._slots is not None:
+            slots = (self._slots[self.robot_id], self._slots[[nb.robot_id for nb in neighbors]])
         law = nominal_control(c.controller, c.task, p_i, own.cov, p_j, C_j, gains=self.gains,
-                              d_th=c.d_th, d_des=d_des, target=self._target)
+                              d_th=c.d_th, d_des=d_des, target=self._target,
+                              spacing=self._spacing(own.cov, C_j), slots=slots,
+                              obstacles=self._obstacle_margins(own.cov))
         if c.safety:
             # Preserve the edges that are inside the connectivity safe set; an edge
             # detected beyond R_s - margin cannot be pulled in without fighting the
             # collision constraints, so it is left free (it may be lost).
-            keep = (np.linalg.norm(m_j - own.mean, axis=1)
-                    <= c.sensing_range - c.connectivity_margin) if c.connectivity else None
-            m_s, C_s = m_j, C_j
+            reach = c.sensing_range - c.connectivity_margin - 2.0 * la
+            keep = np.linalg.norm(q_j - q_i, axis=1) <= reach if c.connectivity else None
+            q_s, C_s = q_j, C_j
             if keep_clear:
-                m_s = np.vstack([m_j, [nb.mean for nb in keep_clear]])
+                q_s = np.vstack([q_j, [nb.mean for nb in keep_clear]
+                                 + la * _heading_vectors([nb.heading for nb in keep_clear])])
                 C_s = np.concatenate([C_j, [nb.cov for nb in keep_clear]])
                 if keep is not None:
                     keep = np.concatenate([keep, np.zeros(len(keep_clear), bool)])
-            # Saturated 1/(W2 - d_th) weights give nominals of ~10 m/s, which OSQP
-            # solves poorly; capping at 10 v_max keeps it conditioned while keeping
-            # the direction that lets a blocked robot slide along a constraint (a
-            # cap at v_max left pairs of robots locked onto each other).
+            # The paper's saturated 1/(W2 - d_th) weights give nominals of ~10 m/s;
+            # capping at 10 v_max keeps the direction that lets a blocked robot slide
+            # along a constraint. The 'spacing' law is already capped at v_max.
             speed = float(np.hypot(*law.u))
             cap = NOMINAL_CAP_FACTOR * c.v_max
             u_in = law.u * (cap / speed) if speed > cap else law.u
-            res = self.filter.solve(own.mean, own.cov, u_in, m_s, C_s, keep,
+            res = self.filter.solve(q_i, own.cov, u_in, q_s, C_s, keep,
                                     self.obstacles if len(self.obstacles) else None)
         else:
             u = law.u
@@ -238,12 +297,58 @@ class AgentCore:
             if speed > c.v_max:
                 u = u * (c.v_max / speed)
             res = SafetyResult(np.asarray(u, float), law.u, 'disabled', False)
-        v, omega = to_unicycle(res.u, own.heading, c.k_omega, c.v_max, c.omega_max)
-        if c.safety and c.clip_speed:
-            # The unicycle moves along its heading only: clip v so that the realized
-            # velocity v (cos theta, sin theta) satisfies the same CBF rows as u.
-            lo, hi = self.filter.speed_interval((math.cos(own.heading), math.sin(own.heading)))
-            if lo <= hi:
-                v = min(max(v, lo), hi)
+        v, omega = self._to_unicycle(res.u, own.heading)
         self.estimator.predict(v, omega, c.dt)
         return Decision(float(v), float(omega), law.u, res, int(law.n_saturated), k)
+
+    def _to_unicycle(self, u, heading):
+        """Wheel commands whose realized motion satisfies the filter's rows (docs/safety.md).
+
+        Look-ahead: the point moves at ``u`` exactly unless the turn rate clips;
+        then the robot keeps turning at the limit and its forward speed is
+        clipped into the rows' interval (0 where none is admissible: the point
+        then only moves by ``l omega dt`` per step while the robot lines up).
+        Remark 2: the centre moves along the heading only,
+        so ``v`` is clipped into the rows' interval along the heading, and set to
+        0 (turning toward ``u``) where no speed along it is admissible.
+        """
+        c = self.config
+        e = np.array((math.cos(heading), math.sin(heading)))
+        if c.unicycle_mapping == 'lookahead':
+            v, omega, realized = lookahead_to_unicycle(u, heading, c.lookahead, c.v_max,
+                                                       c.omega_max)
+            if c.safety and c.clip_speed and not np.allclose(realized, u, rtol=0, atol=1e-12):
+                # The turn rate clipped: keep turning, and pick the forward speed
+                # that keeps the point's velocity v e + l omega e_perp within the rows.
+                turn = c.lookahead * omega * np.array((-e[1], e[0]))
+                lo, hi = self.filter.speed_interval(e, turn)
+                v = min(max(v, lo), hi) if lo <= hi else 0.0
+            return v, omega
+        v, omega = to_unicycle(u, heading, c.k_omega, c.v_max, c.omega_max)
+        if c.safety and c.clip_speed:
+            lo, hi = self.filter.speed_interval(e)
+            v = min(max(v, lo), hi) if lo <= hi else 0.0
+        return v, omega
+
+    def _obstacle_margins(self, C_i):
+        """Obstacles as circles of the radius the filter keeps the controlled point out of."""
+        if not len(self.obstacles):
+            return None
+        c = self.config
+        sig = math.sqrt(max(float(lambda_max_2x2(C_i)), 0.0))
+        out = self.obstacles.copy()
+        out[:, 2] += c.obstacle_d_th + c.control_lookahead + self._kappa * sig
+        return out
+
+    def _spacing(self, C_i, C_j):
+        """Rest lengths s_ij of the 'spacing' law [m]: the CBF's margin plus a slack.
+
+        The Wasserstein law knows the covariances, so its robots stop at the
+        margin d_eff (8) the filter enforces; the baselines stop at d_th.  Both
+        act on the controlled points, 2 l apart more than the robots need.
+        """
+        c = self.config
+        base = c.d_th + c.buffer + 2.0 * c.control_lookahead + c.spacing_slack
+        if c.controller != 'wasserstein' or not len(C_j):
+            return base
+        return base + self._kappa * np.sqrt(np.maximum(lambda_max_2x2(C_i + C_j), 0.0))

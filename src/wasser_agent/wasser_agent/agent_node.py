@@ -49,7 +49,13 @@ PARAMETER_DOCS = {
     'dt': 'control period [s]',
     'd_th': 'threshold distance d_th of eqs. (3), (6), (7) [m]',
     'eps': 'chance-constraint level of eq. (7)',
-    'safety_buffer': 'margin added to d_th in the CBF only, against estimation jitter [m]',
+    'law': "spacing: weights vanish at the safe spacing (default); paper: eqs. as written",
+    'safety_buffer': 'margin added to d_th in the CBF [m]; < 0: derived from the belief '
+                     'jitter (docs/safety.md eq. B1)',
+    'barrier_sigmas': 'standard deviations of belief jitter the derived buffer absorbs',
+    'spacing_slack': "rest length of the 'spacing' law beyond the CBF margin [m]",
+    'unicycle_mapping': 'lookahead: control a point l ahead of the wheel axis; remark2: paper',
+    'lookahead': 'distance l of the controlled point ahead of the wheel axis [m]',
     'cbf_gain': 'gain of alpha(h) = cbf_gain * h [1/s]',
     'sensing_range': 'range-sensor reach R_s [m]',
     'connectivity': 'preserve the sensing-graph edges with the CBF-QP',
@@ -63,7 +69,8 @@ PARAMETER_DOCS = {
     'max_neighbors': 'neighbour rows reserved in the local QP (closest kept beyond)',
     'formation_radius': 'circle formation radius [m]',
     'target': 'common target x, y [m] (task target)',
-    'k_consensus': 'gain on the consensus / formation sum',
+    'k_consensus': 'gain on the consensus / formation sum (paper law)',
+    'k_spacing': "spring gain of the 'spacing' law [1/s]",
     'k_target': 'target attraction gain [1/s]',
     'target_speed_cap': 'cap on the target attraction [m/s]',
     'weight_floor': 'floor of the weight denominator W2 - d_th [m]',
@@ -84,7 +91,7 @@ _POSITIVE = ('dt', 'd_th', 'cbf_gain', 'sensing_range', 'v_max', 'omega_max', 'k
 def _descriptor(name, default):
     desc = ParameterDescriptor(description=PARAMETER_DOCS.get(name, name))
     if isinstance(default, float) and not isinstance(default, bool):
-        low = 1e-9 if name in _POSITIVE else 0.0
+        low = 1e-9 if name in _POSITIVE else (-1.0 if name == 'safety_buffer' else 0.0)
         high = 0.4999 if name == 'eps' else 1e6
         desc.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
     elif isinstance(default, int) and not isinstance(default, bool):
@@ -380,11 +387,12 @@ class AgentNode(Node):
                 current = last[2] if last is not None and age <= self.stale_timeout else None
             if current is not None:
                 fresh.append(NeighborBelief(j, current.mean, current.cov, current.fix,
-                                            current.fix_cov))
+                                            current.fix_cov, current.heading))
             elif last is not None:
                 b = last[2]
                 silent.append(NeighborBelief(
-                    j, b.mean, inflate_for_age(b.cov, age, c.v_max, c.c_max), b.fix, b.fix_cov))
+                    j, b.mean, inflate_for_age(b.cov, age, c.v_max, c.c_max), b.fix, b.fix_cov,
+                    b.heading))
         return fresh, silent
 
     def _decide(self, step, det):
@@ -415,6 +423,9 @@ class AgentNode(Node):
         st.solver_status = r.status
         st.solve_time_us = float(r.solve_time_us)
         st.fallback = bool(r.fallback)
+        st.recovery = r.status == 'recovery'
+        st.recovery_rate = float(r.recovery_rate)
+        st.covariance_above_c_max = min(self.core.estimator.n_above_c_max, 2 ** 32 - 1)
         st.n_neighbors = d.n_neighbors
         st.weight_saturations = min(d.n_saturated, 65535)
         st.rejected_messages = self.rejected

@@ -13,9 +13,11 @@ untouched.
 Pure maths: no ROS import, no randomness.
 """
 
+import math
 from typing import NamedTuple
 
 from filterpy.kalman import ExtendedKalmanFilter
+
 import numpy as np
 
 from wasser_agent.unicycle import unicycle_step, wrap_angle
@@ -150,14 +152,14 @@ class Belief(NamedTuple):
     mean : ndarray, shape (2,)
         Mean position ``m_i`` [m].
     cov : ndarray, shape (2, 2)
-        Position covariance ``C_i`` [m^2], clamped to Assumption 1.
+        Position covariance ``C_i`` [m^2], lifted to Assumption 1's c_min, never cut.
     heading : float
         Heading estimate [rad] in (-pi, pi].
     heading_var : float
         Heading variance [rad^2].
     clamped : bool
-        True iff ``cov`` differs from the filter's covariance because an
-        eigenvalue fell outside ``[c_min, c_max]``.
+        True iff an eigenvalue of the filter's covariance lies outside
+        ``[c_min, c_max]`` (below: lifted in ``cov``; above: reported only).
     """
 
     mean: np.ndarray
@@ -191,19 +193,15 @@ class BeliefEstimator:
     The process noise ``Q = diag(pos^2, pos^2, heading^2)`` is added once per
     :meth:`predict` call, i.e. per step of eq. (1), independent of ``dt``.
 
-    Only the *exposed* covariance is clamped; the clamp is never written back
-    into the filter's ``P``. Clamping an eigenvalue down to ``c_max`` would
-    make the filter claim more certainty than it has (it would then
-    under-weight the next fixes and become inconsistent); clamping up to
-    ``c_min`` would inflate it for no estimation reason. The bound is a
-    contract with the controller (Assumption 1 keeps the Wasserstein weights
-    of eq. (6) bounded), not a fact about the robot's position, so the filter
-    keeps its honest covariance and the belief reports, via ``clamped`` and
-    :attr:`n_clamped`, whenever the two differ.
-
-    The exposed belief is recomputed after every :meth:`predict` and
-    :meth:`update`; :attr:`n_clamped` counts those filter steps after which
-    the clamp was active.
+    Assumption 1 bounds the covariance's eigenvalues to ``[c_min, c_max]``
+    (eq. (12)).  The exposed covariance never claims more certainty than the
+    filter has: an eigenvalue below ``c_min`` is lifted to it (a larger margin
+    d_eff, never a smaller one), and an eigenvalue above ``c_max`` is kept as
+    it is and *reported* (:attr:`above_c_max`, counted in
+    :attr:`n_above_c_max`), not cut: cutting it would shrink the chance margin
+    of eq. (8) below what the robot's real uncertainty needs.  The lift is
+    never written back into the filter's ``P``.  ``clamped`` is true whenever
+    the exposed covariance lies outside the bounds or was lifted.
     """
 
     def __init__(self, x0, P0, *, pos_noise_std, heading_noise_std, c_min, c_max):
@@ -224,6 +222,8 @@ class BeliefEstimator:
         self.c_min = float(c_min)
         self.c_max = float(c_max)
         self.n_clamped = 0
+        self.n_above_c_max = 0
+        self._above = False
         self.ekf = UnicycleEKF()
         self.ekf.x = x0.copy().reshape(3, 1)
         self.ekf.x[2, 0] = wrap_angle(self.ekf.x[2, 0])
@@ -319,11 +319,21 @@ class BeliefEstimator:
     # -- exposed belief ---------------------------------------------------
 
     def _refresh(self):
-        """Recompute the clamped position covariance after a filter step."""
-        self._cov, self._clamped = clamp_eigenvalues(
-            self.ekf.P[:2, :2], self.c_min, self.c_max)
-        if self._clamped:
-            self.n_clamped += 1
+        """Recompute the exposed position covariance after a filter step (class notes)."""
+        P = self.ekf.P
+        a, c = float(P[0, 0]), float(P[1, 1])
+        off = 0.5 * float(P[0, 1] + P[1, 0])
+        half = 0.5 * (a + c)
+        rad = math.hypot(0.5 * (a - c), off)
+        lam_min, lam_max = half - rad, half + rad
+        C = np.array(((a, off), (off, c)))
+        self._above = lam_max > self.c_max
+        if lam_min < self.c_min:
+            C, _ = clamp_eigenvalues(C, self.c_min, math.inf)
+        self._cov = C
+        self._clamped = self._above or lam_min < self.c_min
+        self.n_clamped += self._clamped
+        self.n_above_c_max += self._above
 
     @property
     def state(self):
@@ -342,13 +352,18 @@ class BeliefEstimator:
 
     @property
     def cov(self):
-        """ndarray, shape (2, 2): position covariance ``C_i`` [m^2], clamped (eq. (12))."""
+        """ndarray, shape (2, 2): position covariance ``C_i`` [m^2], lifted to c_min (eq. (12))."""
         return self._cov.copy()
 
     @property
     def raw_cov(self):
         """ndarray, shape (2, 2): the filter's unclamped position covariance [m^2]."""
         return self.ekf.P[:2, :2].copy()
+
+    @property
+    def above_c_max(self):
+        """bool: the exposed covariance exceeds c_max (reported, not cut)."""
+        return self._above
 
     @property
     def clamped(self):

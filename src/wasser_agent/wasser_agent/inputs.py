@@ -20,10 +20,11 @@ class CheckedBelief(NamedTuple):
     """A neighbour belief that passed :func:`check_belief`."""
 
     mean: np.ndarray       # (2,) [m]
-    cov: np.ndarray        # (2, 2) [m^2], clamped to Assumption 1
+    cov: np.ndarray        # (2, 2) [m^2], lifted to Assumption 1's c_min (never cut)
     fix: np.ndarray        # (2,) [m]
     fix_cov: np.ndarray    # (2, 2) [m^2]
     clamped: bool
+    heading: float         # [rad]
 
 
 def check_covariance(flat: Sequence[float], tol: float = 1e-9) -> Optional[str]:
@@ -52,7 +53,8 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
     """Validate a wasser_msgs/Belief received on robot ``topic_id``'s belief topic.
 
     Returns ``(checked, None)`` or ``(None, reason)``. A covariance outside
-    Assumption 1's bounds is clamped (and flagged), not rejected.
+    Assumption 1's bounds is flagged, not rejected: below c_min it is lifted,
+    above c_max it is kept (cutting it would shrink the margin d_eff).
     """
     rid = int(msg.robot_id)
     if rid == own_id:
@@ -66,14 +68,19 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
     values = (msg.x, msg.y, msg.fix_x, msg.fix_y)
     if not all(math.isfinite(v) for v in values):
         return None, 'non-finite mean'
+    if not math.isfinite(msg.heading):
+        return None, 'non-finite heading'
     reason = check_covariance(msg.covariance) or check_covariance(msg.fix_covariance)
     if reason:
         return None, reason
-    cov, clamped = clamp_eigenvalues(np.asarray(msg.covariance, float).reshape(2, 2),
-                                     c_min, c_max)
+    cov = np.asarray(msg.covariance, float).reshape(2, 2)
+    lam = np.linalg.eigvalsh(0.5 * (cov + cov.T))
+    clamped = bool(lam[0] < c_min or lam[-1] > c_max)
+    if lam[0] < c_min:
+        cov, _ = clamp_eigenvalues(cov, c_min, math.inf)
     fix_cov = np.asarray(msg.fix_covariance, float).reshape(2, 2)
     return CheckedBelief(np.array([msg.x, msg.y]), cov, np.array([msg.fix_x, msg.fix_y]),
-                         fix_cov, clamped), None
+                         fix_cov, clamped, float(msg.heading)), None
 
 
 def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[float],

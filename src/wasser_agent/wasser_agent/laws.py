@@ -17,25 +17,51 @@ and three tasks: ``'rendezvous'`` (Sec. IV-A), ``'formation'`` (Sec. IV-C,
 circle formation of Sec. V-B) and ``'target'`` (rendezvous plus attraction to
 a common target, Sec. V-C).
 
+Each controller comes in two forms (:data:`LAWS`):
+
+``'spacing'`` (default)
+    Weights that vanish at the safe spacing, eq. (S1) of ``docs/safety.md``:
+    ``u_i = -k sum_j max(D_ij - s_ij, 0) (m_i - m_j) / ||m_i - m_j||`` with
+    ``D_ij`` the controller's distance and ``s_ij`` the spacing the safety
+    filter enforces (d_eff of eq. (8) plus the CBF buffer for
+    ``'wasserstein'``, which knows the covariances; ``d_th`` plus the buffer
+    for the baselines, which do not).  The team stops where the filter lets it,
+    so the filter passes the nominal instead of fighting it.  Formation:
+    consensus on ``m_i - o_i`` with ``o_i`` the robot's slot (eq. S3).
+    A robot outside the team's packing radius whose pull is blocked by
+    touching neighbours rolls around them (eq. S2), so the packing does not
+    jam.  Target: the same springs plus a drift of the local centroid to the
+    target, ``k_target (target - c_i)``: the springs are internal forces, so
+    the packed team travels as one.  The sum is capped at ``v_max``.
+``'paper'``
+    The laws exactly as the paper writes them: ``1/(D_ij - d_th)`` weights of
+    eqs. (3), (6), (21), saturated at ``w_max``; the target pull capped at
+    ``target_speed_cap``.  Kept for the reproduction report.
+
 Every caller goes through :func:`nominal_control`; the output ``u`` (m/s) is
 the nominal input that the CBF-QP (11) then filters. Everything is vectorised
 over the ``K`` neighbours of one robot.
 """
+import math
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
 import numpy as np
 
 from .gaussian import w2
+from .packing import hex_packing_radius
+from .qp2 import solve_qp2
 
 __all__ = [
-    'CONTROLLERS', 'TASKS', 'LawGains', 'LawResult', 'guarded_weights',
+    'CONTROLLERS', 'TASKS', 'LAWS', 'LawGains', 'spacing_weights', 'LawResult',
+    'guarded_weights',
     'pair_distances', 'rendezvous_term', 'formation_term', 'target_attraction',
     'circle_distances', 'circle_positions', 'nominal_control',
 ]
 
 CONTROLLERS = ('wasserstein', 'distance', 'gps')
 TASKS = ('rendezvous', 'formation', 'target')
+LAWS = ('spacing', 'paper')
 
 #: Default smallest admissible weight denominator ``dist - d_th`` (m). Below it
 #: the weight saturates at ``1 / DEFAULT_WEIGHT_FLOOR = 1000`` 1/m.
@@ -65,6 +91,20 @@ class LawGains:
     distance_floor : float
         Lower bound (m) on the distance that divides ``m_i - m_j`` in
         eq. (20), so coincident means give a zero, not NaN, direction.
+    law : str
+        ``'spacing'`` (default) or ``'paper'``, see :data:`LAWS`.
+    v_max : float
+        Cap on the ``'spacing'`` law's output (m/s): the robots' speed limit, so
+        the safety filter keeps the nominal's direction and most of its size.
+    k_spacing : float
+        Spring gain of the ``'spacing'`` law (1/s), in place of ``k_consensus``.
+    contact_tolerance : float
+        ``'spacing'`` law: a neighbour within this much of its spacing touches (m).
+    outlier_factor : float
+        ``'spacing'`` law: a robot farther than this many packing radii from
+        its local centroid rolls around touching neighbours that block it (eq. S2).
+    roll_sign : float
+        ``'spacing'`` law: +1 rolls counter-clockwise, -1 clockwise (eq. S2).
     """
 
     k_consensus: float = 1.0
@@ -73,9 +113,18 @@ class LawGains:
     weight_floor: float = DEFAULT_WEIGHT_FLOOR
     w_max: Optional[float] = None
     distance_floor: float = 1e-6
+    law: str = 'spacing'
+    v_max: float = 0.2
+    k_spacing: float = 2.0
+    contact_tolerance: float = 0.02
+    outlier_factor: float = 1.1
+    roll_sign: float = 1.0
 
     def __post_init__(self):
-        for name in ('k_consensus', 'k_target', 'target_speed_cap'):
+        _check_name('law', self.law, LAWS)
+        if not self.v_max > 0.0:
+            raise ValueError(f'v_max must be > 0, got {self.v_max!r}')
+        for name in ('k_consensus', 'k_target', 'target_speed_cap', 'k_spacing'):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f'{name} must be >= 0, got {getattr(self, name)!r}')
         for name in ('weight_floor', 'distance_floor'):
@@ -144,6 +193,40 @@ def guarded_weights(dist, d_th, floor=DEFAULT_WEIGHT_FLOOR, w_max=None):
     saturated = denom < max(floor, 1.0 / w_max)
     weights = np.where(saturated, w_max, 1.0 / np.where(saturated, 1.0, denom))
     return weights, int(np.count_nonzero(saturated))
+
+
+def spacing_weights(dist, euclid, spacing, distance_floor=1e-6):
+    """Weights that vanish at the safe spacing, eq. (S1) of ``docs/safety.md``.
+
+    ``w_ij = max(D_ij - s_ij, 0) / ||m_i - m_j||``, so ``w_ij (m_j - m_i)`` is a
+    pull of magnitude ``D_ij - s_ij`` along the pair direction: a spring with
+    rest length ``s_ij`` that only attracts.  Unlike ``1/(D - d_th)`` it is
+    zero, not saturated, where the safety filter would have to cancel it.
+
+    Parameters
+    ----------
+    dist : array_like, shape (K,)
+        ``D_ij``: the controller's pair distance (m), ``W2`` or Euclidean.
+    euclid : array_like, shape (K,)
+        ``||m_i - m_j||`` (m).
+    spacing : float or array_like, shape (K,)
+        Rest lengths ``s_ij`` (m).
+    distance_floor : float, optional
+        Lower bound on ``||m_i - m_j||`` in the division (m).
+
+    Returns
+    -------
+    numpy.ndarray, shape (K,)
+        Weights (1/s per unit gain), >= 0.
+    """
+    stretch = np.maximum(np.asarray(dist, float) - np.asarray(spacing, float), 0.0)
+    return stretch / np.maximum(np.asarray(euclid, float), distance_floor)
+
+
+def _cap(u, speed_cap):
+    """Scale ``u`` down to magnitude ``speed_cap`` (m/s) if it is longer, keeping its direction."""
+    speed = float(np.hypot(u[0], u[1]))
+    return u * (speed_cap / speed) if speed > speed_cap else u
 
 
 def pair_distances(controller, m_i, C_i, m_j, C_j):
@@ -308,7 +391,7 @@ def _check_name(kind, value, valid):
 
 
 def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d_th,
-                    d_des=None, target=None):
+                    d_des=None, target=None, spacing=None, slots=None, obstacles=None):
     """Nominal input ``u_i`` of robot ``i`` for any controller and task.
 
     ========== ============== ====================================================
@@ -322,7 +405,10 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
     target     any            rendezvous term + :func:`target_attraction`
     ========== ============== ====================================================
 
-    The consensus/formation sum is multiplied by ``gains.k_consensus``.
+    That table is ``gains.law == 'paper'``; with ``'spacing'`` (the default)
+    the weights are :func:`spacing_weights` (formation: unit weights) and the
+    target is a pinned leader, see :data:`LAWS`.  The consensus/formation sum
+    is multiplied by ``gains.k_consensus``.
 
     Parameters
     ----------
@@ -346,6 +432,14 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
         Desired distances to the neighbours (m); required for ``'formation'``.
     target : array_like, shape (2,), optional
         Target position (m); required for ``'target'``.
+    spacing : float or array_like, shape (K,), optional
+        Rest lengths ``s_ij`` of the ``'spacing'`` law (m); default ``d_th``.
+    slots : tuple of array_like, shapes (2,) and (K, 2), optional
+        ``'spacing'`` formation: the offsets of this robot's and the neighbours'
+        slots from the formation's centre (m), e.g. :func:`circle_positions`.
+    obstacles : array_like, shape (K_o, 3), optional
+        ``'spacing'`` law: circles ``(x, y, margin)`` the safety filter keeps the
+        robot out of (m); the law slides around them (eq. S4).
 
     Returns
     -------
@@ -358,10 +452,15 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
     m_i = np.asarray(m_i, dtype=float)
     m_j = np.asarray(m_j, dtype=float).reshape(-1, 2)
     dist = pair_distances(controller, m_i, C_i, m_j, C_j)
+    if task == 'formation' and d_des is None and gains.law == 'paper':
+        raise ValueError("task 'formation' needs d_des")
+    if task == 'target' and target is None:
+        raise ValueError("task 'target' needs target")
+    if gains.law == 'spacing':
+        return _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots,
+                            obstacles)
 
     if task == 'formation':
-        if d_des is None:
-            raise ValueError("task 'formation' needs d_des")
         weights, n_sat = guarded_weights(dist, d_th, gains.weight_floor, gains.w_max)
         u = formation_term(m_i, m_j, dist, d_des, weights, gains.distance_floor)
     else:
@@ -373,7 +472,98 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
     u = gains.k_consensus * u
 
     if task == 'target':
-        if target is None:
-            raise ValueError("task 'target' needs target")
         u = u + target_attraction(m_i, target, gains.k_target, gains.target_speed_cap)
     return LawResult(u, weights, dist, n_sat)
+
+
+def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obstacles):
+    """The ``'spacing'`` laws (see :data:`LAWS` and docs/safety.md), capped at ``gains.v_max``."""
+    if spacing is None:
+        spacing = d_th
+    if task == 'formation':
+        if slots is None:
+            raise ValueError("the 'spacing' formation needs slots (own, neighbours)")
+        # Eq. (S3): consensus on m_i - o_i, the centre each robot's slot o_i implies.
+        # Linear consensus in the world frame: it reaches the shape up to a common
+        # translation over any connected graph, where the distance law (20) needs a
+        # rigid one (and the circle of a large team is not rigid within R_s).
+        o_i, o_j = (np.asarray(o, float) for o in slots)
+        weights = np.full(len(m_j), 1.0 / max(len(m_j), 1))
+        u = gains.k_spacing * (weights @ ((m_j - o_j) - (m_i - o_i)).reshape(-1, 2))
+        return LawResult(_cap(u, gains.v_max), weights, dist, 0)
+    euclid = np.linalg.norm(m_i - m_j, axis=-1)
+    weights = spacing_weights(dist, euclid, spacing, gains.distance_floor)
+    u = gains.k_spacing * rendezvous_term(m_i, m_j, weights)
+    if len(m_j):
+        u = _roll_if_jammed(u, m_i, m_j, dist - np.asarray(spacing, float), spacing, gains)
+    if task == 'target':
+        # The team's drift toward the target: every robot moves its local
+        # centroid there, so the springs (internal, summing to zero) keep the
+        # team packed while it travels as one.  It stops within half a packing
+        # radius, so a target near a wall does not press the team into it.
+        centroid = (m_i + m_j.sum(axis=0)) / (len(m_j) + 1)
+        to_target = np.asarray(target, float) - centroid
+        gap = math.hypot(*to_target)
+        rest = (0.5 * hex_packing_radius(len(m_j) + 1, float(np.mean(spacing)))
+                if len(m_j) else 0.0)
+        drift = (gains.k_target * (gap - rest) / gap) * to_target if gap > rest else 0.0 * u
+        u = _cap(u, gains.v_max) + _cap(drift, gains.v_max)
+    if obstacles is not None and len(obstacles):
+        u = _skirt_obstacles(u, m_i, np.asarray(obstacles, float).reshape(-1, 3), gains)
+    return LawResult(_cap(u, gains.v_max), weights, dist, 0)
+
+
+def _skirt_obstacles(u, m_i, obstacles, gains):
+    """Eq. (S4): a robot pulled into an obstacle it touches slides around it instead.
+
+    ``obstacles`` are circles ``(x, y, r)`` whose radius is the margin the safety
+    filter keeps.  Within ``contact_tolerance`` of one, the component of ``u``
+    into it is replaced by a tangential one of the same size (toward the side
+    ``u`` already leans to; counter-clockwise when head on): the filter alone
+    would stop a robot pulled straight at an obstacle for good.
+    """
+    for x, y, r in obstacles:
+        out = m_i - (x, y)
+        d = math.hypot(*out)
+        if d <= 0.0 or d - r > gains.contact_tolerance:
+            continue
+        n = out / d
+        inward = -float(u @ n)
+        if inward <= 0.0:
+            continue
+        t = np.array((-n[1], n[0]))
+        side = float(u @ t)
+        if abs(side) < 1e-9 * max(1.0, inward):
+            side = 1.0
+        u = u + inward * n + math.copysign(inward, side) * t
+    return u
+
+
+def _roll_if_jammed(u, m_i, m_j, stretch, spacing, gains):
+    """Eq. (S2): an outlying robot whose pull is blocked by touching neighbours rolls around them.
+
+    A packing jams: a robot outside the team's packing radius can be pulled
+    straight into two touching neighbours and stay there.  When its distance
+    to the local centroid exceeds ``outlier_factor`` times the hexagonal
+    packing radius of the robots it sees, and less than half of its pull
+    survives the touching neighbours (the projection of ``u`` on the cone
+    ``{v : v . (m_k - m_i) <= 0}`` of the neighbours within
+    ``contact_tolerance`` of their spacing), a sideways term of the pull's size
+    is added, counter-clockwise for ``roll_sign`` +1 (even robot ids) and
+    clockwise for -1 (odd ids): the robot slides around the team until it
+    finds a gap.  Alternating senses matter: robots all rolling one way around
+    a shared neighbour chase each other for ever.
+    """
+    centroid = (m_i + m_j.sum(axis=0)) / (len(m_j) + 1)
+    radius = hex_packing_radius(len(m_j) + 1, float(np.mean(spacing)))
+    if math.hypot(*(centroid - m_i)) <= gains.outlier_factor * radius:
+        return u
+    contact = stretch <= gains.contact_tolerance
+    if not contact.any():
+        return u
+    dirs = m_j[contact] - m_i
+    dirs = dirs / np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-12)[:, None]
+    free = solve_qp2(-dirs, np.zeros(len(dirs)), u).u
+    if math.hypot(*free) < 0.5 * math.hypot(*u):
+        u = u + gains.roll_sign * np.array((-u[1], u[0]))
+    return u

@@ -3,10 +3,15 @@
 The laws in :mod:`wasser_agent.laws` output a planar velocity ``u`` for a
 single integrator; the robots are unicycles (Robotarium GRITSbots).
 """
+import math
+
 import numpy as np
 
-__all__ = ['GRITSBOT_V_MAX', 'GRITSBOT_OMEGA_MAX', 'wrap_angle', 'to_unicycle',
-           'unicycle_step']
+__all__ = ['GRITSBOT_V_MAX', 'GRITSBOT_OMEGA_MAX', 'MAPPINGS', 'wrap_angle', 'to_unicycle',
+           'lookahead_to_unicycle', 'unicycle_step']
+
+#: Planar-velocity-to-unicycle mappings: ``'lookahead'`` (default) and the paper's ``'remark2'``.
+MAPPINGS = ('lookahead', 'remark2')
 
 #: GRITSbot linear speed limit (m/s).
 GRITSBOT_V_MAX = 0.2
@@ -59,6 +64,44 @@ def to_unicycle(u, theta, k_omega, v_max=GRITSBOT_V_MAX, omega_max=GRITSBOT_OMEG
     v = np.clip(u[..., 0] * c + u[..., 1] * s, -v_max, v_max)
     omega = np.clip(k_omega * (-u[..., 0] * s + u[..., 1] * c), -omega_max, omega_max)
     return _out(v), _out(omega)
+
+
+def lookahead_to_unicycle(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
+                          omega_max=GRITSBOT_OMEGA_MAX):
+    """Unicycle commands that move the look-ahead point at velocity ``u``.
+
+    The point ``p = (x, y) + l (cos theta, sin theta)`` ahead of the wheel axis
+    moves at ``dp/dt = v e + l omega e_perp`` (a near-identity diffeomorphism,
+    as the Robotarium's ``si_to_uni``), so ``v = u . e`` and
+    ``omega = (u . e_perp) / l`` realize ``u`` exactly, as long as neither limit
+    clips.  With ``l >= v_max / omega_max`` no ``|u| <= v_max`` is clipped.
+
+    Parameters
+    ----------
+    u : array_like, shape (2,)
+        Desired velocity of the look-ahead point (m/s).
+    theta : float
+        Heading (rad).
+    lookahead : float
+        ``l`` (m), > 0.
+    v_max, omega_max : float, optional
+        Limits (m/s, rad/s).
+
+    Returns
+    -------
+    v : float
+        Linear velocity (m/s).
+    omega : float
+        Angular velocity (rad/s).
+    realized : numpy.ndarray, shape (2,)
+        The point's velocity these commands give (m/s): ``u`` unless a limit clipped.
+    """
+    c, s = math.cos(theta), math.sin(theta)
+    ux, uy = float(u[0]), float(u[1])
+    v = min(max(ux * c + uy * s, -v_max), v_max)
+    omega = min(max((uy * c - ux * s) / lookahead, -omega_max), omega_max)
+    lw = lookahead * omega
+    return v, omega, np.array((v * c - lw * s, v * s + lw * c))
 
 
 def unicycle_step(pose, v, omega, dt):

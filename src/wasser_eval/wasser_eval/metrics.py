@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from wasser_agent.packing import hex_packing_radius  # noqa: F401  (re-exported)
+
 
 def _positions(P):
     P = np.asarray(P, dtype=float)

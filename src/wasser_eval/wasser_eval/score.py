@@ -2,15 +2,27 @@
 
 A bag recorded by the ROS system and a reference trajectory of the same scenario
 and seed go through the same :func:`score_run`, so they score the same.
+
+Success criteria (``converged``), all on the true positions at the end of the run
+and all in units of the spacing the CBF enforced then (:func:`enforced_spacing`, s):
+
+* rendezvous: one component, and every robot within ``PACKING_SLACK`` times the
+  radius of the tightest hexagonal packing of N robots s apart
+  (:func:`wasser_eval.metrics.hex_packing_radius`) of the centroid;
+* formation: one component, and the RMS over all pairs of the error of the pair
+  distance to the circle's chord within :func:`formation_error_bound`;
+* target: the rendezvous criterion, and the centroid within :func:`target_radius`
+  of the target.
 """
 import math
 from typing import Dict
 
 import numpy as np
 
+from wasser_agent.barriers import (kappa_eps, lambda_max_2x2, lookahead_step_error,
+                                   resolve_buffer)
 from wasser_agent.gaussian import bures_sq
 from wasser_agent.laws import circle_distances
-from wasser_agent.safety import kappa_eps, lambda_max_2x2
 from wasser_eval import metrics as M
 from wasser_eval.run_data import RunData, from_bag, from_trajectory, optional_float
 
@@ -22,16 +34,144 @@ SCORE_KEYS = (
     'lambda2_final', 'min_pair_distance', 'collisions', 'chance_violation_rate',
     'qp_fallbacks', 'converged', 'settling_time_s', 'convergence_rate',
     'convergence_rate_bound', 'bures_to_distance_ratio', 'target_time_s', 'd_eff_max',
-    'max_distance_to_centroid_final', 'partial')
+    'max_distance_to_centroid_final', 'partial',
+    # Task-aware success criteria (see the module docstring): distances [m] and the
+    # chance violation rate against the threshold the CBF enforces.
+    'enforced_spacing', 'packing_radius', 'formation_rms_error_final',
+    'formation_error_bound', 'target_radius', 'chance_violation_rate_enforced',
+    # Steps on which a robot's filter had to recover a negative barrier, per robot-step.
+    'recovery_fraction')
+
+#: A rendezvous has converged when every robot is within this many hexagonal packing
+#: radii of the centroid. The ideal lattice is the tightest the filter allows; the slack
+#: leaves a quarter for packing defects and true positions off their beliefs, while a
+#: team that never moved (over 2.2 radii even when it fills the arena) or split is far out.
+PACKING_SLACK = 1.25
+#: Slot tolerance of a formation, as a fraction of the enforced threshold: every robot
+#: within an eighth of it of its slot puts no pair distance off by more than a quarter.
+FORMATION_TOLERANCE = 0.25
+
+
+def enforced_threshold(scenario: dict) -> float:
+    """Physical threshold the CBF enforces between robots [m]: ``d_th`` of eq. (7) plus the buffer.
+
+    The one place that says how the filter's threshold follows from the scenario:
+    the buffer is the scenario's ``safety_buffer`` or, when negative, the one
+    derived from the model (docs/safety.md, eq. B1), as the agents resolve it.
+    Scenarios recorded before those fields existed get the defaults of then.
+    """
+    return float(scenario['d_th']) + _buffer(scenario)
+
+
+def _buffer(s: dict) -> float:
+    look = _lookahead(s)
+    dt = float(s['dt'])
+    return resolve_buffer(float(s.get('safety_buffer', 0.0)), float(s['process_noise']),
+                          float(s['cbf_gain']), dt, float(s.get('barrier_sigmas', 3.0)),
+                          lookahead_step_error(look, float(s['omega_max']), dt))
+
+
+def _lookahead(s: dict) -> float:
+    """Look-ahead distance of the controlled points [m] (0 for the paper's mapping)."""
+    return float(s.get('lookahead', 0.0)) if s.get('unicycle_mapping') == 'lookahead' else 0.0
+
+
+def _margin(scenario: dict, covs: np.ndarray) -> float:
+    """Eq. (8) on the enforced threshold with the largest finite covariance of ``covs``."""
+    covs = np.asarray(covs, float)
+    finite = covs[np.isfinite(covs).all(axis=(-1, -2))]
+    lam = float(lambda_max_2x2(finite).max()) if finite.size else 0.0
+    # lambda_max(C_i + C_j) <= lambda_max(C_i) + lambda_max(C_j) <= 2 max lambda_max.
+    return enforced_threshold(scenario) + kappa_eps(scenario['eps']) * math.sqrt(
+        2.0 * max(lam, 0.0))
 
 
 def largest_margin(scenario: dict, covs: np.ndarray) -> float:
     """Largest margin the CBF enforced over the run [m]: d_eff (8) plus the safety buffer."""
-    finite = covs[np.isfinite(covs).all(axis=(-1, -2))]
-    lam = lambda_max_2x2(finite).max() if finite.size else 0.0
-    # lambda_max(C_i + C_j) <= lambda_max(C_i) + lambda_max(C_j) <= 2 max lambda_max.
-    return (scenario['d_th'] + scenario.get('safety_buffer', 0.0)
-            + kappa_eps(scenario['eps']) * math.sqrt(2.0 * max(lam, 0.0)))
+    return _margin(scenario, covs)
+
+
+def enforced_spacing(scenario: dict, covs_final: np.ndarray) -> float:
+    """Spacing the CBF enforced between the robots at the end of the run [m].
+
+    Eq. (8) on the final step's covariances: ``d_th + buffer + kappa_eps
+    sqrt(2 max_i lambda_max(C_i))`` over the robots whose final covariance is finite
+    (an upper bound on every pair's ``d_eff``, as ``lambda_max(C_i + C_j) <=
+    2 max lambda_max``), plus ``2 l`` when the filter acts on points ``l`` ahead of
+    the robots (docs/safety.md). A team packed by consensus under the filter sits
+    about this far apart.
+
+    Parameters
+    ----------
+    scenario : dict
+        The run's scenario fields (``d_th``, ``safety_buffer``, ``eps``).
+    covs_final : array_like, shape (N, 2, 2)
+        Belief covariances of the final step [m^2]; NaN where none was recorded.
+
+    Returns
+    -------
+    float
+        Spacing [m].
+    """
+    return _margin(scenario, covs_final) + 2.0 * _lookahead(scenario)
+
+
+def formation_error_bound(scenario: dict, covs_final: np.ndarray) -> float:
+    """Largest RMS pair-distance error of a converged formation [m].
+
+    The formation law (20) drives the belief means onto the circle; the true
+    positions then miss their slots by the law's residual and by the estimation
+    error. The bound allows for each:
+
+    ``FORMATION_TOLERANCE * (d_th + buffer) + kappa_eps sqrt(2 max_i lambda_max(C_i))``
+
+    The first term is the slot tolerance: every robot within an eighth of the
+    enforced threshold of its slot changes no pair distance by more than a quarter
+    of it, so no pair comes near the threshold and no robot near a neighbour's slot.
+    The second is the noise part of eq. (8) on the final covariances
+    (:func:`enforced_spacing` minus :func:`enforced_threshold`): the error of a pair
+    distance ``n^T (e_i - e_j)`` has a variance of at most ``lambda_max(C_i + C_j)``,
+    and stays within ``kappa_eps`` standard deviations with probability ``1 - eps``.
+
+    Parameters
+    ----------
+    scenario : dict
+        The run's scenario fields (``d_th``, ``safety_buffer``, ``eps``).
+    covs_final : array_like, shape (N, 2, 2)
+        Belief covariances of the final step [m^2]; NaN where none was recorded.
+
+    Returns
+    -------
+    float
+        Bound [m] on :func:`formation_rms_error`.
+    """
+    threshold = enforced_threshold(scenario)
+    return FORMATION_TOLERANCE * threshold + _margin(scenario, covs_final) - threshold
+
+
+def target_radius(n: int, spacing: float) -> float:
+    """How close the team's centroid must come to the target [m].
+
+    The radius of the team's footprint when packed: the hexagonal packing radius of
+    ``n`` robots ``spacing`` apart plus the half spacing each robot occupies. The
+    centroid of a packed team within it of the target means the target lies under
+    the team; a single robot must come within half a spacing.
+    """
+    return M.hex_packing_radius(n, spacing) + 0.5 * spacing
+
+
+def formation_rms_error(P: np.ndarray, d_des: np.ndarray) -> float:
+    """RMS over all unordered pairs of ``||p_i - p_j|| - d_ij^des`` [m], for one step.
+
+    Unlike V_F (Sec. V-B, :func:`wasser_eval.metrics.formation_error`) it counts every
+    pair, so a formation cannot look good by splitting out of sensing range.
+    """
+    n = P.shape[-2]
+    if n < 2:
+        return 0.0
+    iu, ju = np.triu_indices(n, 1)
+    err = M.pairwise_distances(P)[..., iu, ju] - np.asarray(d_des, float)[iu, ju]
+    return float(np.sqrt(np.mean(err ** 2)))
 
 
 def bures_to_distance_ratio(means: np.ndarray, covs: np.ndarray, R_s: float) -> float:
@@ -62,11 +202,17 @@ def score_run(run: RunData) -> Dict[str, object]:
     comps = M.n_components(M.adjacency(P, R_s))
     lam2 = M.algebraic_connectivity(P, R_s)
     d_eff = largest_margin(s, run.covs)
+    spacing = enforced_spacing(s, run.covs[-1])
+    packing = M.hex_packing_radius(n, spacing)
     spread = float(np.linalg.norm(P[-1] - P[-1].mean(0), axis=1).max())
+    together = bool(comps[-1] == 1 and spread <= PACKING_SLACK * packing)
+    formation_rms = formation_bound = None
     if s['task'] == 'formation':
         d_des = circle_distances(n, s['formation_radius'])
         error = M.formation_error(P, d_des, R_s)
         formation_final = float(error[-1])
+        formation_rms = formation_rms_error(P[-1], d_des)
+        formation_bound = formation_error_bound(s, run.covs[-1])
     else:
         error = M.disagreement_v(P)
         formation_final = None
@@ -77,11 +223,12 @@ def score_run(run: RunData) -> Dict[str, object]:
                                  s.get('k_consensus', 1.0)).rate
     except ValueError:
         bound = float('nan')
-    target_time = None
+    target_time = radius = None
     if s['task'] == 'target':
         target = np.asarray(s.get('target') or (1.2, 0.6), float)
+        radius = target_radius(n, spacing)
         centroid_dist = np.linalg.norm(P.mean(axis=1) - target, axis=1)
-        reached = np.flatnonzero(centroid_dist <= s['formation_radius'])
+        reached = np.flatnonzero(centroid_dist <= radius)
         target_time = float(reached[0] * dt) if reached.size else None
     out = {
         'task': s['task'], 'controller': s['controller'], 'n_robots': n,
@@ -106,14 +253,22 @@ def score_run(run: RunData) -> Dict[str, object]:
         'd_eff_max': d_eff,
         'max_distance_to_centroid_final': spread,
         'partial': bool(run.partial),
+        'enforced_spacing': spacing,
+        'packing_radius': packing,
+        'formation_rms_error_final': formation_rms,
+        'formation_error_bound': formation_bound,
+        'target_radius': radius,
+        'chance_violation_rate_enforced': optional_float(
+            M.chance_violation_rate(P, R_s, enforced_threshold(s))),
+        'recovery_fraction': float(run.fallback.mean()) if run.fallback.size else 0.0,
     }
-    # Theorem 1 (ii): a d_eff-safe consensus set, i.e. every robot within sqrt(N) d_eff
-    # of the centroid and the team in one piece; a formation within 10% of its V_F scale.
     if s['task'] == 'formation':
-        scale = float(np.sum(circle_distances(n, s['formation_radius'])))
-        out['converged'] = bool(formation_final <= 0.1 * scale and comps[-1] == 1)
+        out['converged'] = bool(comps[-1] == 1 and formation_rms <= formation_bound)
+    elif s['task'] == 'target':
+        at_target = bool(np.linalg.norm(P[-1].mean(0) - target) <= radius)
+        out['converged'] = together and at_target
     else:
-        out['converged'] = bool(spread <= math.sqrt(n) * d_eff and comps[-1] == 1)
+        out['converged'] = together
     return out
 
 

@@ -18,9 +18,12 @@ uint16 active_boundary
 uint16 active_speed
 
 float64 min_barrier           # smallest barrier value h over all enforced constraints [m]
-string solver_status          # "skipped" (nominal already safe), "solved", or a failure status
+string solver_status          # "skipped" (nominal already safe), "solved" (exact QP), "recovery"
 float64 solve_time_us         # wall time of the QP solve [us]
-bool fallback                 # true when the safe fallback (braking) replaced the QP solution
+bool fallback                 # true when the CBF condition could not be met (recovery, bad input)
+bool recovery                 # true on a recovery step (a barrier was negative; docs/safety.md)
+float64 recovery_rate         # t in [0, 1]: violated barriers rise at t times their demanded rate
+uint32 covariance_above_c_max # filter steps whose covariance exceeded Assumption 1's c_max
 
 uint16 n_neighbors            # neighbours used this step
 uint16 weight_saturations     # consensus weights saturated by the 1/(W2 - d_th) guard this step

@@ -22,8 +22,9 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 from wasser_agent.agent_core import BELIEF_MODES, AgentConfig
-from wasser_agent.laws import CONTROLLERS, TASKS
+from wasser_agent.laws import CONTROLLERS, LAWS, TASKS
 from wasser_agent.safety import kappa_eps
+from wasser_agent.unicycle import MAPPINGS
 
 
 class ScenarioError(ValueError):
@@ -54,6 +55,7 @@ class Scenario:
     controller: str = 'wasserstein'     # wasserstein | distance | gps
     task: str = 'rendezvous'            # rendezvous | formation | target
     belief: str = 'ekf'                 # ekf: filtered beliefs; raw: the fix itself (paper)
+    law: str = 'spacing'                # spacing: weights vanish at the safe spacing; paper
     formation_radius: float = 0.5       # circle formation radius [m]
     target: Optional[Sequence[float]] = None   # common target [m]; default (1.2, 0.6)
     obstacles: List[List[float]] = field(default_factory=list)  # [[x, y, r], ...] [m]
@@ -69,7 +71,9 @@ class Scenario:
     sensing_range: float = 1.2          # R_s [m]
     d_th: float = 0.15                  # threshold distance of eqs. (3), (6), (7) [m]
     eps: float = 0.05                   # chance-constraint level of eq. (7)
-    safety_buffer: float = 0.03         # margin added to d_th in the CBF only [m]
+    safety_buffer: float = -1.0         # margin added to d_th in the CBF [m]; < 0: derived
+    barrier_sigmas: float = 3.0         # belief-jitter std devs the derived buffer absorbs
+    spacing_slack: float = 0.0          # 'spacing' law rest length beyond the CBF margin [m]
     cbf_gain: float = 4.0               # alpha(h) = cbf_gain * h [1/s]
     connectivity: bool = True           # enforce connectivity preservation
     connectivity_margin: float = 0.05   # keep ||m_i - m_j|| <= R_s - margin [m]
@@ -79,11 +83,14 @@ class Scenario:
     clip_speed: bool = True             # clip v so the unicycle's motion meets the CBF rows
     collision_distance: float = 0.11    # true distance counted as a collision [m]
     # control gains
-    k_consensus: float = 1.0            # gain on the consensus / formation sum
+    k_consensus: float = 1.0            # gain on the consensus / formation sum (paper law)
+    k_spacing: float = 2.0              # spring gain of the 'spacing' law [1/s]
     k_target: float = 1.0               # target attraction gain [1/s]
     target_speed_cap: float = 0.1       # cap on the target attraction [m/s]
     weight_floor: float = 1e-3          # denominator floor of 1/(W2 - d_th) [m]
     k_omega: float = 20.0               # Remark 2 heading gain [rad/m]
+    unicycle_mapping: str = 'lookahead'  # lookahead: control a point ahead; remark2: paper
+    lookahead: float = 0.01             # look-ahead distance l of the controlled point [m]
     # robot limits (Robotarium GRITSbot)
     v_max: float = 0.2                  # [m/s]
     omega_max: float = 3.6              # [rad/s]
@@ -137,6 +144,11 @@ def _validate(s: Scenario):
     need('controller', s.controller in CONTROLLERS,
          f'must be one of {", ".join(CONTROLLERS)}, not {s.controller!r}')
     need('task', s.task in TASKS, f'must be one of {", ".join(TASKS)}, not {s.task!r}')
+    need('law', s.law in LAWS, f'must be one of {", ".join(LAWS)}, not {s.law!r}')
+    need('unicycle_mapping', s.unicycle_mapping in MAPPINGS,
+         f'must be one of {", ".join(MAPPINGS)}, not {s.unicycle_mapping!r}')
+    need('cbf_gain', s.cbf_gain * s.dt <= 1.0,
+         f'cbf_gain * dt must be <= 1 (discrete-time CBF), not {s.cbf_gain * s.dt:.3g}')
     need('belief', s.belief in BELIEF_MODES,
          f'must be one of {", ".join(BELIEF_MODES)}, not {s.belief!r}')
     arena = list(s.arena) if isinstance(s.arena, (list, tuple)) else None
@@ -145,11 +157,12 @@ def _validate(s: Scenario):
          and arena[0] < arena[1] and arena[2] < arena[3],
          f'must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax, not {s.arena!r}')
     for name in ('dt', 'sensing_range', 'd_th', 'cbf_gain', 'v_max', 'omega_max', 'k_omega',
-                 'c_max', 'c_min', 'weight_floor', 'collision_distance'):
+                 'lookahead', 'c_max', 'c_min', 'weight_floor', 'collision_distance'):
         need(name, getattr(s, name) > 0, f'must be > 0, not {getattr(s, name)}')
     for name in ('noise', 'heading_noise', 'process_noise', 'process_heading_noise',
-                 'connectivity_margin', 'boundary_margin', 'safety_buffer', 'obstacle_d_th',
-                 'k_consensus', 'k_target', 'target_speed_cap', 'formation_radius'):
+                 'connectivity_margin', 'boundary_margin', 'barrier_sigmas', 'spacing_slack',
+                 'obstacle_d_th',
+                 'k_consensus', 'k_spacing', 'k_target', 'target_speed_cap', 'formation_radius'):
         need(name, getattr(s, name) >= 0, f'must be >= 0, not {getattr(s, name)}')
     need('noise_min_ratio', 0 < s.noise_min_ratio <= 1, 'must be in (0, 1]')
     need('c_max', s.c_min <= s.c_max, f'must be >= c_min ({s.c_min})')
@@ -188,6 +201,15 @@ def initial_separation(s: Scenario) -> float:
     deviation is at most ``noise``, so lambda_max(C_i + C_j) <= 2 noise^2.
     """
     return s.d_th + kappa_eps(s.eps) * math.sqrt(2.0) * s.noise + 0.05
+
+
+def obstacle_clearance(s: Scenario) -> float:
+    """Smallest initial distance [m] from an obstacle's surface, as Assumption 2 for robots.
+
+    The filter's obstacle margin at step 0 is at most ``obstacle_d_th + kappa_eps noise``
+    (plus the look-ahead), so a robot placed this far out starts inside the safe set.
+    """
+    return s.obstacle_d_th + kappa_eps(s.eps) * s.noise + s.lookahead + 0.05
 
 
 def load_scenario(path: Optional[str] = None, **overrides) -> Scenario:

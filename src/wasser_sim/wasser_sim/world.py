@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from wasser_agent.unicycle import wrap_angle
-from wasser_sim.scenario import Scenario, initial_separation
+from wasser_sim.scenario import Scenario, initial_separation, obstacle_clearance
 
 #: Smallest fix standard deviation [m]: keeps fix covariances SPD when noise = 0.
 MIN_FIX_STD = 1e-4
@@ -42,22 +42,32 @@ def random_initial_poses(s: Scenario, rng: np.random.Generator) -> np.ndarray:
     Robots are placed one by one at uniform random points, each accepted only if it
     is within 0.9 R_s of a robot already placed (so the sensing graph is connected
     by construction) and at least :func:`initial_separation` from every one (so
-    every pair satisfies it); all are inside the arena by the boundary margin.
+    every pair satisfies it); all are inside the arena by the boundary margin and
+    clear of every obstacle by :func:`obstacle_clearance` beyond its radius.
     """
     xmin, xmax, ymin, ymax = s.arena
     lo = np.array([xmin + s.boundary_margin, ymin + s.boundary_margin])
     hi = np.array([xmax - s.boundary_margin, ymax - s.boundary_margin])
     sep = initial_separation(s)
     reach = max(sep * 1.01, 0.9 * s.sensing_range)
+    obstacles = s.obstacle_array
+    keep_out = obstacles[:, 2] + obstacle_clearance(s)
+
+    def clear(p):
+        return not len(obstacles) or bool(
+            np.all(np.linalg.norm(obstacles[:, :2] - p, axis=1) >= keep_out))
+
     for _attempt in range(5):
         pts = np.empty((s.n_robots, 2))
         pts[0] = rng.uniform(lo, hi)
+        while not clear(pts[0]):
+            pts[0] = rng.uniform(lo, hi)
         count, tries = 1, 0
         while count < s.n_robots and tries < 500 * s.n_robots:
             tries += 1
             cand = rng.uniform(lo, hi)
             d = np.linalg.norm(pts[:count] - cand, axis=1)
-            if d.min() >= sep and d.min() <= reach:
+            if d.min() >= sep and d.min() <= reach and clear(cand):
                 pts[count] = cand
                 count += 1
         pts = pts[:count]
@@ -94,6 +104,10 @@ def lattice_initial_poses(s: Scenario, rng: np.random.Generator) -> np.ndarray:
     separation; lattice neighbours are within R_s, so the graph is connected.
     """
     pts = _hex_lattice(s)
+    obstacles = s.obstacle_array
+    if len(obstacles):
+        gap = np.linalg.norm(pts[:, None, :] - obstacles[None, :, :2], axis=-1)
+        pts = pts[np.all(gap >= obstacles[:, 2] + obstacle_clearance(s), axis=1)]
     sep = initial_separation(s)
     if len(pts) < s.n_robots or LATTICE_FACTOR * sep > s.sensing_range:
         raise ValueError(f'could not place {s.n_robots} robots {sep:.3f} m apart with a '
