@@ -22,6 +22,8 @@ import numpy as np  # noqa: E402
 from wasser_agent.agent_core import AgentCore, NeighborBelief  # noqa: E402
 from wasser_agent.belief import BeliefEstimator  # noqa: E402
 from wasser_agent.gaussian import w2  # noqa: E402
+from wasser_agent.centralized_qp import OSQP_SETTINGS  # noqa: E402
+from wasser_agent.qp2 import solve_qp2  # noqa: E402
 from wasser_agent.safety import LocalSafetyFilter, SafetyParams  # noqa: E402
 from wasser_sim.reference import run_reference  # noqa: E402
 from wasser_sim.scenario import agent_config, load_scenario  # noqa: E402
@@ -34,6 +36,49 @@ def median_us(fn, repeat: int) -> float:
         fn()
         samples.append((time.perf_counter() - t0) * 1e6)
     return statistics.median(samples)
+
+
+def exact_vs_osqp(filt, rng, n_instances):
+    """Median us of the exact local QP and of OSQP (set up once, updated) on the same rows.
+
+    Each instance is a robot with 10 neighbours 0.15-0.5 m away and a nominal of
+    0.2 m/s in a random direction, built by the filter itself (rows that cannot
+    bind dropped); only instances where the nominal violates a row are kept.
+    """
+    import osqp
+    import scipy.sparse as sp
+    insts = []
+    covs = np.tile(1e-4 * np.eye(2), (10, 1, 1))
+    while len(insts) < n_instances:
+        ang = rng.uniform(0, 2 * np.pi, 10)
+        m_j = np.column_stack([np.cos(ang), np.sin(ang)]) * rng.uniform(0.15, 0.5, (10, 1))
+        u = 0.2 * np.array([np.cos(rng.uniform(0, 2 * np.pi)), np.sin(rng.uniform(0, 6.3))])
+        A, b, *_ = filt._rows(np.zeros(2), 1e-4 * np.eye(2), m_j, covs, np.zeros(10, bool),
+                              np.zeros((0, 3)))
+        if (A @ u < b).any() and solve_qp2(A, b, u).feasible:
+            insts.append((A, b, u))
+    m = max(len(b) for _, b, _ in insts)
+    solver = osqp.OSQP()
+    pattern = sp.csc_matrix(np.ones((m, 2)))
+    solver.setup(sp.identity(2, format='csc'), np.zeros(2), pattern, np.full(m, -np.inf),
+                 np.full(m, np.inf), **OSQP_SETTINGS)
+    t_exact, t_osqp, worst = [], [], 0.0
+    for A, b, u in insts:
+        t0 = time.perf_counter()
+        x = solve_qp2(A, b, u).u
+        t_exact.append((time.perf_counter() - t0) * 1e6)
+        Ap = np.zeros((m, 2))
+        Ap[:len(b)] = A
+        lo = np.full(m, -np.inf)
+        lo[:len(b)] = b
+        t0 = time.perf_counter()
+        solver.update(q=-u, l=lo, Ax=Ap.ravel(order='F'))
+        out = solver.solve(raise_error=False)
+        t_osqp.append((time.perf_counter() - t0) * 1e6)
+        worst = max(worst, float(np.abs(out.x - x).max()))
+    print(f'exact vs OSQP on {len(insts)} instances: largest |u difference| {worst:.1e} m/s')
+    return [('exact local QP (qp2), 10 neighbours, active', statistics.median(t_exact)),
+            ('OSQP update + solve, same instances', statistics.median(t_osqp))]
 
 
 def main():
@@ -76,6 +121,7 @@ def main():
     rows.append(('local CBF-QP, 10 neighbours, skipped',
                  median_us(lambda: filt.solve(np.zeros(2), 1e-4 * np.eye(2),
                                               np.array([0.01, 0.0]), far, covs), repeat)))
+    rows += exact_vs_osqp(filt, rng, max(100, repeat // 10))
     scenario = load_scenario(n_robots=11)
     core = AgentCore(0, agent_config(scenario))
     core.on_fix([0.0, 0.0], R, 0.0, 1e-3)
