@@ -195,6 +195,7 @@ class LocalSafetyFilter:
             self._A, self._b, self._kind = np.zeros((0, 2)), np.zeros(0), np.zeros(0, int)
             return SafetyResult(np.zeros(2), u_nom, 'invalid_input_fallback', True,
                                 min_barrier=math.nan)
+        self._buffer_b = 0.5 * self.params.gamma * self.params.buffer
         A, b, kind, min_barrier, n_dropped = self._rows(m_i, C_i, m_j, C_j, mask, obstacles)
         self._A, self._b, self._kind = A, b, kind
 
@@ -211,7 +212,7 @@ class LocalSafetyFilter:
         else:
             # Infeasible: a row demands a positive rate.  Only where a barrier is
             # negative by more than the buffer is the unbuffered barrier violated.
-            raw = b - np.where(kind == 0, self._buffer_b, 0.0)
+            raw = b - np.where(kind <= 1, self._buffer_b, 0.0)
             status = 'recovery' if (raw > self.params.feas_tol).any() else 'buffer'
             u, rate = self._recover(A, b, u_nom)
         u = self._into_polygon(u)
@@ -234,7 +235,10 @@ class LocalSafetyFilter:
                 lam = np.maximum(lambda_max_2x2(C_i + C_j), 0.0)
                 h_col = dist - (p.d_th + self.kappa * np.sqrt(lam))   # eqs. (8)-(9)
             if p.enable_connectivity and mask.any():
-                h_con = np.where(mask, (p.sensing_range - p.connectivity_margin) - dist, np.inf)
+                # Buffered like the collision barrier: jitter at a binding edge must
+                # not carry it past the reach, where the caller stops keeping it.
+                reach = p.sensing_range - p.connectivity_margin - p.buffer
+                h_con = np.where(mask, reach - dist, np.inf)
             if n_nb > self.max_neighbors:
                 score = np.full(n_nb, np.inf)
                 if h_col is not None:
@@ -252,7 +256,6 @@ class LocalSafetyFilter:
                 blocks_b.append(-half_gamma * h_col)
                 kinds.append(np.zeros(len(a), int))
                 barriers.append(h_col.min())
-                self._buffer_b = half_gamma * p.buffer
             if h_con is not None and mask.any():
                 blocks_A.append(-a[mask])
                 blocks_b.append(-half_gamma * h_con[mask])

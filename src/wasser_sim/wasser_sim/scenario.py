@@ -265,6 +265,8 @@ def agent_config(s: Scenario) -> AgentConfig:
     values = {name: getattr(s, name) for name in AgentConfig.field_names()
               if name not in ('target', 'max_neighbors')}
     values['target'] = tuple(s.target_point)
-    values['max_neighbors'] = max(1, min(s.n_robots - 1, 24))
+    # Every neighbour gets its rows: rows that cannot bind are dropped before the
+    # exact solve, and a dropped connectivity row can split the team.
+    values['max_neighbors'] = max(1, s.n_robots - 1)
     values['arena'] = tuple(s.arena)
     return AgentConfig(**values)
