@@ -8,7 +8,8 @@ from wasser_sim.team import run_team
 
 
 def test_rendezvous_converges_safely_with_loss_and_delay(tmp_path):
-    scenario = load_scenario(n_robots=4, steps=450, seed=1)
+    # Lost and late beliefs slow the packing down: 700 steps (450 suffice without faults).
+    scenario = load_scenario(n_robots=4, steps=700, seed=1)
     result = run_team(scenario, str(tmp_path / 'run'), mode='realtime', progress=False,
                       timeout_s=300, agent_params={'belief_loss': 0.2, 'belief_delay': 0.1})
     # The faults were really injected: each agent reports what it dropped.

@@ -276,13 +276,14 @@ def loop_spacing(controller, task, mi, Ci, mj, Cj, spacing, slots, target, g):
         elif D > spacing[k]:
             u -= (D - spacing[k]) * diff / e
     u *= g.k_spacing
-    if task == 'target':
-        u = u if math.hypot(*u) <= g.v_max else u * g.v_max / math.hypot(*u)
-        c = (mi + mj.sum(axis=0)) / (K + 1)
-        gap = math.hypot(*(target - c))
+    if task in ('rendezvous', 'target'):
+        cap = g.v_max * (g.target_cohesion if task == 'target' else 1.0)
+        u = u if math.hypot(*u) <= cap else u * cap / math.hypot(*u)
+        here = mi if task == 'rendezvous' else (mi + mj.sum(axis=0)) / (K + 1)
+        gap = math.hypot(*(target - here))
         rest = 0.5 * hex_packing_radius(K + 1, float(np.mean(spacing))) if K else 0.0
         if gap > rest:
-            drift = g.k_target * (gap - rest) * (target - c) / gap
+            drift = g.k_target * (gap - rest) * (target - here) / gap
             n = math.hypot(*drift)
             u = u + (drift if n <= g.v_max else drift * g.v_max / n)
     n = math.hypot(*u)

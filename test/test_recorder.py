@@ -229,7 +229,7 @@ def _write_beliefs(bag, n, flush_every):
                           robot_id=ROBOT, step=k, x=e.x, y=e.y, covariance=e.covariance,
                           heading=e.heading, heading_variance=e.heading_variance,
                           covariance_clamped=e.covariance_clamped, fix_x=e.fix_x, fix_y=e.fix_y,
-                          fix_covariance=e.fix_covariance)
+                          fix_covariance=e.fix_covariance, meeting_point=e.meeting_point)
         writer.write(connection, 10**9 + k * 10**7,
                      typestore.serialize_cdr(msg, 'wasser_msgs/msg/Belief'))
         if (k + 1) % flush_every == 0:

@@ -33,3 +33,31 @@ def test_same_seed_same_run_other_seed_other_run():
     c = run_reference(load_scenario(n_robots=4, steps=40, seed=6))
     assert np.array_equal(a.poses, b.poses)
     assert not np.allclose(a.poses[0], c.poses[0])
+
+
+def test_meeting_point_is_the_team_centroid_over_a_path_graph():
+    """Eq. (S5): the estimates sum to the means' sum at every step (tracking) and agree on
+    the centroid of a team that sees only a chain of neighbours (consensus)."""
+    from wasser_agent.agent_core import AgentCore, NeighborBelief
+    from wasser_sim.scenario import agent_config
+    n = 5
+    # Gains 0: the robots stay put, so the estimates must settle on the centroid.
+    config = agent_config(load_scenario(n_robots=n, arena=(-3.2, 3.2, -2.0, 2.0),
+                                        k_spacing=0.0, k_target=0.0))
+    agents = [AgentCore(i, config) for i in range(n)]
+    fixes = np.column_stack([np.arange(n) * 0.9 - 1.8, np.zeros(n)])
+    R = 1e-4 * np.eye(2)
+    for step in range(400):
+        beliefs = [a.on_fix(fixes[i], R, 0.0, 1e-3) for i, a in enumerate(agents)]
+        means = np.array([b.mean for b in beliefs])
+        meet = np.array([b.meeting for b in beliefs])
+        np.testing.assert_allclose(meet.sum(0), means.sum(0), atol=1e-9)
+        for i, a in enumerate(agents):
+            nbrs = [NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
+                                   beliefs[j].fix_cov, beliefs[j].heading, beliefs[j].meeting)
+                    for j in (i - 1, i + 1) if 0 <= j < n]
+            a.decide(nbrs)
+        if step == 0:
+            spread0 = np.abs(meet - means.mean(0)).max()
+    assert spread0 > 1.0                       # it starts at each robot's own mean
+    assert np.abs(meet - means.mean(0)).max() < 1e-3

@@ -142,6 +142,7 @@ class OwnBelief(NamedTuple):
     clamped: bool
     fix: np.ndarray           # (2,) raw fix [m]
     fix_cov: np.ndarray       # (2, 2) [m^2]
+    meeting: np.ndarray       # (2,) estimate of the team centroid, eq. (S5) [m]
 
 
 class NeighborBelief(NamedTuple):
@@ -153,6 +154,7 @@ class NeighborBelief(NamedTuple):
     fix: np.ndarray           # (2,) [m]
     fix_cov: np.ndarray       # (2, 2) [m^2]
     heading: float = 0.0      # [rad]: places the neighbour's look-ahead point
+    meeting: Optional[np.ndarray] = None   # (2,) its team-centroid estimate [m]
 
 
 class Decision(NamedTuple):
@@ -190,6 +192,7 @@ class AgentCore:
                                          roll_sign=1.0 if self.robot_id % 2 == 0 else -1.0)
         self.estimator: Optional[BeliefEstimator] = None
         self.last_fix = None
+        self.meeting: Optional[np.ndarray] = None
         self.obstacles = np.asarray(config.obstacles, float).reshape(-1, 3)
         self.filter = LocalSafetyFilter(config.max_neighbors, len(self.obstacles),
                                         config.safety_params())
@@ -208,6 +211,7 @@ class AgentCore:
         z = np.asarray(z, float).reshape(2)
         R = np.asarray(R, float).reshape(2, 2)
         c = self.config
+        previous = None if self.estimator is None else self.estimator.mean
         if self.estimator is None:
             if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))
                     and math.isfinite(heading) and heading_var > 0):
@@ -222,15 +226,20 @@ class AgentCore:
             self.estimator.update(z, R)
             self.estimator.update_heading(heading, heading_var)
         self.last_fix = (z.copy(), 0.5 * (R + R.T))
+        # Eq. (S5), tracking part: the estimate follows this robot's own motion, so
+        # the team's estimates keep summing to the sum of the means.
+        mean = self.estimator.mean
+        self.meeting = mean.copy() if previous is None else self.meeting + (mean - previous)
         return self.belief()
 
     def belief(self) -> OwnBelief:
         """The belief N(m_i, C_i) to publish ('raw' mode: the last fix itself)."""
         b = self.estimator.belief()
         z, R = self.last_fix
+        meeting = self.meeting.copy()
         if self.config.belief == 'raw':
-            return OwnBelief(z.copy(), R.copy(), b.heading, b.heading_var, False, z, R)
-        return OwnBelief(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R)
+            return OwnBelief(z.copy(), R.copy(), b.heading, b.heading_var, False, z, R, meeting)
+        return OwnBelief(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R, meeting)
 
     def decide(self, neighbors: Sequence[NeighborBelief],
                keep_clear: Sequence[NeighborBelief] = ()) -> Decision:
@@ -263,11 +272,15 @@ class AgentCore:
             p_i, p_j = q_i, q_j
         d_des = (self._d_des[self.robot_id, [nb.robot_id for nb in neighbors]]
                  if self._d_des is not None else None)
+        meeting = self._meet([nb.meeting for nb in neighbors])
+        target = self._target
+        if c.task == 'rendezvous' and c.law == 'spacing':
+            target = meeting + ahead_i   # the meeting point, for the controlled point
         slots = None
         if self._slots is not None:
             slots = (self._slots[self.robot_id], self._slots[[nb.robot_id for nb in neighbors]])
         law = nominal_control(c.controller, c.task, p_i, own.cov, p_j, C_j, gains=self.gains,
-                              d_th=c.d_th, d_des=d_des, target=self._target,
+                              d_th=c.d_th, d_des=d_des, target=target,
                               spacing=self._spacing(own.cov, C_j), slots=slots,
                               obstacles=self._obstacle_margins(own.cov))
         if c.safety:
@@ -329,6 +342,21 @@ class AgentCore:
             lo, hi = self.filter.speed_interval(e)
             v = min(max(v, lo), hi) if lo <= hi else 0.0
         return v, omega
+
+    def _meet(self, estimates):
+        """Eq. (S5), consensus part: average this robot's estimate of the team centroid
+        with its neighbours' (step 1 / N, stable for any degree below N); returns it.
+
+        With the tracking part in :meth:`on_fix` this is dynamic average consensus:
+        over a connected graph every estimate converges to the team's centroid, so
+        clusters that see only each other still head for one meeting point.
+        """
+        known = [np.asarray(z, float) for z in estimates if z is not None]
+        if known:
+            step = 1.0 / self.config.n_robots
+            self.meeting = self.meeting + step * (np.sum(known, axis=0)
+                                                  - len(known) * self.meeting)
+        return self.meeting
 
     def _obstacle_margins(self, C_i):
         """Obstacles as circles of the radius the filter keeps the controlled point out of."""

@@ -358,6 +358,7 @@ class AgentNode(Node):
         out.covariance_clamped = bool(own.clamped)
         out.fix_x, out.fix_y = float(own.fix[0]), float(own.fix[1])
         out.fix_covariance = own.fix_cov.reshape(4).tolist()
+        out.meeting_point = [float(own.meeting[0]), float(own.meeting[1])]
         self._own_stamp = msg.header.stamp
         self.pub_belief.publish(out)
         return True
@@ -387,7 +388,7 @@ class AgentNode(Node):
                 current = last[2] if last is not None and age <= self.stale_timeout else None
             if current is not None:
                 fresh.append(NeighborBelief(j, current.mean, current.cov, current.fix,
-                                            current.fix_cov, current.heading))
+                                            current.fix_cov, current.heading, current.meeting))
             elif last is not None:
                 b = last[2]
                 silent.append(NeighborBelief(

@@ -33,6 +33,7 @@ def expected_belief(robot_id: int, step: int) -> Belief:
     msg.fix_x = msg.x + 1e-3
     msg.fix_y = msg.y - 1e-3
     msg.fix_covariance = [0.03, 0.0, 0.0, 0.03]
+    msg.meeting_point = [0.2 * step - 1.0, 1.0 / 7.0]
     return msg
 
 
@@ -43,7 +44,8 @@ def beliefs_equal(a: Belief, b: Belief) -> bool:
             and a.heading_variance == b.heading_variance
             and a.covariance_clamped == b.covariance_clamped
             and a.fix_x == b.fix_x and a.fix_y == b.fix_y
-            and list(a.fix_covariance) == list(b.fix_covariance))
+            and list(a.fix_covariance) == list(b.fix_covariance)
+            and list(a.meeting_point) == list(b.meeting_point))
 
 
 class BeliefCheck(Node):

@@ -25,6 +25,7 @@ class CheckedBelief(NamedTuple):
     fix_cov: np.ndarray    # (2, 2) [m^2]
     clamped: bool
     heading: float         # [rad]
+    meeting: np.ndarray    # (2,) the sender's estimate of the team centroid [m]
 
 
 def check_covariance(flat: Sequence[float], tol: float = 1e-9) -> Optional[str]:
@@ -70,6 +71,9 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
         return None, 'non-finite mean'
     if not math.isfinite(msg.heading):
         return None, 'non-finite heading'
+    meeting = np.asarray(msg.meeting_point, float).reshape(2)
+    if not np.all(np.isfinite(meeting)):
+        return None, 'non-finite meeting point'
     reason = check_covariance(msg.covariance) or check_covariance(msg.fix_covariance)
     if reason:
         return None, reason
@@ -80,7 +84,7 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
         cov, _ = clamp_eigenvalues(cov, c_min, math.inf)
     fix_cov = np.asarray(msg.fix_covariance, float).reshape(2, 2)
     return CheckedBelief(np.array([msg.x, msg.y]), cov, np.array([msg.fix_x, msg.fix_y]),
-                         fix_cov, clamped, float(msg.heading)), None
+                         fix_cov, clamped, float(msg.heading), meeting), None
 
 
 def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[float],

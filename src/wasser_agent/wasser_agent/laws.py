@@ -105,6 +105,9 @@ class LawGains:
         its local centroid rolls around touching neighbours that block it (eq. S2).
     roll_sign : float
         ``'spacing'`` law: +1 rolls counter-clockwise, -1 clockwise (eq. S2).
+    target_cohesion : float
+        ``'spacing'`` target task: the springs' cap as a fraction of ``v_max``
+        (the drift to the target has the full ``v_max``).
     """
 
     k_consensus: float = 1.0
@@ -119,6 +122,7 @@ class LawGains:
     contact_tolerance: float = 0.02
     outlier_factor: float = 1.1
     roll_sign: float = 1.0
+    target_cohesion: float = 0.3
 
     def __post_init__(self):
         _check_name('law', self.law, LAWS)
@@ -431,7 +435,8 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
     d_des : array_like, shape (K,), optional
         Desired distances to the neighbours (m); required for ``'formation'``.
     target : array_like, shape (2,), optional
-        Target position (m); required for ``'target'``.
+        Target position (m); required for ``'target'``.  With the ``'spacing'``
+        law a rendezvous drifts to it too (the meeting point of eq. S5).
     spacing : float or array_like, shape (K,), optional
         Rest lengths ``s_ij`` of the ``'spacing'`` law (m); default ``d_th``.
     slots : tuple of array_like, shapes (2,) and (K, 2), optional
@@ -494,23 +499,60 @@ def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obst
     euclid = np.linalg.norm(m_i - m_j, axis=-1)
     weights = spacing_weights(dist, euclid, spacing, gains.distance_floor)
     u = gains.k_spacing * rendezvous_term(m_i, m_j, weights)
+    pack = float(np.mean(spacing)) if np.size(spacing) else float(d_th)
+    if target is not None:
+        # The team's drift to its goal (the target; for a rendezvous, the meeting
+        # point of eq. S5).  For a target every robot moves its local centroid
+        # there: the springs are internal forces, so the packed team travels as one.
+        # The drift stops within half a packing radius, so a goal near a wall does
+        # not press the team into it.
+        # A rendezvous pulls each robot to the meeting point itself, so the team
+        # packs round about it; a target moves the team's local centroid.
+        here = m_i if task == 'rendezvous' else (m_i + m_j.sum(axis=0)) / (len(m_j) + 1)
+        to_goal = np.asarray(target, float) - here
+        gap = math.hypot(*to_goal)
+        rest = 0.5 * hex_packing_radius(len(m_j) + 1, pack)
+        drift = (gains.k_target * (gap - rest) / gap) * to_goal if gap > rest else 0.0 * u
+        # On the way to a target the springs are capped lower than the drift: a team
+        # split by an obstacle then goes round it in parts and packs at the target,
+        # where equal caps held it straddling the obstacle.
+        cohesion = gains.target_cohesion if task == 'target' else 1.0
+        u = _cap(u, cohesion * gains.v_max) + _cap(drift, gains.v_max)
     if len(m_j):
-        u = _roll_if_jammed(u, m_i, m_j, dist - np.asarray(spacing, float), spacing, gains)
-    if task == 'target':
-        # The team's drift toward the target: every robot moves its local
-        # centroid there, so the springs (internal, summing to zero) keep the
-        # team packed while it travels as one.  It stops within half a packing
-        # radius, so a target near a wall does not press the team into it.
-        centroid = (m_i + m_j.sum(axis=0)) / (len(m_j) + 1)
-        to_target = np.asarray(target, float) - centroid
-        gap = math.hypot(*to_target)
-        rest = (0.5 * hex_packing_radius(len(m_j) + 1, float(np.mean(spacing)))
-                if len(m_j) else 0.0)
-        drift = (gains.k_target * (gap - rest) / gap) * to_target if gap > rest else 0.0 * u
-        u = _cap(u, gains.v_max) + _cap(drift, gains.v_max)
+        u = _contacts(u, m_i, m_j, dist - np.asarray(spacing, float), pack, gains)
     if obstacles is not None and len(obstacles):
         u = _skirt_obstacles(u, m_i, np.asarray(obstacles, float).reshape(-1, 3), gains)
     return LawResult(_cap(u, gains.v_max), weights, dist, 0)
+
+
+def _contacts(u, m_i, m_j, stretch, spacing, gains):
+    """Eq. (S2): no pushing into touching neighbours, and jammed outliers roll around them.
+
+    Touching neighbours are those within ``contact_tolerance`` of their rest
+    length.  A robot inside the team it sees (within ``outlier_factor``
+    hexagonal packing radii of the centroid of itself and its neighbours) does
+    not push them: ``u`` is projected
+    on the cone ``{v : v . (m_k - m_i) <= 0}``, so a packed team rests instead
+    of squeezing its robots into the filter's constraints.  An outlier whose
+    pull that cone would cut by more than half is jammed: a sideways term of
+    the pull's size is added (counter-clockwise for ``roll_sign`` +1, even ids;
+    clockwise for odd ids) and it rolls around the team until it finds a gap.
+    The senses alternate because robots that all roll one way around a shared
+    neighbour chase each other for ever.
+    """
+    contact = stretch <= gains.contact_tolerance
+    if not contact.any():
+        return u
+    centre, n = (m_i + m_j.sum(axis=0)) / (len(m_j) + 1), len(m_j) + 1
+    dirs = m_j[contact] - m_i
+    dirs = dirs / np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-12)[:, None]
+    free = np.asarray(solve_qp2(-dirs, np.zeros(len(dirs)), u).u, float)
+    outlier = math.hypot(*(centre - m_i)) > gains.outlier_factor * hex_packing_radius(n, spacing)
+    if not outlier:
+        return free
+    if math.hypot(*free) < 0.5 * math.hypot(*u):
+        return u + gains.roll_sign * np.array((-u[1], u[0]))
+    return u
 
 
 def _skirt_obstacles(u, m_i, obstacles, gains):
@@ -536,34 +578,4 @@ def _skirt_obstacles(u, m_i, obstacles, gains):
         if abs(side) < 1e-9 * max(1.0, inward):
             side = 1.0
         u = u + inward * n + math.copysign(inward, side) * t
-    return u
-
-
-def _roll_if_jammed(u, m_i, m_j, stretch, spacing, gains):
-    """Eq. (S2): an outlying robot whose pull is blocked by touching neighbours rolls around them.
-
-    A packing jams: a robot outside the team's packing radius can be pulled
-    straight into two touching neighbours and stay there.  When its distance
-    to the local centroid exceeds ``outlier_factor`` times the hexagonal
-    packing radius of the robots it sees, and less than half of its pull
-    survives the touching neighbours (the projection of ``u`` on the cone
-    ``{v : v . (m_k - m_i) <= 0}`` of the neighbours within
-    ``contact_tolerance`` of their spacing), a sideways term of the pull's size
-    is added, counter-clockwise for ``roll_sign`` +1 (even robot ids) and
-    clockwise for -1 (odd ids): the robot slides around the team until it
-    finds a gap.  Alternating senses matter: robots all rolling one way around
-    a shared neighbour chase each other for ever.
-    """
-    centroid = (m_i + m_j.sum(axis=0)) / (len(m_j) + 1)
-    radius = hex_packing_radius(len(m_j) + 1, float(np.mean(spacing)))
-    if math.hypot(*(centroid - m_i)) <= gains.outlier_factor * radius:
-        return u
-    contact = stretch <= gains.contact_tolerance
-    if not contact.any():
-        return u
-    dirs = m_j[contact] - m_i
-    dirs = dirs / np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-12)[:, None]
-    free = solve_qp2(-dirs, np.zeros(len(dirs)), u).u
-    if math.hypot(*free) < 0.5 * math.hypot(*u):
-        u = u + gains.roll_sign * np.array((-u[1], u[0]))
     return u

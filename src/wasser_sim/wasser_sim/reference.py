@@ -89,7 +89,7 @@ def run_reference(scenario: Scenario,
         cmd = np.zeros((n, 2))
         for i, agent in enumerate(agents):
             nbrs = [NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
-                                   beliefs[j].fix_cov, beliefs[j].heading)
+                                   beliefs[j].fix_cov, beliefs[j].heading, beliefs[j].meeting)
                     for j in np.flatnonzero(adj[i])]
             d = agent.decide(nbrs)
             cmd[i] = d.v, d.omega
