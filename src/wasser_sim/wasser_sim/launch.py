@@ -78,6 +78,35 @@ def ros_env(domain_id: int, localhost_only: bool = True,
     return env
 
 
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux).
+
+    ``prctl(PR_SET_PDEATHSIG)``: a run whose orchestrator is SIGKILLed (or dies any
+    other way) must not leave its agents, simulator, bridge or recorder running
+    with parent 1; on SIGTERM the bridge commands zero velocity and the recorder
+    closes its bag.  A no-op where prctl is not available.
+    """
+    try:
+        import ctypes
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, int(sig))
+    except (OSError, AttributeError):
+        pass
+
+
+def raise_on_termination() -> None:
+    """Turn SIGTERM and SIGHUP into KeyboardInterrupt in this (orchestrating) process.
+
+    ``timeout``, systemd, CI and a closed terminal stop a program with SIGTERM or
+    SIGHUP; with this the run stops every process of the run, in order, exactly as
+    on Ctrl-C, instead of dying and leaving them running.
+    """
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, interrupt)
+
+
 @dataclass
 class Managed:
     """One started process and what it is for."""
@@ -98,7 +127,9 @@ class ProcessGroup:
 
     Use as a context manager so that the processes are ended also when the caller
     fails.  Each process runs in its own session (process group), so a Ctrl-C in
-    the terminal reaches only the orchestrator, which then stops them in order.
+    the terminal reaches only the orchestrator, which then stops them in order;
+    each also gets SIGTERM from the kernel if the orchestrator itself dies
+    (:func:`die_with_parent`).
     """
 
     env: Dict[str, str]
@@ -117,7 +148,8 @@ class ProcessGroup:
             out = subprocess.DEVNULL
         try:
             popen = subprocess.Popen(argv, env=self.env, stdout=out, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
+                                     stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=die_with_parent)
         finally:
             if out is not subprocess.DEVNULL:
                 out.close()

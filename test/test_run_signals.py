@@ -1,0 +1,120 @@
+"""Stopping `wasser run` any way stops every process of the run and finishes the bag.
+
+`timeout`, systemd and CI stop a program with SIGTERM; a closed terminal sends SIGHUP;
+an orchestrator can also be SIGKILLed. Each case: start a real run, wait (bounded) until
+the team steps, stop the orchestrator, then require that no process of the run is left
+(found by the run folder in their command lines) and that the bag has its metadata.
+"""
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+WASSER = str(ROOT / 'scripts' / 'wasser')
+
+
+def _run_pids(out_dir: str):
+    """PIDs of live processes whose command line names the run folder (its children)."""
+    pids = []
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            cmd = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')
+            state = open(f'/proc/{entry}/stat', 'rb').read().split(b')')[-1].split()[0]
+        except OSError:
+            continue
+        if state != b'Z' and any(out_dir.encode() in part for part in cmd[1:]):
+            if b'wasser' in b' '.join(cmd) and b'timeout' not in cmd[0]:
+                pids.append(int(entry))
+    return pids
+
+
+def _wait_until_stepping(out_dir: str, proc, limit_s: float = 120.0):
+    log = os.path.join(out_dir, 'logs', 'simulator.log')
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        if os.path.exists(log) and b'/100000 (' in open(log, 'rb').read():
+            return
+        if proc.poll() is not None:
+            pytest.fail(f'the run ended early (rc {proc.returncode})')
+        time.sleep(0.1)
+    pytest.fail('the team did not start stepping in time')
+
+
+def _wait_gone(out_dir: str, limit_s: float = 60.0):
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        left = _run_pids(out_dir)
+        if not left:
+            return []
+        time.sleep(0.2)
+    return _run_pids(out_dir)
+
+
+def _start(out_dir: str, prefix=()):
+    argv = list(prefix) + [WASSER, 'run', '--robots', '2', '--steps', '100000',
+                           '--out', out_dir]
+    return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def _cleanup(out_dir: str, proc):
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    for pid in _run_pids(out_dir):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@pytest.mark.parametrize('sig,rc', [(signal.SIGTERM, 143), (signal.SIGHUP, 129),
+                                    (signal.SIGINT, 130)])
+def test_a_signal_to_the_orchestrator_stops_every_process(tmp_path, sig, rc):
+    out = str(tmp_path / 'run')
+    proc = _start(out)
+    try:
+        _wait_until_stepping(out, proc)
+        assert len(_run_pids(out)) >= 3          # simulator, agents, recorder, viz
+        os.kill(proc.pid, sig)
+        assert proc.wait(timeout=90) == rc, proc.stderr.read().decode()[-2000:]
+        assert _wait_gone(out, 10.0) == []
+        assert (pathlib.Path(out) / 'bag' / 'metadata.yaml').exists()
+    finally:
+        _cleanup(out, proc)
+
+
+def test_timeout_as_a_user_runs_it_leaves_nothing_behind(tmp_path):
+    out = str(tmp_path / 'run')
+    proc = _start(out, prefix=('timeout', '25'))
+    try:
+        assert proc.wait(timeout=150) == 124      # timeout's own code: it sent SIGTERM
+        assert _wait_gone(out, 10.0) == []
+        assert (pathlib.Path(out) / 'bag' / 'metadata.yaml').exists()
+    finally:
+        _cleanup(out, proc)
+
+
+def test_a_sigkilled_orchestrator_takes_its_processes_with_it(tmp_path):
+    out = str(tmp_path / 'run')
+    proc = _start(out)
+    try:
+        _wait_until_stepping(out, proc)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        # The kernel sends each child SIGTERM (PR_SET_PDEATHSIG): the recorder closes its bag.
+        assert _wait_gone(out, 60.0) == []
+        assert (pathlib.Path(out) / 'bag' / 'metadata.yaml').exists()
+    finally:
+        _cleanup(out, proc)
+
+
+if __name__ == '__main__':
+    sys.exit(pytest.main([__file__, '-v']))
