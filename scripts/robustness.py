@@ -139,7 +139,13 @@ def main():
               '| bad configuration | one line naming the field, exit 2, no process started '
               '(test_config_errors.py) |', '']
     (ROOT / 'docs').mkdir(exist_ok=True)
-    (ROOT / 'docs' / 'robustness.md').write_text('\n'.join(parts))
+    doc = ROOT / 'docs' / 'robustness.md'
+    # Keep the control core's section, which scripts/core_report.py writes.
+    old = doc.read_text() if doc.exists() else ''
+    begin, end = '<!-- core-v2 -->', '<!-- /core-v2 -->'
+    if begin in old and end in old:
+        parts += [begin + old.split(begin, 1)[1].split(end, 1)[0] + end, '']
+    doc.write_text('\n'.join(parts))
     print(f'robustness: wrote {ROOT / "docs" / "robustness.md"}', file=sys.stderr)
 
 

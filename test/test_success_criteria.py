@@ -300,6 +300,17 @@ def test_packed_team_far_from_the_target_has_not_converged():
     assert score['target_time_s'] is None and score['converged'] is False
 
 
+def test_connected_team_on_the_target_has_converged_packed_or_not():
+    """The target criterion is one component with the centroid on the target; a team pressed
+    out of round (a line along a wall, still connected) has reached it too."""
+    s = scenario('target')
+    line = np.column_stack([1.2 + 0.25 * (np.arange(10) - 4.5), np.full(10, 0.6)])
+    score = S.score_run(make_run(line, s))
+    assert score['components_final'] == 1
+    assert score['max_distance_to_centroid_final'] > S.PACKING_SLACK * score['packing_radius']
+    assert score['target_time_s'] == 0.0 and score['converged'] is True
+
+
 def test_split_team_around_the_target_has_not_converged():
     s = scenario('target')
     half = hex_cluster(5, spacing_of(s))

@@ -11,8 +11,7 @@ and all in units of the spacing the CBF enforced then (:func:`enforced_spacing`,
   (:func:`wasser_eval.metrics.hex_packing_radius`) of the centroid;
 * formation: one component, and the RMS over all pairs of the error of the pair
   distance to the circle's chord within :func:`formation_error_bound`;
-* target: the rendezvous criterion, and the centroid within :func:`target_radius`
-  of the target.
+* target: one component, and the centroid within :func:`target_radius` of the target.
 """
 import math
 from typing import Dict
@@ -266,7 +265,9 @@ def score_run(run: RunData) -> Dict[str, object]:
         out['converged'] = bool(comps[-1] == 1 and formation_rms <= formation_bound)
     elif s['task'] == 'target':
         at_target = bool(np.linalg.norm(P[-1].mean(0) - target) <= radius)
-        out['converged'] = together and at_target
+        # The issue's criterion: the team in one piece with its centroid on the target
+        # (a team pressed into a corner by a target near the walls packs out of round).
+        out['converged'] = bool(comps[-1] == 1) and at_target
     else:
         out['converged'] = together
     return out
