@@ -40,10 +40,10 @@ SWEEPS = (
     ('n50_target', f'--tasks target --noise 0.05 --robots 50 --seeds 0-4 --steps 1200 '
                    f'--set "{BIG}"'),
     ('n50_formation', f'--tasks formation --noise 0.05 --robots 50 --seeds 0-4 '
-                      f'--steps 1200 --set "{BIG}" --set formation_radius=1.75'),
+                      f'--steps 2400 --set "{BIG}" --set formation_radius=1.75'),
     ('n100', f'--tasks rendezvous,target --noise 0.05 --robots 100 --seeds 0-2 --steps 1800 '
              f'--set "{BIG}"'),
-    ('n100_formation', f'--tasks formation --noise 0.05 --robots 100 --seeds 0-2 --steps 1200 '
+    ('n100_formation', f'--tasks formation --noise 0.05 --robots 100 --seeds 0-2 --steps 2400 '
                        f'--set "{BIG}" --set formation_radius=1.75'),
 )
 

@@ -289,6 +289,10 @@ class AgentCore:
             # collision constraints, so it is left free (it may be lost).
             reach = c.sensing_range - c.connectivity_margin - 2.0 * la
             keep = np.linalg.norm(q_j - q_i, axis=1) <= reach if c.connectivity else None
+            if keep is not None and d_des is not None and c.law == 'spacing':
+                # A formation keeps only the edges its shape has: holding on to every
+                # edge of the start would forbid a large circle (slots metres apart).
+                keep = keep & (d_des <= reach)
             q_s, C_s = q_j, C_j
             if keep_clear:
                 q_s = np.vstack([q_j, [nb.mean for nb in keep_clear]
