@@ -116,5 +116,53 @@ def test_a_sigkilled_orchestrator_takes_its_processes_with_it(tmp_path):
         _cleanup(out, proc)
 
 
+def test_a_child_that_ignores_sigterm_is_reaped_when_the_orchestrator_is_killed(tmp_path):
+    """Fast DDS can spin for good in shutdown: the reaper SIGKILLs what SIGTERM left."""
+    marker = str(tmp_path / 'stubborn')
+    orchestrator = (
+        'import sys, time\n'
+        'from wasser_sim.launch import ProcessGroup\n'
+        'g = ProcessGroup(env=dict(__import__("os").environ), grace_s=1.0)\n'
+        'g.start("stubborn", [sys.executable, "-c", "import signal, sys, time; '
+        'signal.signal(signal.SIGTERM, signal.SIG_IGN); open(sys.argv[1] + \'.ready\', '
+        '\'w\').close(); time.sleep(600)", sys.argv[1]])\n'
+        'while not __import__("os").path.exists(sys.argv[1] + ".ready"):\n'
+        '    time.sleep(0.05)\n'
+        'print("started", flush=True)\n'
+        'time.sleep(600)\n')
+    proc = subprocess.Popen([sys.executable, '-c', orchestrator, marker],
+                            stdout=subprocess.PIPE, start_new_session=True)
+    try:
+        assert proc.stdout.readline().strip() == b'started'
+        assert len(set(_run_pids_any(marker)) - {proc.pid}) == 1   # the stubborn child
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 30
+        while _run_pids_any(marker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _run_pids_any(marker) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in _run_pids_any(marker):
+            os.kill(pid, signal.SIGKILL)
+
+
+def _run_pids_any(token: str):
+    """Live processes with ``token`` as an argument."""
+    out = []
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            cmd = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')
+            state = open(f'/proc/{entry}/stat', 'rb').read().split(b')')[-1].split()[0]
+        except OSError:
+            continue
+        if state != b'Z' and token.encode() in cmd[1:]:
+            out.append(int(entry))
+    return out
+
+
 if __name__ == '__main__':
     sys.exit(pytest.main([__file__, '-v']))

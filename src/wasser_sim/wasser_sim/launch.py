@@ -107,6 +107,39 @@ def raise_on_termination() -> None:
         signal.signal(sig, interrupt)
 
 
+#: Run by the reaper: wait for the orchestrator to go, then end what it left behind.
+_REAPER = r"""
+import os, signal, sys, time
+parent, pid_file, grace = int(sys.argv[1]), sys.argv[2], float(sys.argv[3])
+while os.getppid() == parent:
+    time.sleep(0.2)
+try:
+    pids = [int(p) for p in open(pid_file).read().split()]
+except OSError:
+    pids = []
+def alive(p):
+    try:
+        os.kill(p, 0)
+        return True
+    except OSError:
+        return False
+for sig in (signal.SIGTERM, signal.SIGKILL):
+    for p in pids:
+        if alive(p):
+            try:
+                os.kill(p, sig)
+            except OSError:
+                pass
+    deadline = time.monotonic() + grace
+    while time.monotonic() < deadline and any(alive(p) for p in pids):
+        time.sleep(0.1)
+try:
+    os.unlink(pid_file)
+except OSError:
+    pass
+"""
+
+
 @dataclass
 class Managed:
     """One started process and what it is for."""
@@ -136,6 +169,26 @@ class ProcessGroup:
     log_dir: Optional[str] = None
     grace_s: float = 5.0
     procs: List[Managed] = field(default_factory=list)
+    _reaper: Optional[subprocess.Popen] = None
+    _pid_file: Optional[str] = None
+
+    def _watch_parent(self, pid: int) -> None:
+        """Record ``pid`` for the reaper, started with the first process.
+
+        The children get SIGTERM when this process dies (:func:`die_with_parent`),
+        but Fast DDS has been seen to spin for good in shutdown: the reaper, a small
+        process of its own session that outlives this one, SIGKILLs whatever is
+        still up ``grace_s`` after the orchestrator is gone.
+        """
+        if self._reaper is None:
+            fd, self._pid_file = tempfile.mkstemp(prefix='wasser-run-', suffix='.pids')
+            os.close(fd)
+            self._reaper = subprocess.Popen(
+                [sys.executable, '-c', _REAPER, str(os.getpid()), self._pid_file,
+                 str(self.grace_s)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL, start_new_session=True)
+        with open(self._pid_file, 'a') as handle:
+            handle.write(f'{pid}\n')
 
     def start(self, name: str, argv: List[str], expected_exit: bool = False) -> Managed:
         """Start ``argv`` as ``name``, its output to ``log_dir/name.log`` when set."""
@@ -155,6 +208,7 @@ class ProcessGroup:
                 out.close()
         managed = Managed(name, popen, log_path, expected_exit)
         self.procs.append(managed)
+        self._watch_parent(popen.pid)
         return managed
 
     def python(self, name: str, module: str, *ros_args: str, **kw) -> Managed:
@@ -196,6 +250,15 @@ class ProcessGroup:
                 except ProcessLookupError:
                     pass
                 m.popen.wait()
+        if managed is None and self._reaper is not None:
+            # Everything is down: the reaper has nothing left to do.
+            self._reaper.kill()
+            self._reaper.wait()
+            self._reaper = None
+            try:
+                os.unlink(self._pid_file)
+            except OSError:
+                pass
 
     def __enter__(self):
         return self
