@@ -277,7 +277,7 @@ def loop_spacing(controller, task, mi, Ci, mj, Cj, spacing, slots, target, g):
             u -= (D - spacing[k]) * diff / e
     u *= g.k_spacing
     if task in ('rendezvous', 'target'):
-        cap = g.v_max * (g.target_cohesion if task == 'target' else 1.0)
+        cap = g.v_max * (g.target_cohesion if task in ('target', 'rendezvous') else 1.0)
         u = u if math.hypot(*u) <= cap else u * cap / math.hypot(*u)
         here = mi if task == 'rendezvous' else (mi + mj.sum(axis=0)) / (K + 1)
         gap = math.hypot(*(target - here))
@@ -368,6 +368,50 @@ def test_jammed_outlier_rolls_around_its_contacts():
     assert abs(res.u[1]) < 1e-12
 
 
+def test_rendezvous_packs_in_the_disc_of_the_whole_team():
+    """``team_size``: the drift's dead zone and the outlier test use the hexagonal packing
+    disc of all N robots about the meeting point, not of the robots this one sees."""
+    s, n = 0.2, 50
+    disc = hex_packing_radius(n, s)
+    meet = np.zeros(2)
+    mi = np.array([0.45 * disc, 0.0])        # inside half the team's disc: no drift
+    far = np.array([[0.45 * disc + 1.0, 0.5]])   # one neighbour, beyond its rest length
+    spacing = np.full(1, 0.8)
+    team = nominal_control('distance', 'rendezvous', mi, None, far, None, gains=SPACING,
+                           d_th=0.1, target=meet, spacing=spacing, team_size=n)
+    alone = nominal_control('distance', 'rendezvous', mi, None, far, None, gains=SPACING,
+                            d_th=0.1, target=meet, spacing=spacing)
+    springs = SPACING.k_spacing * -(spacing_weights_ref(mi, far, spacing) @ (mi - far))
+    springs *= SPACING.target_cohesion * SPACING.v_max / np.linalg.norm(springs)
+    np.testing.assert_allclose(team.u, springs, atol=1e-15)      # capped springs only
+    assert alone.u[0] < team.u[0] - 0.05        # the local disc of 2 robots: it drifts in
+
+
+def test_touching_robot_farther_out_presses_inward_along_the_contact():
+    """Eq. (S2) with ``team_size``: a robot leant on from outside is pushed along the
+    contact (here sideways, opening the arch); without that neighbour it is not."""
+    s, n = 0.2, 50
+    meet = np.zeros(2)
+    mi = np.array([0.6, 0.0])
+    e = np.array([np.cos(np.pi / 6), np.sin(np.pi / 6)])
+    mj = (mi + s * e)[None]                       # touching, farther from the centre
+    spacing = np.full(1, s)
+    res = nominal_control('distance', 'rendezvous', mi, None, mj, None, gains=SPACING,
+                          d_th=0.1, target=meet, spacing=spacing, team_size=n)
+    free = nominal_control('distance', 'rendezvous', mi, None, np.zeros((0, 2)), None,
+                           gains=SPACING, d_th=0.1, target=meet, team_size=n)
+    assert abs(free.u[1]) < 1e-12 and free.u[0] < 0
+    # j's pull to the centre, the part along j -> i, added to i's own drift.
+    gap_j = np.linalg.norm(mj[0])
+    rest = 0.5 * hex_packing_radius(n, s)
+    pull = min(SPACING.k_target * (gap_j - rest), SPACING.v_max) * -mj[0] / gap_j
+    push = max(pull @ -e, 0.0) * -e
+    assert push[1] < -0.01
+    expected = free.u + push
+    expected *= min(1.0, SPACING.v_max / np.linalg.norm(expected))
+    np.testing.assert_allclose(res.u, expected, atol=1e-12)
+
+
 def spacing_weights_ref(mi, mj, spacing):
     d = np.linalg.norm(mj - mi, axis=1)
     return np.maximum(d - spacing, 0.0) / d
@@ -375,7 +419,7 @@ def spacing_weights_ref(mi, mj, spacing):
 
 def test_pulled_into_an_obstacle_the_robot_slides_around_it():
     """Eq. (S4): the component into a touched obstacle becomes a tangential one."""
-    obstacles = np.array([[0.3, 0.0, 0.29]])
+    obstacles = np.array([[0.3, 0.0, 0.295]])   # 5 mm off: within contact_tolerance
     mi = np.zeros(2)
     res = nominal_control('distance', 'target', mi, None, np.zeros((0, 2)), None, gains=SPACING,
                           d_th=0.1, target=np.array([1.0, 0.01]), obstacles=obstacles)

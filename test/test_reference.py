@@ -35,29 +35,31 @@ def test_same_seed_same_run_other_seed_other_run():
     assert not np.allclose(a.poses[0], c.poses[0])
 
 
-def test_meeting_point_is_the_team_centroid_over_a_path_graph():
-    """Eq. (S5): the estimates sum to the means' sum at every step (tracking) and agree on
-    the centroid of a team that sees only a chain of neighbours (consensus)."""
+def test_meeting_points_agree_on_the_degree_weighted_centroid_over_a_path_graph():
+    """Eq. (S5): equal-neighbour averaging over a chain of robots that stay put agrees on
+    the centroid of the first means weighted by 1 + degree (the stationary distribution
+    of the averaging's random walk), computed here independently."""
     from wasser_agent.agent_core import AgentCore, NeighborBelief
     from wasser_sim.scenario import agent_config
     n = 5
-    # Gains 0: the robots stay put, so the estimates must settle on the centroid.
+    # Gains 0: the robots stay put, so the estimates must settle on the weighted centroid.
     config = agent_config(load_scenario(n_robots=n, arena=(-3.2, 3.2, -2.0, 2.0),
                                         k_spacing=0.0, k_target=0.0))
     agents = [AgentCore(i, config) for i in range(n)]
-    fixes = np.column_stack([np.arange(n) * 0.9 - 1.8, np.zeros(n)])
+    fixes = np.column_stack([np.arange(n) * 0.9 - 1.8, 0.1 * np.arange(n) ** 2])
     R = 1e-4 * np.eye(2)
-    for step in range(400):
+    chain = [[j for j in (i - 1, i + 1) if 0 <= j < n] for i in range(n)]
+    for step in range(200):
         beliefs = [a.on_fix(fixes[i], R, 0.0, 1e-3) for i, a in enumerate(agents)]
-        means = np.array([b.mean for b in beliefs])
         meet = np.array([b.meeting for b in beliefs])
-        np.testing.assert_allclose(meet.sum(0), means.sum(0), atol=1e-9)
-        for i, a in enumerate(agents):
-            nbrs = [NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
-                                   beliefs[j].fix_cov, beliefs[j].heading, beliefs[j].meeting)
-                    for j in (i - 1, i + 1) if 0 <= j < n]
-            a.decide(nbrs)
         if step == 0:
-            spread0 = np.abs(meet - means.mean(0)).max()
+            first = np.array([b.mean for b in beliefs])
+            spread0 = np.abs(meet - first.mean(0)).max()
+        for i, a in enumerate(agents):
+            a.decide([NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
+                                     beliefs[j].fix_cov, beliefs[j].heading, beliefs[j].meeting)
+                      for j in chain[i]])
+    weights = np.array([1.0 + len(c) for c in chain])
+    expected = weights @ first / weights.sum()
     assert spread0 > 1.0                       # it starts at each robot's own mean
-    assert np.abs(meet - means.mean(0)).max() < 1e-3
+    np.testing.assert_allclose(meet, np.broadcast_to(expected, meet.shape), atol=1e-6)

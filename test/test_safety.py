@@ -632,3 +632,65 @@ def test_centralized_connectivity_and_infeasible():
     res = filt.solve(M, np.tile(1e-3 * np.eye(2), (3, 1, 1)), U_nom)
     assert res.fallback and res.status == 'infeasible_fallback'
     assert np.array_equal(res.U, np.zeros((3, 2)))
+
+
+# ------------------------------------------------------- connectivity: relative neighbourhood
+
+def _rng_brute(points, reach):
+    """The RNG of the graph of pairs within ``reach``, by its definition over all triples."""
+    n = len(points)
+    D = np.linalg.norm(points[:, None] - points[None], axis=2)
+    edges = set()
+    for i in range(n):
+        for j in range(i + 1, n):
+            if D[i, j] > reach:
+                continue
+            if not any(max(D[i, k], D[j, k]) < D[i, j] for k in range(n)
+                       if k not in (i, j) and D[i, k] <= reach and D[j, k] <= reach):
+                edges.add((i, j))
+    return edges, D
+
+
+def _mst(D, reach):
+    """Prim's minimum spanning forest of the graph of pairs within ``reach``."""
+    n = len(D)
+    seen, edges = {0}, set()
+    while True:
+        best = min(((D[i, j], i, j) for i in seen for j in range(n)
+                    if j not in seen and D[i, j] <= reach), default=None)
+        if best is None:
+            return edges, seen
+        _, i, j = best
+        seen.add(j)
+        edges.add((min(i, j), max(i, j)))
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_relative_neighborhood_is_the_rng_each_end_agrees_and_it_spans(seed):
+    """Each robot's local verdict equals the RNG computed over all triples; both ends of
+    an edge agree; the kept edges contain the minimum spanning tree (so they connect
+    every robot the graph within reach connects)."""
+    from wasser_agent.barriers import relative_neighborhood
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-1.5, 1.5, (30, 2))
+    reach = 1.0
+    edges, D = _rng_brute(pts, reach)
+    local = set()
+    for i in range(len(pts)):
+        others = [j for j in range(len(pts)) if j != i]
+        cand = D[i, others] <= reach
+        keep = relative_neighborhood(pts[i], pts[others], cand)
+        assert not (keep & ~cand).any()
+        for j, k in zip(others, keep):
+            if k:
+                local.add((min(i, j), max(i, j)))
+    assert local == edges
+    # Agreement: an edge is kept by i iff it is kept by j (the set was built from both).
+    for i, j in edges:
+        for a, b in ((i, j), (j, i)):
+            others = [k for k in range(len(pts)) if k != a]
+            keep = relative_neighborhood(pts[a], pts[others], D[a, others] <= reach)
+            assert keep[others.index(b)]
+    mst, reached = _mst(D, reach)
+    assert mst <= edges
+    assert len(edges) < 0.5 * sum(D[i, j] <= reach for i in range(30) for j in range(i + 1, 30))

@@ -21,7 +21,7 @@ from wasser_agent.belief import BeliefEstimator
 from wasser_agent.laws import (CONTROLLERS, LAWS, TASKS, LawGains, circle_distances,
                                circle_positions, nominal_control)
 from wasser_agent.barriers import (kappa_eps, lambda_max_2x2, lookahead_step_error,
-                                   resolve_buffer)
+                                   relative_neighborhood, resolve_buffer)
 from wasser_agent.safety import LocalSafetyFilter, SafetyParams, SafetyResult
 from wasser_agent.unicycle import MAPPINGS, lookahead_to_unicycle, to_unicycle
 
@@ -142,7 +142,7 @@ class OwnBelief(NamedTuple):
     clamped: bool
     fix: np.ndarray           # (2,) raw fix [m]
     fix_cov: np.ndarray       # (2, 2) [m^2]
-    meeting: np.ndarray       # (2,) estimate of the team centroid, eq. (S5) [m]
+    meeting: np.ndarray       # (2,) meeting-point estimate, eq. (S5) [m]
 
 
 class NeighborBelief(NamedTuple):
@@ -154,7 +154,7 @@ class NeighborBelief(NamedTuple):
     fix: np.ndarray           # (2,) [m]
     fix_cov: np.ndarray       # (2, 2) [m^2]
     heading: float = 0.0      # [rad]: places the neighbour's look-ahead point
-    meeting: Optional[np.ndarray] = None   # (2,) its team-centroid estimate [m]
+    meeting: Optional[np.ndarray] = None   # (2,) its meeting-point estimate, eq. (S5) [m]
 
 
 class Decision(NamedTuple):
@@ -211,7 +211,7 @@ class AgentCore:
         z = np.asarray(z, float).reshape(2)
         R = np.asarray(R, float).reshape(2, 2)
         c = self.config
-        previous = None if self.estimator is None else self.estimator.mean
+        first = self.estimator is None
         if self.estimator is None:
             if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))
                     and math.isfinite(heading) and heading_var > 0):
@@ -226,10 +226,9 @@ class AgentCore:
             self.estimator.update(z, R)
             self.estimator.update_heading(heading, heading_var)
         self.last_fix = (z.copy(), 0.5 * (R + R.T))
-        # Eq. (S5), tracking part: the estimate follows this robot's own motion, so
-        # the team's estimates keep summing to the sum of the means.
-        mean = self.estimator.mean
-        self.meeting = mean.copy() if previous is None else self.meeting + (mean - previous)
+        if first:
+            # Eq. (S5) starts from this robot's first mean.
+            self.meeting = self.estimator.mean.copy()
         return self.belief()
 
     def belief(self) -> OwnBelief:
@@ -282,7 +281,8 @@ class AgentCore:
         law = nominal_control(c.controller, c.task, p_i, own.cov, p_j, C_j, gains=self.gains,
                               d_th=c.d_th, d_des=d_des, target=target,
                               spacing=self._spacing(own.cov, C_j), slots=slots,
-                              obstacles=self._obstacle_margins(own.cov))
+                              obstacles=self._obstacle_margins(own.cov),
+                              team_size=c.n_robots)
         if c.safety:
             # Preserve the edges that are inside the connectivity safe set; an edge
             # detected beyond R_s - margin cannot be pulled in without fighting the
@@ -293,6 +293,11 @@ class AgentCore:
                 # A formation keeps only the edges its shape has: holding on to every
                 # edge of the start would forbid a large circle (slots metres apart).
                 keep = keep & (d_des <= reach)
+            elif keep is not None and c.law == 'spacing':
+                # The rest keep only the relative neighbourhood graph of those edges:
+                # still connected, and a robot is no longer held back by every
+                # teammate it sees (a packing cluster gridlocked on its long edges).
+                keep = relative_neighborhood(q_i, q_j, keep)
             q_s, C_s = q_j, C_j
             if keep_clear:
                 q_s = np.vstack([q_j, [nb.mean for nb in keep_clear]
@@ -348,18 +353,17 @@ class AgentCore:
         return v, omega
 
     def _meet(self, estimates):
-        """Eq. (S5), consensus part: average this robot's estimate of the team centroid
-        with its neighbours' (step 1 / N, stable for any degree below N); returns it.
+        """Eq. (S5): replace this robot's meeting-point estimate by the mean of its own
+        and its neighbours' (equal-neighbour averaging); returns it.
 
-        With the tracking part in :meth:`on_fix` this is dynamic average consensus:
-        over a connected graph every estimate converges to the team's centroid, so
-        clusters that see only each other still head for one meeting point.
+        Over a graph kept connected every estimate converges to one point in the
+        convex hull of the robots' first means (Jadbabaie, Lin and Morse 2003), at
+        the rate of the graph's normalized Laplacian: tens of steps where a step of
+        1/N took hundreds, long enough for clusters to form round their own estimates.
         """
         known = [np.asarray(z, float) for z in estimates if z is not None]
         if known:
-            step = 1.0 / self.config.n_robots
-            self.meeting = self.meeting + step * (np.sum(known, axis=0)
-                                                  - len(known) * self.meeting)
+            self.meeting = (self.meeting + np.sum(known, axis=0)) / (len(known) + 1)
         return self.meeting
 
     def _obstacle_margins(self, C_i):

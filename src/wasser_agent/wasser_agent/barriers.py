@@ -333,3 +333,42 @@ def resolve_buffer(safety_buffer: float, process_noise: float, gamma: float, dt:
     if safety_buffer >= 0.0:
         return float(safety_buffer)
     return barrier_buffer(process_noise, gamma, dt, sigmas, step_error)
+
+
+def relative_neighborhood(p_i, p_j, candidate) -> np.ndarray:
+    """Edges of the relative neighbourhood graph (RNG) from robot ``i`` to its neighbours.
+
+    Edge ``i-j`` is in the RNG of the candidate edges unless a witness ``k``
+    (another candidate) is closer to both ends than they are to each other:
+    ``max(||p_k - p_i||, ||p_k - p_j||) < ||p_j - p_i||``.  The RNG contains the
+    Euclidean minimum spanning tree of the candidate graph, so it is connected
+    whenever that graph is; and robot ``j`` reaches the same verdict from its
+    own neighbours, because a witness is within ``||p_j - p_i||`` of both ends.
+
+    Parameters
+    ----------
+    p_i : array_like, shape (2,)
+        This robot's point [m].
+    p_j : array_like, shape (K, 2)
+        Neighbours' points [m].
+    candidate : array_like of bool, shape (K,)
+        Edges to choose from (those inside the connectivity safe set).
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (K,)
+        ``True`` for the candidate edges in the RNG.
+    """
+    p_i = np.asarray(p_i, float)
+    p_j = np.asarray(p_j, float).reshape(-1, 2)
+    candidate = np.asarray(candidate, bool).reshape(-1)
+    idx = np.flatnonzero(candidate)
+    keep = np.zeros(len(p_j), bool)
+    if not len(idx):
+        return keep
+    q = p_j[idx]
+    d_i = np.hypot(*(q - p_i).T)                                      # (M,)
+    d_jk = np.hypot(*(q[:, None, :] - q[None, :, :]).transpose(2, 0, 1))  # (M, M)
+    witness = (d_i[None, :] < d_i[:, None]) & (d_jk < d_i[:, None])  # [j, k]
+    keep[idx] = ~witness.any(axis=1)
+    return keep

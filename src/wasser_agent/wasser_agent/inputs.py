@@ -25,7 +25,7 @@ class CheckedBelief(NamedTuple):
     fix_cov: np.ndarray    # (2, 2) [m^2]
     clamped: bool
     heading: float         # [rad]
-    meeting: np.ndarray    # (2,) the sender's estimate of the team centroid [m]
+    meeting: np.ndarray    # (2,) the sender's meeting-point estimate, eq. (S5) [m]
 
 
 def check_covariance(flat: Sequence[float], tol: float = 1e-9) -> Optional[str]:

@@ -119,7 +119,7 @@ class LawGains:
     law: str = 'spacing'
     v_max: float = 0.2
     k_spacing: float = 2.0
-    contact_tolerance: float = 0.02
+    contact_tolerance: float = 0.01
     outlier_factor: float = 1.1
     roll_sign: float = 1.0
     target_cohesion: float = 0.3
@@ -395,7 +395,8 @@ def _check_name(kind, value, valid):
 
 
 def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d_th,
-                    d_des=None, target=None, spacing=None, slots=None, obstacles=None):
+                    d_des=None, target=None, spacing=None, slots=None, obstacles=None,
+                    team_size=None):
     """Nominal input ``u_i`` of robot ``i`` for any controller and task.
 
     ========== ============== ====================================================
@@ -445,6 +446,11 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
     obstacles : array_like, shape (K_o, 3), optional
         ``'spacing'`` law: circles ``(x, y, margin)`` the safety filter keeps the
         robot out of (m); the law slides around them (eq. S4).
+    team_size : int, optional
+        ``'spacing'`` rendezvous: the number of robots N in the team.  The team
+        then packs in the disc of a hexagonal packing of N robots about the
+        meeting point ``target``: the drift's dead zone and the outlier test of
+        eq. (S2) use that disc instead of the robots this one sees.
 
     Returns
     -------
@@ -463,7 +469,7 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
         raise ValueError("task 'target' needs target")
     if gains.law == 'spacing':
         return _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots,
-                            obstacles)
+                            obstacles, team_size)
 
     if task == 'formation':
         weights, n_sat = guarded_weights(dist, d_th, gains.weight_floor, gains.w_max)
@@ -481,7 +487,8 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
     return LawResult(u, weights, dist, n_sat)
 
 
-def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obstacles):
+def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obstacles,
+                 team_size=None):
     """The ``'spacing'`` laws (see :data:`LAWS` and docs/safety.md), capped at ``gains.v_max``."""
     if spacing is None:
         spacing = d_th
@@ -500,6 +507,11 @@ def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obst
     weights = spacing_weights(dist, euclid, spacing, gains.distance_floor)
     u = gains.k_spacing * rendezvous_term(m_i, m_j, weights)
     pack = float(np.mean(spacing)) if np.size(spacing) else float(d_th)
+    # The disc the team packs in: for a rendezvous of a known team, N robots about the
+    # meeting point; otherwise the robots this one sees, about their centroid.
+    disc = None
+    if task == 'rendezvous' and team_size is not None and target is not None:
+        disc = (np.asarray(target, float), int(team_size))
     if target is not None:
         # The team's drift to its goal (the target; for a rendezvous, the meeting
         # point of eq. S5).  For a target every robot moves its local centroid
@@ -511,42 +523,61 @@ def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obst
         here = m_i if task == 'rendezvous' else (m_i + m_j.sum(axis=0)) / (len(m_j) + 1)
         to_goal = np.asarray(target, float) - here
         gap = math.hypot(*to_goal)
-        rest = 0.5 * hex_packing_radius(len(m_j) + 1, pack)
+        rest = 0.5 * hex_packing_radius(disc[1] if disc else len(m_j) + 1, pack)
         drift = (gains.k_target * (gap - rest) / gap) * to_goal if gap > rest else 0.0 * u
         # On the way to a target the springs are capped lower than the drift: a team
         # split by an obstacle then goes round it in parts and packs at the target,
         # where equal caps held it straddling the obstacle.
-        cohesion = gains.target_cohesion if task == 'target' else 1.0
+        cohesion = gains.target_cohesion if task in ('target', 'rendezvous') else 1.0
         u = _cap(u, cohesion * gains.v_max) + _cap(drift, gains.v_max)
     if len(m_j):
-        u = _contacts(u, m_i, m_j, dist - np.asarray(spacing, float), pack, gains)
+        u = _contacts(u, m_i, m_j, dist - np.asarray(spacing, float), pack, gains, disc)
     if obstacles is not None and len(obstacles):
         u = _skirt_obstacles(u, m_i, np.asarray(obstacles, float).reshape(-1, 3), gains)
     return LawResult(_cap(u, gains.v_max), weights, dist, 0)
 
 
-def _contacts(u, m_i, m_j, stretch, spacing, gains):
-    """Eq. (S2): no pushing into touching neighbours, and jammed outliers roll around them.
+def _contacts(u, m_i, m_j, stretch, spacing, gains, disc=None):
+    """Eq. (S2): no pushing into touching neighbours, pressing on the robots it leans
+    on, and jammed outliers roll around the team.
 
     Touching neighbours are those within ``contact_tolerance`` of their rest
-    length.  A robot inside the team it sees (within ``outlier_factor``
-    hexagonal packing radii of the centroid of itself and its neighbours) does
-    not push them: ``u`` is projected
-    on the cone ``{v : v . (m_k - m_i) <= 0}``, so a packed team rests instead
-    of squeezing its robots into the filter's constraints.  An outlier whose
+    length (``stretch``, the pair distance beyond it).  A robot inside the team
+    it sees (within ``outlier_factor`` hexagonal packing radii of the centroid
+    of itself and its neighbours) does not push them: ``u`` is projected on the
+    cone ``{v : v . (m_k - m_i) <= 0}``, so a packed team rests instead of
+    squeezing its robots into the filter's constraints.  The tolerance keeps
+    resting robots a little outside the filter's buffered margin, where belief
+    jitter would otherwise drive their barriers negative.  An outlier whose
     pull that cone would cut by more than half is jammed: a sideways term of
     the pull's size is added (counter-clockwise for ``roll_sign`` +1, even ids;
     clockwise for odd ids) and it rolls around the team until it finds a gap.
     The senses alternate because robots that all roll one way around a shared
     neighbour chase each other for ever.
+
+    ``disc`` = (centre, n), when given, replaces the visible team in the outlier
+    test (a rendezvous of n robots), and touching neighbours farther from the
+    centre press on this robot with the part of their own pull to the centre
+    along the contact, as discs under gravity do: an arch of robots that stop
+    where they touch then opens instead of holding the team loose.
     """
-    contact = stretch <= gains.contact_tolerance
-    if not contact.any():
-        return u
-    centre, n = (m_i + m_j.sum(axis=0)) / (len(m_j) + 1), len(m_j) + 1
-    dirs = m_j[contact] - m_i
+    stretch = np.asarray(stretch, float)
+    dirs = m_j - m_i
     dirs = dirs / np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-12)[:, None]
-    free = np.asarray(solve_qp2(-dirs, np.zeros(len(dirs)), u).u, float)
+    centre, n = disc if disc else ((m_i + m_j.sum(axis=0)) / (len(m_j) + 1), len(m_j) + 1)
+    touching = stretch <= gains.contact_tolerance
+    if disc is not None and touching.any():
+        out = m_j[touching] - centre
+        gap_j = np.hypot(out[:, 0], out[:, 1])
+        rest = 0.5 * hex_packing_radius(n, spacing)
+        pull = np.minimum(gains.k_target * np.maximum(gap_j - rest, 0.0), gains.v_max)
+        inward = -out / np.maximum(gap_j, 1e-12)[:, None]
+        along = pull * np.einsum('ij,ij->i', inward, -dirs[touching])
+        u = u + (np.maximum(along, 0.0)[:, None] * -dirs[touching]).sum(axis=0)
+    if not touching.any():
+        return u
+    blocked = dirs[touching]
+    free = np.asarray(solve_qp2(-blocked, np.zeros(len(blocked)), u).u, float)
     outlier = math.hypot(*(centre - m_i)) > gains.outlier_factor * hex_packing_radius(n, spacing)
     if not outlier:
         return free

@@ -19,6 +19,6 @@ float64 fix_x                 # fix position x [m] in header.frame_id
 float64 fix_y                 # fix position y [m] in header.frame_id
 float64[4] fix_covariance     # fix covariance [m^2], row-major 2x2
 
-# This robot's estimate of the team's centroid (dynamic average consensus over the
+# This robot's estimate of where the team meets (equal-neighbour averaging over the
 # sensing graph, docs/safety.md eq. S5): where a 'spacing'-law rendezvous meets [m].
 float64[2] meeting_point
