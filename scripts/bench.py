@@ -605,14 +605,14 @@ def latency_harness(n: int, duration: float, result: str):
         for i in range(n):
             det = Detections()
             det.header.stamp = stamp
-            det.header.frame_id = 'world'
+            det.header.frame_id = 'map'
             det.robot_id, det.step = i, step[0]
             det.sensing_range = 1.2
             det.ids = [j for j in range(n) if j != i]
             pub_det[i].publish(det)
             fix = PoseWithCovarianceStamped()
             fix.header.stamp = stamp
-            fix.header.frame_id = 'world'
+            fix.header.frame_id = 'map'
             fix.pose.pose.position.x, fix.pose.pose.position.y = float(xs[i]), 0.0
             fix.pose.pose.orientation.w = 1.0
             cov = np.zeros((6, 6))

@@ -117,6 +117,14 @@ def test_bridge_scenario_takes_team_step_and_limits_from_the_robots_file():
     assert run.dt == pytest.approx(1 / 30) and run.v_max == 0.22 and run.omega_max == 2.84
     assert run.initial_poses is None
     assert any(n.startswith('n_robots: 10 -> 4') for n in notes)
+    # The frame comes from one place: the robots file's reaches the agents' scenario.
+    assert run.frame == 'map'
+    other, _ = bridge_scenario(scenario.replace(frame='odom'), load_robots_file(EXAMPLE), 20.0)
+    assert other.frame == 'map'
+    data = yaml.safe_load(EXAMPLE.read_text())
+    data['frame'] = ''
+    anyf, _ = bridge_scenario(scenario.replace(frame='odom'), bridge_config_from_dict(data), 20.0)
+    assert anyf.frame == 'odom'     # '' accepts any localization frame; the scenario's stays
     with pytest.raises(ValueError, match='duration_s'):
         bridge_scenario(scenario, load_robots_file(EXAMPLE), duration_s=0)
 
@@ -296,12 +304,12 @@ def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
     robots_file = tmp_path / 'robots.yaml'
     robots_file.write_text(yaml.safe_dump({
         'sensing_range': 1.2, 'v_max': 0.2, 'omega_max': 3.6, 'watchdog_timeout': WATCHDOG,
-        'rate': RATE, 'frame': 'world', 'robots': robots}))
+        'rate': RATE, 'frame': 'map', 'robots': robots}))
     params = tmp_path / 'fleet.params.yaml'
     params.write_text(yaml.safe_dump({'/**': {'ros__parameters': {
         'initial_poses': [float(v) for pose in poses for v in pose],
         'localization_types': loc_types, 'command_types': cmd_types,
-        'noise': 0.02, 'rate': 40.0, 'frame': 'world', 'seed': 1,
+        'noise': 0.02, 'rate': 40.0, 'frame': 'map', 'seed': 1,
         'estop_file': str(estop_file), 'detections_for': list(detections_for) or [-1],
         'sensing_range': 1.2}}}))
     argv = [sys.executable, str(FLEET), '--ros-args', '--params-file', str(params)]
@@ -423,6 +431,11 @@ def test_four_robots_rendezvous_through_the_bridge(tmp_path):
         assert [d.msg.step for d in dets] == list(range(300))
         assert all(list(d.msg.ids) == sorted(d.msg.ids) and i not in d.msg.ids for d in dets)
     assert any(len(d.msg.ids) >= 2 for d in bag.topic_messages('/robot_2/detections'))
+    # frame: map (the README's) reached every node: no fix was refused for its frame.
+    for i in range(4):
+        assert bag.topic_messages(f'/robot_{i}/safety_status')[-1].msg.rejected_messages == 0
+        assert {b.msg.header.frame_id for b in bag.topic_messages(f'/robot_{i}/belief')} \
+            == {'map'}
     for i in range(4):
         cmds = commands(bag, i)
         assert any(abs(v) > 0.01 for _, v, _ in cmds), f'robot {i} never commanded'

@@ -225,7 +225,7 @@ def _write_beliefs(bag, n, flush_every):
     sizes = []
     for k in range(n):
         e = expected_belief(ROBOT, k)
-        msg = belief_type(header=header(stamp=time_type(sec=k, nanosec=0), frame_id='world'),
+        msg = belief_type(header=header(stamp=time_type(sec=k, nanosec=0), frame_id='map'),
                           robot_id=ROBOT, step=k, x=e.x, y=e.y, covariance=e.covariance,
                           heading=e.heading, heading_variance=e.heading_variance,
                           covariance_clamped=e.covariance_clamped, fix_x=e.fix_x, fix_y=e.fix_y,

@@ -271,7 +271,7 @@ def test_viz_draws_every_step_of_a_replayed_run(run_bag, tmp_path):
         counts = {}
         for m in array.markers:
             counts[m.ns] = counts.get(m.ns, 0) + 1
-            assert m.header.frame_id == 'world'
+            assert m.header.frame_id == 'map'
         assert counts == {'robots': 3, 'headings': 3, 'beliefs': 3, 'ellipses': 3,
                           'margins': 3, 'links': 1, 'arena': 1}, k
         if k == STEPS:

@@ -25,6 +25,10 @@ def test_scenario_and_agent_defaults_agree():
     ({'eps': 0.7}, 'eps'),
     ({'initial_poses': [[0, 0, 0], [0.05, 0, 0]], 'n_robots': 2}, 'initial_poses'),
     ({'nosie': 0.1}, 'nosie'),
+    ({'frame': ''}, 'frame'),
+    ({'frame': '/map'}, 'frame'),
+    ({'frame': 'my map'}, 'frame'),
+    ({'frame': 3}, 'frame'),
 ])
 def test_bad_fields_are_named(overrides, field):
     with pytest.raises(ScenarioError) as err:
@@ -38,6 +42,12 @@ def test_bad_yaml_file_is_a_scenario_error(tmp_path):
     path.write_text('n_robots: [1, 2\n')
     with pytest.raises(ScenarioError):
         load_scenario(str(path))
+
+
+def test_the_frame_reaches_the_agents_config():
+    from wasser_sim.scenario import agent_config
+    assert load_scenario().frame == 'map'          # REP 105's world-fixed frame
+    assert agent_config(load_scenario(frame='odom')).frame == 'odom'
 
 
 @pytest.mark.parametrize('n', [2, 10, 50])

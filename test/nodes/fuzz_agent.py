@@ -21,7 +21,7 @@ BAD_FLOATS = [math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0, -1.0, 1e-320]
 
 def valid_belief(rid, stamp, rng):
     b = Belief()
-    b.header.stamp, b.header.frame_id = stamp, 'world'
+    b.header.stamp, b.header.frame_id = stamp, 'map'
     b.robot_id = rid
     b.x, b.y = rng.uniform(-1, 1), rng.uniform(-1, 1)
     b.covariance = [1e-3, 0.0, 0.0, 1e-3]
@@ -44,7 +44,7 @@ def bad_belief(rid, stamp, rng, clock_ns):
     elif case == 4:
         b.robot_id = rng.choice([0, 3, 99, 2 ** 32 - 1])    # own id, unknown ids
     elif case == 5:
-        b.header.frame_id = rng.choice(['map', '', 'odom'])
+        b.header.frame_id = rng.choice(['world', '', 'odom'])
     elif case == 6:
         future = clock_ns + int(60e9)
         b.header.stamp.sec, b.header.stamp.nanosec = future // 10 ** 9, future % 10 ** 9
@@ -57,7 +57,7 @@ def bad_belief(rid, stamp, rng, clock_ns):
 
 def fix_message(stamp, x, y, bad=None):
     f = PoseWithCovarianceStamped()
-    f.header.stamp, f.header.frame_id = stamp, 'world'
+    f.header.stamp, f.header.frame_id = stamp, 'map'
     f.pose.pose.position.x, f.pose.pose.position.y = x, y
     f.pose.pose.orientation.w = 1.0
     cov = [0.0] * 36
@@ -66,7 +66,7 @@ def fix_message(stamp, x, y, bad=None):
     if bad == 'nan':
         f.pose.pose.position.x = math.nan
     elif bad == 'frame':
-        f.header.frame_id = 'map'
+        f.header.frame_id = 'odom'
     elif bad == 'cov':
         cov[0] = -1.0
     f.pose.covariance = cov
@@ -102,7 +102,7 @@ def main():
         pub_fix.publish(fix_message(stamp, 0.3 * math.cos(r / 20), 0.3 * math.sin(r / 20), bad))
         sent['bad_fixes' if bad else 'fixes'] += 1
         det = Detections()
-        det.header.stamp, det.header.frame_id, det.robot_id = stamp, 'world', 0
+        det.header.stamp, det.header.frame_id, det.robot_id = stamp, 'map', 0
         det.ids = [1, 2] if r % 3 else [2, 0, 2, 77, 1]      # own, duplicate, unknown ids
         pub_det.publish(det)
         sent['detections'] += 1

@@ -40,6 +40,7 @@ class AgentConfig:
     belief: str = 'ekf'                 # ekf: filtered beliefs; raw: the fix itself
     law: str = 'spacing'                # spacing: weights vanish at the safe spacing; paper
     n_robots: int = 10                  # team size (circle formation slots)
+    frame: str = 'map'                  # world frame of fixes and beliefs (REP 105)
     dt: float = 0.033                   # control period [s]
     d_th: float = 0.15                  # threshold distance, eqs. (3), (6), (7) [m]
     eps: float = 0.05                   # chance-constraint level, eq. (7)

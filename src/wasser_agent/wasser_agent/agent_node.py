@@ -158,8 +158,6 @@ class AgentNode(Node):
             description='real time: neighbour beliefs older than this are dropped [s]')).value
         self.fix_timeout = self.declare_parameter('fix_timeout', 1.0, ParameterDescriptor(
             description='command zero velocity when no fix arrived for this long [s]')).value
-        self.frame_id = self.declare_parameter('frame_id', 'world', ParameterDescriptor(
-            description='world frame of fixes and beliefs', read_only=True)).value
         self.belief_topic = self.declare_parameter(
             'neighbor_belief_topic', '/robot_{id}/belief', ParameterDescriptor(
                 description='topic of teammate {id} belief', read_only=True)).value
@@ -177,6 +175,7 @@ class AgentNode(Node):
         self._delayed = collections.deque()   # (due wall time, robot id, Belief)
         self.dropped = 0
         self.config = config_from_parameters(self)
+        self.frame_id = self.config.frame   # the scenario's, like every config field
         self.core = AgentCore(self.robot_id, self.config)
 
         qos = _state_qos()

@@ -21,7 +21,7 @@ from wasser_msgs.msg import Belief
 def expected_belief(robot_id: int, step: int) -> Belief:
     """Return the belief the talker sends at ``step`` (a deterministic test pattern)."""
     msg = Belief()
-    msg.header.frame_id = 'world'
+    msg.header.frame_id = 'map'
     msg.robot_id = robot_id
     msg.step = step
     msg.x = 0.1 * step + 1.0 / 3.0

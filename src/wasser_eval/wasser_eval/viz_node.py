@@ -92,8 +92,11 @@ class VizNode(Node):
                         '(set it when a replay waits for subscribers before publishing it)',
             integer_range=[IntegerRange(from_value=0, to_value=500, step=1)],
             read_only=True)).value
-        self.frame_id = p('frame_id', 'world', ParameterDescriptor(
-            description='frame of the markers', read_only=True)).value
+        self.frame_id = p('frame_id', '', ParameterDescriptor(
+            description="frame of the markers ('': the scenario's frame, 'map' until it "
+                        'arrives)', read_only=True)).value
+        self._frame_from_scenario = not self.frame_id
+        self.frame_id = self.frame_id or 'map'
         self.robot_ns = p('robot_namespace', '/robot_{id}', ParameterDescriptor(
             description='namespace of robot {id} topics', read_only=True)).value
         self.partial_after = p('partial_after', 0.5, ParameterDescriptor(
@@ -133,6 +136,8 @@ class VizNode(Node):
             scenario = yaml.safe_load(msg.data)
             self.settings = MarkerSettings.from_scenario(scenario)
             n = int(scenario.get('n_robots', 10))
+            if self._frame_from_scenario:
+                self.frame_id = str(scenario.get('frame', 'map'))
         except (yaml.YAMLError, AttributeError, TypeError, ValueError) as err:
             self.get_logger().error(f'ignoring a scenario that cannot be read: {err}')
             return

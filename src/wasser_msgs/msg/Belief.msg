@@ -1,6 +1,6 @@
 # Gaussian belief N(m_i, C_i) over one robot's planar position, as published by its agent.
-# Frame: header.frame_id is the common world frame (default "world", REP 103: x forward/east,
-# y left/north, z up). Units: m, m^2, rad, rad^2.
+# Frame: header.frame_id is the common world frame (the scenario's `frame`, default "map",
+# REP 105; axes as REP 103: x forward/east, y left/north, z up). Units: m, m^2, rad, rad^2.
 
 std_msgs/Header header        # stamp: sim or robot time of the fix this belief incorporates
 uint32 robot_id               # id of the robot this belief describes (namespace /robot_<id>)

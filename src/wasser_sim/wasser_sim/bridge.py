@@ -259,7 +259,9 @@ def bridge_scenario(scenario, config: BridgeConfig, duration_s: float):
     ``n_robots``, ``dt`` (1 / rate), ``steps`` (``duration_s`` at that rate),
     ``sensing_range``, ``v_max`` and ``omega_max`` are the hardware's; the
     agents get the same values, so they plan with the limits the bridge enforces.
-    ``initial_poses`` is dropped (the robots start where they are).
+    ``initial_poses`` is dropped (the robots start where they are), and the robots
+    file's ``frame`` (unless ``''``, any) becomes the scenario's, so the agents
+    accept the fixes the bridge stamps with it.
 
     Returns
     -------
@@ -275,6 +277,9 @@ def bridge_scenario(scenario, config: BridgeConfig, duration_s: float):
         'sensing_range': config.sensing_range, 'v_max': config.v_max,
         'omega_max': config.omega_max, 'initial_poses': None,
     }
+    if config.frame:
+        # The frame comes from one place: the robots file's reaches every node.
+        changes['frame'] = config.frame
     notes = [f'{k}: {getattr(scenario, k)!r} -> {v!r} (robots file)'
              for k, v in changes.items()
              if k != 'steps' and getattr(scenario, k) != v and v is not None]

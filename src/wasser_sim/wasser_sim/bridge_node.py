@@ -98,6 +98,9 @@ class BridgeNode(Node):
         self.config = c = load_robots_file(robots_file)
         self.scenario = scenario_from_dict(yaml.safe_load(scenario_yaml)) \
             if scenario_yaml else None
+        # Fixes, detections and odometry go out in the robots file's frame; with
+        # frame '' (any localization frame accepted) in the scenario's.
+        self.out_frame = c.frame or (self.scenario.frame if self.scenario else 'map')
         if self.scenario is not None and self.scenario.n_robots != c.n_robots:
             raise BridgeConfigError('robots', f'{c.n_robots} robots, but the scenario has '
                                               f'n_robots {self.scenario.n_robots}')
@@ -266,7 +269,7 @@ class BridgeNode(Node):
         for i, spec in enumerate(c.robots):
             self.pub_gt[i].publish(self._ground_truth(i, stamp))
             det = Detections()
-            det.header.stamp, det.header.frame_id = stamp, c.frame
+            det.header.stamp, det.header.frame_id = stamp, self.out_frame
             det.robot_id, det.step = i, self.step
             det.sensing_range = float(c.sensing_range)
             ids, ranges = computed[i]
@@ -283,7 +286,7 @@ class BridgeNode(Node):
 
     def _fix(self, fix, stamp) -> PoseWithCovarianceStamped:
         msg = PoseWithCovarianceStamped()
-        msg.header.stamp, msg.header.frame_id = stamp, self.config.frame
+        msg.header.stamp, msg.header.frame_id = stamp, self.out_frame
         pose = msg.pose.pose
         pose.position.x, pose.position.y = fix.x, fix.y
         pose.orientation.z, pose.orientation.w = yaw_quaternion(fix.heading)
@@ -297,7 +300,7 @@ class BridgeNode(Node):
             fix = self.localization[i][0]
             x, y, th = fix.x, fix.y, fix.heading
         odom = Odometry()
-        odom.header.stamp, odom.header.frame_id = stamp, self.config.frame
+        odom.header.stamp, odom.header.frame_id = stamp, self.out_frame
         odom.child_frame_id = f'robot_{i}/base_link'
         odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
         odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = yaw_quaternion(th)

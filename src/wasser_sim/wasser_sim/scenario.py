@@ -47,6 +47,7 @@ class Scenario:
     n_robots: int = 10                  # N
     seed: int = 0                       # seeds the world's one random generator
     arena: Sequence[float] = (-1.6, 1.6, -1.0, 1.0)   # xmin, xmax, ymin, ymax [m]
+    frame: str = 'map'                  # world frame of every fix, belief and pose (REP 105)
     initial_poses: Optional[List[List[float]]] = None  # [[x, y, theta], ...]; None: random
     # timing
     dt: float = 0.033                   # step [s]
@@ -149,6 +150,10 @@ def _validate(s: Scenario):
          f'must be one of {", ".join(MAPPINGS)}, not {s.unicycle_mapping!r}')
     need('cbf_gain', s.cbf_gain * s.dt <= 1.0,
          f'cbf_gain * dt must be <= 1 (discrete-time CBF), not {s.cbf_gain * s.dt:.3g}')
+    need('frame', isinstance(s.frame, str) and s.frame.strip() == s.frame and s.frame != ''
+         and not s.frame.startswith('/') and ' ' not in s.frame,
+         f"must be a frame id such as 'map' (non-empty, no spaces, no leading '/'), "
+         f'not {s.frame!r}')
     need('belief', s.belief in BELIEF_MODES,
          f'must be one of {", ".join(BELIEF_MODES)}, not {s.belief!r}')
     arena = list(s.arena) if isinstance(s.arena, (list, tuple)) else None

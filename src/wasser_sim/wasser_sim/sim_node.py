@@ -67,8 +67,6 @@ class SimulatorNode(Node):
                         'before step 0 (empty: none)', read_only=True)).value
         self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
             description='give up when the team is not connected after this [s]')).value
-        self.frame_id = p('frame_id', 'world', ParameterDescriptor(
-            description='world frame', read_only=True)).value
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"parameter 'mode' must be lockstep or realtime, not {self.mode!r}")
         if scenario_yaml:
@@ -76,6 +74,7 @@ class SimulatorNode(Node):
         else:
             self.scenario = load_scenario(scenario_file or None)
         s = self.scenario
+        self.frame_id = s.frame
         self.world = World(s)
         self.n = s.n_robots
         self.dt_ns = int(round(s.dt * 1e9))
