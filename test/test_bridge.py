@@ -101,6 +101,35 @@ def test_robots_file_errors_name_the_field(data, field):
     assert repr(field) in str(err.value)
 
 
+@pytest.mark.parametrize('data, field, words', [
+    # A command topic that is an agent's own output: the bridge would command itself.
+    (_robot(minimal(), 1, command_topic='/robot_1/cmd_vel'), 'robots.1.command_topic',
+     "agent 1's output"),
+    (_robot(minimal(), 2, command_topic='/robot_0/cmd_vel'), 'robots.2.command_topic',
+     "agent 0's output"),
+    (_robot(minimal(), 0, localization_topic='/robot_2/fix'), 'robots.0.localization_topic',
+     "agent 2's input"),
+    (_robot(minimal(), 0, detections_topic='/wasser/estop'), 'robots.0.detections_topic',
+     'e-stop'),
+    # Another robot's localization as a command topic: two types on one topic.
+    (_robot(minimal(), 1, command_topic='/tb3_0/odom'), 'robots.1.command_topic',
+     'type clash: geometry_msgs/msg/Twist here, nav_msgs/msg/Odometry there'),
+    (_robot(minimal(), 1, ground_truth_topic='/tb3_2/cmd_vel'), 'robots.2.command_topic',
+     'type clash'),
+    (_robot(_robot(minimal(), 0, detections_topic='/d'), 1, detections_topic='/d'),
+     'robots.1.detections_topic', 'one purpose'),
+])
+def test_robots_file_topic_clashes_are_one_clear_error(data, field, words):
+    with pytest.raises(BridgeConfigError) as err:
+        bridge_config_from_dict(data)
+    assert err.value.field == field and words in str(err.value), str(err.value)
+
+
+def test_a_robots_ground_truth_may_be_its_own_localization():
+    data = _robot(minimal(), 0, ground_truth_topic='/tb3_0/odom', ground_truth_type='odometry')
+    assert bridge_config_from_dict(data).robots[0].ground_truth_topic == '/tb3_0/odom'
+
+
 def test_unreadable_robots_file_is_a_clear_error(tmp_path):
     bad = tmp_path / 'robots.yaml'
     bad.write_text('robots: [\n')

@@ -1,6 +1,9 @@
 """Process faults: a killed agent, a killed simulator; the team stays safe, the bag complete."""
+import json
 import os
+import pathlib
 import signal
+import sys
 import threading
 import time
 
@@ -11,6 +14,8 @@ from wasser_eval.bag import read_bag
 from wasser_eval.score import score_bag
 from wasser_sim.launch import agent_parameters_yaml
 from wasser_sim.scenario import load_scenario
+
+NODES = pathlib.Path(__file__).resolve().parent / 'nodes'
 from wasser_sim.team import run_team
 
 
@@ -93,9 +98,18 @@ def test_agents_command_zero_when_the_simulator_dies(tmp_path):
         while b'step 200/' not in (log.read_bytes() if log.exists() else b''):
             assert time.monotonic() < deadline, procs.log_tail(sim)
             time.sleep(0.1)
-        kill_ns = time.time_ns()
+        kill_ns, kill = time.time_ns(), time.monotonic()
         procs.stop(sim, signal.SIGKILL)
-        time.sleep(2.0)
+        deadline = kill + 60
+        while not all(b'no fix for' in (tmp_path / 'logs' / f'robot_{i}.log').read_bytes()
+                      for i in range(2)):
+            assert time.monotonic() < deadline, 'the fix watchdog never tripped'
+            time.sleep(0.1)
+        # A step begun on the last fix ends, at the latest, when its wait for neighbour
+        # beliefs times out (neighbor_timeout, 2 s): wait that out (plus delivery), so a
+        # command that step published after the watchdog's zero would be recorded. That
+        # late command, not a slow watchdog, was what left robots at 3 mm/s.
+        time.sleep(max(0.0, kill + 2.0 + 1.5 - time.monotonic()))
         recorder = procs.procs[0]
         procs.stop(recorder, signal.SIGINT)
     bag = read_bag(bag_dir)
@@ -108,3 +122,29 @@ def test_agents_command_zero_when_the_simulator_dies(tmp_path):
         # Commands already in flight at the kill may still land just after it.
         moving = [m for m in msgs if m.log_time_ns > kill_ns + 0.3e9 and m.msg.linear.x != 0.0]
         assert not moving
+
+
+def test_a_step_finished_after_the_fix_watchdog_does_not_move_the_robot(tmp_path):
+    """A simulator killed between two robots' fixes leaves robot 0 waiting for its
+    teammate's belief; the fix watchdog commands zero after fix_timeout, and the step,
+    finished when the wait times out (neighbor_timeout), must not command motion then:
+    that late command is what kept robots moving after the simulator died."""
+    params = tmp_path / 'agents.yaml'
+    params.write_text(agent_parameters_yaml({'n_robots': 2, 'fix_timeout': 0.5,
+                                             'neighbor_timeout': 1.5, 'task': 'target'}))
+    with ros_processes(tmp_path) as procs:
+        procs.python('robot_0', 'wasser_agent.agent_node', '-r', '__ns:=/robot_0',
+                     '--params-file', str(params), '-p', 'robot_id:=0',
+                     '-p', 'use_sim_time:=true')
+        sim = procs.start('sim', [sys.executable, str(NODES / 'stale_step_sim.py'), '4.0'],
+                          expected_exit=True)
+        assert sim.popen.wait(timeout=90) == 0, procs.log_tail(sim)
+        out = [line for line in open(sim.log_path).read().splitlines() if line.startswith('[')]
+        agent_log = (tmp_path / 'logs' / 'robot_0.log').read_text()
+    cmds = json.loads(out[-1])
+    assert 'no fix for 0.5 s' in agent_log
+    # The wait for robot 1 timed out (its step ran), and every command after the
+    # watchdog's zero is zero too.
+    assert cmds and cmds[-1][0] > 1.0, cmds
+    zero = next(k for k, (_, v, w) in enumerate(cmds) if v == 0.0 and w == 0.0)
+    assert all(v == 0.0 and w == 0.0 for _, v, w in cmds[zero:]), cmds

@@ -405,6 +405,11 @@ class AgentNode(Node):
             v, omega = 0.0, 0.0
         v = min(max(v, -c.v_max), c.v_max)
         omega = min(max(omega, -c.omega_max), c.omega_max)
+        if self._stopped_for_silence:
+            # The fix watchdog has already commanded zero: a step begun on an older fix
+            # and finished late (its neighbours' beliefs arrived, or their wait timed
+            # out) must not set the robot moving again on stale localization.
+            v, omega = 0.0, 0.0
         cmd = Twist()
         cmd.linear.x, cmd.angular.z = v, omega
         self.pub_cmd.publish(cmd)

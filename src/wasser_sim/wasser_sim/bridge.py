@@ -154,6 +154,7 @@ def bridge_config_from_dict(data) -> BridgeConfig:
             'watchdog_timeout', f'must be at least two periods of rate ({2.0 / values["rate"]:.3f}'
             f' s): the agents command once per period, so a shorter one trips between commands')
     robots = _robots(data.get('robots'))
+    _check_topic_clashes(robots, values['estop_topic'])
     return BridgeConfig(robots=robots, **values)
 
 
@@ -235,6 +236,54 @@ def _robots(entries) -> Tuple[RobotSpec, ...]:
                                         f'{topic} is also robot {seen[topic]}\'s')
             seen[topic] = s.robot_id
     return tuple(specs)
+
+
+def _check_topic_clashes(robots, estop_topic: str):
+    """Refuse a robots file whose topics collide with each other or with the run's own.
+
+    One clear error, naming the field, instead of a raw ``RCLError ... incompatible
+    type`` at start-up (two types on one topic) or a loop that does not fail at all
+    (a command topic that is an agent's own ``cmd_vel``: the bridge would republish
+    the agent's command to itself). A robot's ground truth may be its localization
+    topic when the types agree (the localization is then the best truth there is).
+    """
+    own = {'/clock': 'the run\'s clock', '/wasser/scenario': 'the run\'s scenario',
+           '/wasser/events': 'the run\'s events'}
+    if estop_topic:
+        own[estop_topic] = 'the e-stop (estop_topic)'
+    for spec in robots:
+        for name in _AGENT_TOPICS:
+            own[f'/robot_{spec.robot_id}/{name}'] = (
+                f"the run's own /robot_{spec.robot_id}/{name} (agent {spec.robot_id}'s "
+                f"{'output' if name in ('belief', 'cmd_vel', 'safety_status') else 'input'})")
+    used = {}   # topic -> (field, message type, robot id)
+    for spec in robots:
+        where = f'robots.{spec.robot_id}'
+        roles = [('localization_topic', spec.localization_topic,
+                  LOCALIZATION_TYPES[spec.localization_type]),
+                 ('command_topic', spec.command_topic, COMMAND_TYPES[spec.command_type])]
+        if spec.detections_topic:
+            roles.append(('detections_topic', spec.detections_topic,
+                          'wasser_msgs/msg/Detections'))
+        if spec.ground_truth_topic:
+            roles.append(('ground_truth_topic', spec.ground_truth_topic,
+                          LOCALIZATION_TYPES[spec.ground_truth_type]))
+        for key, topic, kind in roles:
+            field = f'{where}.{key}'
+            if topic in own:
+                raise BridgeConfigError(field, f'{topic} is {own[topic]}; use the '
+                                               "robot's own topic")
+            if topic in used:
+                other, other_kind, rid = used[topic]
+                same_robot_truth = (rid == spec.robot_id and kind == other_kind
+                                    and {key, other.rsplit('.', 1)[1]}
+                                    == {'localization_topic', 'ground_truth_topic'})
+                if same_robot_truth:
+                    continue
+                what = (f'a type clash: {kind} here, {other_kind} there' if kind != other_kind
+                        else 'each topic can serve one purpose')
+                raise BridgeConfigError(field, f'{topic} is also {other} ({what})')
+            used[topic] = (field, kind, spec.robot_id)
 
 
 def recorded_topics(config: BridgeConfig, extra: Iterable[str] = ()) -> List[str]:
