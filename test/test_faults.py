@@ -14,9 +14,9 @@ from wasser_eval.bag import read_bag
 from wasser_eval.score import score_bag
 from wasser_sim.launch import agent_parameters_yaml
 from wasser_sim.scenario import load_scenario
+from wasser_sim.team import run_team
 
 NODES = pathlib.Path(__file__).resolve().parent / 'nodes'
-from wasser_sim.team import run_team
 
 
 def _kill_agent_when_running(out_dir, name, after_step, done):
