@@ -558,3 +558,61 @@ def test_estop_stops_every_robot_until_released_and_shutdown_leaves_them_at_zero
     # the stopped run still reads and scores (as a partial run).
     score = score_bag(run.bag)
     assert score['partial'] and score['steps'] >= 4 * RATE and score['collisions'] == 0
+
+
+@pytest.mark.timeout(240)
+def test_timeout_stops_a_bridge_run_with_every_robot_at_zero_and_nothing_left(tmp_path):
+    """`timeout` forwards SIGTERM to `wasser run --backend bridge`: the bridge sends every
+    robot zero, the bag is finished, and no process of the run is left behind."""
+    import subprocess
+    robots_file, extra = fleet_files(tmp_path, TRIANGLE, ground_truth=False)
+    out = tmp_path / 'run'
+    with ros_processes(tmp_path) as group:
+        domain = group.env['ROS_DOMAIN_ID']
+        fleet = group.start(*extra[0])
+        proc = subprocess.Popen(
+            ['timeout', '600', str(ROOT / 'scripts' / 'wasser'), 'run', '--backend', 'bridge',
+             '--robots-file', str(robots_file), '--duration', '300', '--domain-id', domain,
+             '--out', str(out)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+            start_new_session=True)
+        try:
+            log = out / 'logs' / 'bridge.log'
+            deadline = time.monotonic() + 120
+            while b'step 1' not in (log.read_bytes() if log.exists() else b''):
+                assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+                assert time.monotonic() < deadline, 'the bridge run never stepped'
+                time.sleep(0.1)
+            os.kill(proc.pid, signal.SIGTERM)       # to timeout, which passes it on
+            rc = proc.wait(timeout=120)
+            err = proc.stderr.read().decode()
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        assert fleet.popen.poll() is None           # the robots' side is not the run's
+        left = [pid for pid in _pids_naming(str(out))]
+    assert rc == 143, err[-3000:]
+    assert left == [], left
+    assert (out / 'bag' / 'metadata.yaml').exists()
+    bag = read_bag(str(out / 'bag'))
+    for i in range(len(TRIANGLE)):
+        cmds = commands(bag, i)
+        assert any(abs(v) > 0.0 for _, v, _ in cmds), f'robot {i} never commanded'
+        assert cmds[-1][1:] == (0.0, 0.0), f'robot {i} not left at zero'
+
+
+def _pids_naming(token: str):
+    """Live, non-zombie processes with ``token`` in an argument (a run's folder)."""
+    found = []
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            cmd = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')
+            state = open(f'/proc/{entry}/stat', 'rb').read().split(b')')[-1].split()[0]
+        except OSError:
+            continue
+        if state != b'Z' and any(token.encode() in part for part in cmd[1:]):
+            found.append(int(entry))
+    return found

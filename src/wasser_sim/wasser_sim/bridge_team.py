@@ -12,6 +12,7 @@ Discovery: on a reserved private domain (``domain_id`` None) it stays on the
 loopback, as a simulated run does (tests, a fake fleet); with the robots'
 ``domain_id`` it uses the network, where real robots are.
 """
+import contextlib
 import os
 import shutil
 import sys
@@ -113,6 +114,22 @@ def start_bridge_team(group: ProcessGroup, run: BridgeRun, *,
     return started
 
 
+@contextlib.contextmanager
+def _bridge_stopped_first(group: ProcessGroup):
+    """On an interruption, stop the bridge alone before the group stops the rest.
+
+    The bridge sends every robot zero as it stops, and the recorder must still be
+    recording then: stopped together, the recorder closed its bag first and the
+    robots' last recorded commands were not zero.
+    """
+    try:
+        yield
+    except KeyboardInterrupt:
+        for m in [m for m in group.procs if m.name == 'bridge']:
+            group.stop(m)
+        raise
+
+
 def run_bridge_team(scenario: Scenario, robots_file: str, out_dir: str, *, duration_s: float,
                     record: bool = True, progress: bool = True,
                     domain_id: Optional[int] = None,
@@ -152,7 +169,7 @@ def run_bridge_team(scenario: Scenario, robots_file: str, out_dir: str, *, durat
     limit = timeout_s if timeout_s is not None else start_timeout + 1.5 * duration_s + 30.0
     t0 = time.monotonic()
     try:
-        with group:
+        with group, _bridge_stopped_first(group):
             bridge = start_bridge_team(group, run, extra_processes=extra_processes,
                                        start_timeout=start_timeout)['bridge']
             _watch(group, bridge, run.scenario.steps, t0, limit, progress)
