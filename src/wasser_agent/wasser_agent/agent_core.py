@@ -4,8 +4,9 @@ The agent node and the in-process reference runner both drive exactly this
 class, in this order, so that a lockstep ROS run and a reference run produce
 the same numbers:
 
-1. :meth:`AgentCore.on_fix` with the robot's fix of step k: EKF update (the
-   first fix initialises the filter); returns the belief to publish;
+1. :meth:`AgentCore.on_fix` with the robot's fix of step k: the plausibility
+   gates, then the EKF update (the first fix initialises the filter); returns the
+   belief to publish;
 2. :meth:`AgentCore.decide` with the beliefs of the robots it detects at step k
    (sorted by id): nominal law, CBF-QP, Remark 2 mapping, then the EKF predict
    with the command it returns.
@@ -18,6 +19,8 @@ from typing import List, NamedTuple, Optional, Sequence
 import numpy as np
 
 from wasser_agent.belief import BeliefEstimator
+from wasser_agent.inputs import (FIX_COVARIANCE, INNOVATION, OUTSIDE_ARENA, chi2_quantile,
+                                 check_range, covariance_in_gate, outside_arena)
 from wasser_agent.laws import (CONTROLLERS, LAWS, TASKS, LawGains, circle_distances,
                                circle_positions, nominal_control)
 from wasser_agent.barriers import (kappa_eps, lambda_max_2x2, lookahead_step_error,
@@ -29,6 +32,14 @@ BELIEF_MODES = ('ekf', 'raw')
 #: The paper's law's nominal is capped at this multiple of v_max before the filter
 #: (its saturated weights give ~10 m/s; the 'spacing' law is capped at v_max itself).
 NOMINAL_CAP_FACTOR = 10.0
+
+
+class FixRejected(ValueError):
+    """A plausibility gate refused a robot's first fix (``reason`` names the gate)."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -74,6 +85,12 @@ class AgentConfig:
     process_heading_noise: float = 0.005   # EKF heading process noise std per step [rad]
     c_min: float = 1e-6                 # Assumption 1 bounds [m^2]
     c_max: float = 0.01
+    # input plausibility gates (docs/safety.md, "Input plausibility gates")
+    gate_false_alarm: float = 1e-6      # alpha of the chi-square gates per test (0: off)
+    gate_reset_after: int = 10          # re-initialise the EKF after this many innovation rejects
+    arena_gate_margin: float = 1.0      # fixes farther outside the arena are refused [m]
+    covariance_gate_factor: float = 1e3   # refuse eigenvalues beyond [c_min/f, f c_max]
+    range_noise: float = 0.0            # std of the range sensor the range gate allows [m]
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -88,11 +105,19 @@ class AgentConfig:
         if self.belief not in BELIEF_MODES:
             raise ValueError(f"belief must be one of {', '.join(BELIEF_MODES)}, "
                              f"not {self.belief!r}")
-        for name in ('n_robots', 'max_neighbors'):
+        for name in ('n_robots', 'max_neighbors', 'gate_reset_after'):
             if getattr(self, name) < 1:
                 raise ValueError(f'{name} must be >= 1')
         if not self.lookahead > 0.0:
             raise ValueError(f'lookahead must be > 0, not {self.lookahead!r}')
+        if not 0.0 <= self.gate_false_alarm < 1.0:
+            raise ValueError(f'gate_false_alarm must be in [0, 1), not {self.gate_false_alarm!r}')
+        if not self.covariance_gate_factor >= 1.0:
+            raise ValueError('covariance_gate_factor must be >= 1, '
+                             f'not {self.covariance_gate_factor!r}')
+        for name in ('arena_gate_margin', 'range_noise'):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f'{name} must be >= 0, not {getattr(self, name)!r}')
 
     @classmethod
     def field_names(cls) -> List[str]:
@@ -203,34 +228,127 @@ class AgentCore:
         self._slots = (circle_positions(config.n_robots, config.formation_radius)
                        if config.task == 'formation' else None)
         self._kappa = kappa_eps(config.eps)
+        # Plausibility gates (docs/safety.md, "Input plausibility gates").
+        self.nis_gate = chi2_quantile(config.gate_false_alarm, 2)
+        self.range_gate_q3 = chi2_quantile(config.gate_false_alarm, 3)
+        self.fix_rejection: Optional[str] = None   # why the last fix was refused, or None
+        self.innovation_streak = 0                 # consecutive innovation rejections
+        self.estimator_resets = 0
+        self._consistent = {}                      # robot id -> last range-consistent mean
 
     def on_fix(self, z, R, heading: float, heading_var: float) -> OwnBelief:
         """Fuse this step's fix (position z [m], covariance R [m^2], heading [rad]).
 
-        Raises ValueError for a non-finite or non-SPD fix (the filter is unchanged).
+        The fix first passes the plausibility gates, in this order: its covariance
+        within ``covariance_gate_factor`` of [c_min, c_max], its position within
+        ``arena_gate_margin`` of the arena, and its normalized innovation squared
+        (:meth:`BeliefEstimator.nis`) within the chi-square(2) quantile of
+        1 - ``gate_false_alarm``. A refused fix is a missed measurement: the belief
+        stays the EKF prediction and :attr:`fix_rejection` names the gate. After
+        ``gate_reset_after`` consecutive innovation rejections the estimator is
+        re-initialised from the last of them, as from a first fix (a kidnapped
+        robot recovers); :attr:`estimator_resets` counts that.
+
+        Raises
+        ------
+        FixRejected
+            When a gate refuses the first fix (there is no prediction to keep).
+        ValueError
+            For a non-finite or non-SPD fix (the filter is unchanged).
         """
         z = np.asarray(z, float).reshape(2)
         R = np.asarray(R, float).reshape(2, 2)
         c = self.config
+        self.fix_rejection = None
+        if np.all(np.isfinite(z)) and np.all(np.isfinite(R)):
+            if not covariance_in_gate(R, c.c_min, c.c_max, c.covariance_gate_factor):
+                return self.refuse_fix(FIX_COVARIANCE)
+            if outside_arena(z[0], z[1], c.arena, c.arena_gate_margin):
+                return self.refuse_fix(OUTSIDE_ARENA)
+            if self.estimator is not None and self.estimator.nis(z, R) > self.nis_gate:
+                self.innovation_streak += 1
+                if self.innovation_streak < c.gate_reset_after:
+                    return self.refuse_fix(INNOVATION)
+                self._initialise(z, R, heading, heading_var)
+                self.estimator_resets += 1
+                self.fix_rejection = INNOVATION
+                self.innovation_streak = 0
+                self.last_fix = (z.copy(), 0.5 * (R + R.T))
+                return self.belief()
         first = self.estimator is None
         if self.estimator is None:
-            if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))
-                    and math.isfinite(heading) and heading_var > 0):
-                raise ValueError('first fix must be finite with a positive heading variance')
-            P0 = np.zeros((3, 3))
-            P0[:2, :2] = 0.5 * (R + R.T)
-            P0[2, 2] = heading_var
-            self.estimator = BeliefEstimator(
-                [z[0], z[1], heading], P0, pos_noise_std=c.process_noise,
-                heading_noise_std=c.process_heading_noise, c_min=c.c_min, c_max=c.c_max)
+            self._initialise(z, R, heading, heading_var)
         else:
             self.estimator.update(z, R)
             self.estimator.update_heading(heading, heading_var)
         self.last_fix = (z.copy(), 0.5 * (R + R.T))
+        self.innovation_streak = 0
         if first:
             # Eq. (S5) starts from this robot's first mean.
             self.meeting = self.estimator.mean.copy()
         return self.belief()
+
+    def _initialise(self, z, R, heading, heading_var):
+        """(Re-)start the EKF from a fix: mean (z, heading), covariance diag(R, heading_var)."""
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))
+                and math.isfinite(heading) and heading_var > 0):
+            raise ValueError('first fix must be finite with a positive heading variance')
+        c = self.config
+        P0 = np.zeros((3, 3))
+        P0[:2, :2] = 0.5 * (R + R.T)
+        P0[2, 2] = heading_var
+        old = self.estimator
+        self.estimator = BeliefEstimator(
+            [z[0], z[1], heading], P0, pos_noise_std=c.process_noise,
+            heading_noise_std=c.process_heading_noise, c_min=c.c_min, c_max=c.c_max)
+        if old is not None:
+            # The counters the node reports run on across a re-initialisation.
+            self.estimator.n_clamped += old.n_clamped
+            self.estimator.n_above_c_max += old.n_above_c_max
+
+    def refuse_fix(self, reason: str) -> OwnBelief:
+        """No usable fix this step (a gate named ``reason`` refused it): keep the prediction.
+
+        Raises FixRejected before the first fix, when there is no prediction to keep.
+        """
+        self.fix_rejection = reason
+        if self.estimator is None:
+            raise FixRejected(reason)
+        return self.belief()
+
+    def screen_neighbor(self, nb: 'NeighborBelief', measured_range: Optional[float],
+                        slack: float = 0.0):
+        """Cross-check a neighbour's claimed mean against this robot's range to it.
+
+        The claim passes when | ||m_j - m_i|| - r_ij | stays within
+        :func:`wasser_agent.inputs.range_bound` of the two beliefs' covariances, the
+        range noise ``range_noise`` and ``slack`` [m] (motion between the stamps),
+        at the chi-square(3) quantile of 1 - ``gate_false_alarm``. A claim that fails
+        must not steer the law: the neighbour is returned as an obstacle at its
+        measured range, on the bearing of its last consistent mean (the claimed one
+        if none), with Assumption 1's largest covariance c_max I, for
+        :meth:`decide`'s ``keep_clear`` (the safety filter's collision rows only).
+
+        Returns
+        -------
+        (NeighborBelief, reason)
+            ``(nb, None)`` when consistent or no range was measured, else
+            ``(obstacle, RANGE_MISMATCH)``.
+        """
+        if measured_range is None or self.estimator is None:
+            return nb, None
+        own = self.belief()
+        reason = check_range(own.mean, own.cov, nb.mean, nb.cov, measured_range,
+                             self.config.range_noise, self.range_gate_q3, slack)
+        if reason is None:
+            self._consistent[nb.robot_id] = np.asarray(nb.mean, float).copy()
+            return nb, None
+        toward = self._consistent.get(nb.robot_id, np.asarray(nb.mean, float)) - own.mean
+        norm = math.hypot(*toward)
+        bearing = toward / norm if norm > 0.0 else np.array((1.0, 0.0))
+        mean = own.mean + measured_range * bearing
+        cov = self.config.c_max * np.eye(2)
+        return NeighborBelief(nb.robot_id, mean, cov, mean.copy(), cov.copy(), nb.heading), reason
 
     def belief(self) -> OwnBelief:
         """The belief N(m_i, C_i) to publish ('raw' mode: the last fix itself)."""

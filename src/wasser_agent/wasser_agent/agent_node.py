@@ -34,9 +34,10 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
 from wasser_agent.ros_spin import make_executor, spin_until
-from wasser_agent.agent_core import AgentConfig, AgentCore, NeighborBelief
-from wasser_agent.inputs import (check_belief, check_fix, check_stamp, clean_detections,
-                                 inflate_for_age)
+from wasser_agent.agent_core import AgentConfig, AgentCore, FixRejected, NeighborBelief
+from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, check_belief, check_fix,
+                                 check_quaternion, check_stamp, clean_detections,
+                                 detection_ranges, inflate_for_age)
 from wasser_agent.stamps import planar_yaw, stamp_ns
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
@@ -81,6 +82,14 @@ PARAMETER_DOCS = {
     'process_heading_noise': 'EKF heading process noise std per step [rad]',
     'c_min': 'Assumption 1 lower eigenvalue bound of C_i [m^2]',
     'c_max': 'Assumption 1 upper eigenvalue bound of C_i [m^2]',
+    'gate_false_alarm': 'false-alarm probability per test of the chi-square innovation and '
+                        'range gates (0: off; docs/safety.md, Input plausibility gates)',
+    'gate_reset_after': 're-initialise the EKF from the fix after this many consecutive '
+                        'innovation-gate rejections',
+    'arena_gate_margin': 'fixes outside the arena by more than this are refused [m]',
+    'covariance_gate_factor': 'covariances with an eigenvalue above factor * c_max or below '
+                              'c_min / factor are refused',
+    'range_noise': 'standard deviation of the range sensor the range gate allows for [m]',
 }
 #: Each rejection cause is logged at most once per this period [s].
 REJECT_LOG_PERIOD_S = 5.0
@@ -198,6 +207,7 @@ class AgentNode(Node):
         self._wall_start = 0.0
         self.rejected = 0
         self.rejected_by = {}     # reason -> count
+        self.gate_counts = dict.fromkeys(sorted(set(GATE_CAUSES.values())), 0)   # cause -> count
         self._silent_ids = set()  # lockstep: teammates not waited for (timed out)
         self._reject_logged = {}  # reason -> wall time of its last log line
         self._last_fix_wall = _wall()
@@ -222,8 +232,6 @@ class AgentNode(Node):
         if reason is not None:
             self._reject(reason)
             return
-        self._last_fix_wall = _wall()
-        self._stopped_for_silence = False
         if self.lockstep:
             self._fixes[stamp_ns(msg.header.stamp)] = msg
             self._try_start_step()
@@ -243,6 +251,8 @@ class AgentNode(Node):
         self.rejected += 1
         count = self.rejected_by.get(reason, 0) + 1
         self.rejected_by[reason] = count
+        if reason in GATE_CAUSES:
+            self.gate_counts[GATE_CAUSES[reason]] += 1
         # Rate-limited per cause, so one flood does not hide another cause.
         now = _wall()
         if now - self._reject_logged.get(reason, -math.inf) >= REJECT_LOG_PERIOD_S:
@@ -267,7 +277,8 @@ class AgentNode(Node):
     def _on_belief(self, topic_id: int, msg: Belief):
         c = self.config
         checked, reason = check_belief(msg, topic_id, self.robot_id, c.n_robots,
-                                       self.frame_id, c.c_min, c.c_max)
+                                       self.frame_id, c.c_min, c.c_max,
+                                       c.covariance_gate_factor)
         stamp = stamp_ns(msg.header.stamp)
         if reason is None:
             last = self._latest.get(topic_id)
@@ -341,11 +352,30 @@ class AgentNode(Node):
         R = _cov2(msg.pose.covariance)
         heading = planar_yaw(p.orientation)
         heading_var = float(np.asarray(msg.pose.covariance).reshape(6, 6)[5, 5])
+        q = p.orientation
+        resets = self.core.estimator_resets
         try:
-            own = self.core.on_fix(z, R, heading, heading_var)
+            if check_quaternion(q.x, q.y, q.z, q.w) is not None:
+                own = self.core.refuse_fix(QUATERNION)
+            else:
+                own = self.core.on_fix(z, R, heading, heading_var)
+        except FixRejected as exc:
+            self._reject(exc.reason)
+            return False
         except ValueError as exc:
             self._reject(f'fix: {exc}')
             return False
+        if self.core.fix_rejection is not None:
+            # A refused fix is a missed measurement: the step goes on with the prediction.
+            self._reject(self.core.fix_rejection)
+        if self.core.fix_rejection is None or self.core.estimator_resets > resets:
+            # Only a fix the estimator used counts as localization for the watchdog.
+            self._last_fix_wall = _wall()
+            self._stopped_for_silence = False
+        if self.core.estimator_resets > resets:
+            self.get_logger().warning(
+                f'estimator re-initialised from the fix after {self.config.gate_reset_after} '
+                f'consecutive innovation rejections ({self.core.estimator_resets} so far)')
         out = Belief()
         out.header.stamp = msg.header.stamp
         out.header.frame_id = self.frame_id
@@ -368,6 +398,9 @@ class AgentNode(Node):
         A detected neighbour without a current belief (lockstep: none for this step;
         real time: none within ``stale_timeout``) is dropped from the consensus but
         kept in the safety filter at its last belief, inflated as it ages.
+        A belief inconsistent with this robot's measured range to that neighbour
+        (:meth:`AgentCore.screen_neighbor`) is not used by the law either: the
+        neighbour is kept clear of at its measured range.
         """
         if det is None:
             return [], []
@@ -375,6 +408,9 @@ class AgentNode(Node):
         ids, dropped = clean_detections(det.ids, self.robot_id, c.n_robots)
         if dropped:
             self._reject('invalid detection ids')
+        ranges = detection_ranges(det.ids, det.ranges, self.robot_id, c.n_robots)
+        t_det = stamp_ns(det.header.stamp)
+        own_lag = abs(stamp_ns(self._own_stamp) - t_det)
         fresh, silent = [], []
         now = self.get_clock().now().nanoseconds
         for j in ids:
@@ -386,13 +422,28 @@ class AgentNode(Node):
                 age = (now - last[0]) * 1e-9 if last is not None else 0.0
                 current = last[2] if last is not None and age <= self.stale_timeout else None
             if current is not None:
-                fresh.append(NeighborBelief(j, current.mean, current.cov, current.fix,
-                                            current.fix_cov, current.heading, current.meeting))
+                nb = NeighborBelief(j, current.mean, current.cov, current.fix,
+                                    current.fix_cov, current.heading, current.meeting)
+                lag = 0 if self.lockstep else abs(last[0] - t_det)
             elif last is not None:
                 b = last[2]
-                silent.append(NeighborBelief(
+                nb = NeighborBelief(
                     j, b.mean, inflate_for_age(b.cov, age, c.v_max, c.c_max), b.fix, b.fix_cov,
-                    b.heading))
+                    b.heading)
+                lag = abs(last[0] - t_det)
+            else:
+                continue
+            # Both robots may have moved at v_max between the stamps of the beliefs
+            # and of the range.
+            slack = c.v_max * (lag + own_lag) * 1e-9
+            nb, reason = self.core.screen_neighbor(nb, ranges.get(j), slack)
+            if reason is not None:
+                self._reject(reason)
+                silent.append(nb)
+            elif current is not None:
+                fresh.append(nb)
+            else:
+                silent.append(nb)
         return fresh, silent
 
     def _decide(self, step, det):
@@ -434,7 +485,22 @@ class AgentNode(Node):
         st.n_neighbors = d.n_neighbors
         st.weight_saturations = min(d.n_saturated, 65535)
         st.rejected_messages = self.rejected
+        g = self.gate_counts
+        st.rejected_innovation = min(g['innovation'], 2 ** 32 - 1)
+        st.rejected_outside_arena = min(g['outside_arena'], 2 ** 32 - 1)
+        st.rejected_quaternion = min(g['quaternion'], 2 ** 32 - 1)
+        st.rejected_covariance = min(g['covariance'], 2 ** 32 - 1)
+        st.rejected_range_mismatch = min(g['range_mismatch'], 2 ** 32 - 1)
+        st.estimator_resets = min(self.core.estimator_resets, 2 ** 32 - 1)
         self.pub_status.publish(st)
+
+    def summary(self):
+        """One line on what this agent dropped, rejected and reset; None when nothing."""
+        if not (self.dropped or self.rejected or self.core.estimator_resets):
+            return None
+        return (f'agent {self.robot_id}: {self.dropped} beliefs dropped by fault injection, '
+                f'{self.rejected} inputs rejected {self.rejected_by}, '
+                f'{self.core.estimator_resets} estimator resets')
 
 
 def _wall() -> float:
@@ -453,10 +519,8 @@ def main(args=None):
         pass
     finally:
         if node is not None:
-            if node.dropped or node.rejected:
-                print(f'agent {node.robot_id}: {node.dropped} beliefs dropped by fault '
-                      f'injection, {node.rejected} inputs rejected {node.rejected_by}',
-                      flush=True)
+            if node.summary():
+                print(node.summary(), flush=True)
             node.destroy_node()
         rclpy.try_shutdown()
 

@@ -288,6 +288,36 @@ class BeliefEstimator:
         self.ekf.P = 0.5 * (self.ekf.P + self.ekf.P.T)
         self._refresh()
 
+    def nis(self, z, R):
+        """Normalized innovation squared of a position fix against the prediction.
+
+        ``nu^T S^-1 nu`` with ``nu = z - H x`` and ``S = H P H^T + R``, H = [I_2 0]:
+        chi-square with 2 degrees of freedom when the filter is consistent
+        (Bar-Shalom, Li and Kirubarajan 2001, Sec. 5.4), the statistic of the
+        innovation gate (docs/safety.md, "Input plausibility gates").
+
+        Parameters
+        ----------
+        z : array_like, shape (2,)
+            Measured position [m].
+        R : array_like, shape (2, 2)
+            Its covariance [m^2].
+
+        Returns
+        -------
+        float
+            The statistic [-]; inf when S is not positive definite (a fix that
+            cannot be weighed is not used).
+        """
+        nu = np.asarray(z, float).reshape(2) - self.ekf.x[:2, 0]
+        S = self.ekf.P[:2, :2] + np.asarray(R, float).reshape(2, 2)
+        a, b, c = float(S[0, 0]), 0.5 * float(S[0, 1] + S[1, 0]), float(S[1, 1])
+        det = a * c - b * b
+        if not (a > 0.0 and det > 0.0):
+            return math.inf
+        x, y = float(nu[0]), float(nu[1])
+        return (c * x * x - 2.0 * b * x * y + a * y * y) / det
+
     def update_heading(self, theta, var):
         """Measurement update with a heading fix (compass, motion capture, odometry).
 

@@ -14,6 +14,21 @@ from wasser_agent.belief import clamp_eigenvalues
 
 #: Largest tolerated lead of a stamp over the receiver's clock [s] (clock skew).
 FUTURE_TOLERANCE_S = 1.0
+#: Tolerance on |q|^2 - 1 of a fix's orientation quaternion: tf2's normalization
+#: tolerance, so a quaternion tf2 would use passes and a zero one never does.
+QUATERNION_TOLERANCE = 1e-2
+
+# Plausibility gates (docs/safety.md, "Input plausibility gates"): each reason and the
+# SafetyStatus counter ``rejected_<cause>`` it feeds.
+INNOVATION = 'fix innovation beyond the chi-square gate'
+OUTSIDE_ARENA = 'fix outside the arena'
+QUATERNION = 'fix orientation not a unit quaternion'
+FIX_COVARIANCE = 'fix covariance beyond the gate'
+BELIEF_COVARIANCE = 'belief covariance beyond the gate'
+RANGE_MISMATCH = 'belief inconsistent with the measured range'
+GATE_CAUSES = {INNOVATION: 'innovation', OUTSIDE_ARENA: 'outside_arena',
+               QUATERNION: 'quaternion', FIX_COVARIANCE: 'covariance',
+               BELIEF_COVARIANCE: 'covariance', RANGE_MISMATCH: 'range_mismatch'}
 
 
 class CheckedBelief(NamedTuple):
@@ -33,9 +48,12 @@ def check_covariance(flat: Sequence[float], tol: float = 1e-9) -> Optional[str]:
     c = np.asarray(flat, float)
     if c.shape != (4,) or not np.all(np.isfinite(c)):
         return 'non-finite covariance'
-    if abs(c[1] - c[2]) > tol * max(1.0, abs(c[1]), abs(c[2])):
+    a, b, b2, d = (float(v) for v in c)
+    if abs(b - b2) > tol * max(1.0, abs(b), abs(b2)):
         return 'asymmetric covariance'
-    if c[0] <= 0.0 or c[3] <= 0.0 or c[0] * c[3] - c[1] * c[2] <= 0.0:
+    # The determinant on the matrix scaled to 1: 1e300 entries must not overflow.
+    s = max(abs(a), abs(b), abs(b2), abs(d))
+    if a <= 0.0 or d <= 0.0 or (a / s) * (d / s) - (b / s) * (b2 / s) <= 0.0:
         return 'covariance not positive definite'
     return None
 
@@ -50,12 +68,14 @@ def check_stamp(stamp_ns: int, last_ns: Optional[int], now_ns: int) -> Optional[
 
 
 def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
-                 c_min: float, c_max: float) -> Tuple[Optional[CheckedBelief], Optional[str]]:
+                 c_min: float, c_max: float, cov_factor: float = math.inf
+                 ) -> Tuple[Optional[CheckedBelief], Optional[str]]:
     """Validate a wasser_msgs/Belief received on robot ``topic_id``'s belief topic.
 
     Returns ``(checked, None)`` or ``(None, reason)``. A covariance outside
     Assumption 1's bounds is flagged, not rejected: below c_min it is lifted,
-    above c_max it is kept (cutting it would shrink the margin d_eff).
+    above c_max it is kept (cutting it would shrink the margin d_eff). Beyond
+    ``cov_factor`` times those bounds (:func:`covariance_in_gate`) it is rejected.
     """
     rid = int(msg.robot_id)
     if rid == own_id:
@@ -77,8 +97,11 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
     reason = check_covariance(msg.covariance) or check_covariance(msg.fix_covariance)
     if reason:
         return None, reason
+    if not (covariance_in_gate(msg.covariance, c_min, c_max, cov_factor)
+            and covariance_in_gate(msg.fix_covariance, c_min, c_max, cov_factor)):
+        return None, BELIEF_COVARIANCE
     cov = np.asarray(msg.covariance, float).reshape(2, 2)
-    lam = np.linalg.eigvalsh(0.5 * (cov + cov.T))
+    lam = eigenvalues_2x2(cov)
     clamped = bool(lam[0] < c_min or lam[-1] > c_max)
     if lam[0] < c_min:
         cov, _ = clamp_eigenvalues(cov, c_min, math.inf)
@@ -123,3 +146,123 @@ def inflate_for_age(cov: np.ndarray, age_s: float, v_max: float,
         lam, U = np.linalg.eigh(grown)
         grown = (U * np.minimum(lam, max(c_max, float(lam.min())))) @ U.T
     return grown
+
+
+# -- plausibility gates ------------------------------------------------------------
+
+
+def chi2_survival(x: float, dof: int) -> float:
+    """P(X > x) for X ~ chi-square with an integer ``dof`` >= 1, in closed form.
+
+    S_1(x) = erfc(sqrt(x/2)), S_2(x) = exp(-x/2) and
+    S_{k+2}(x) = S_k(x) + (x/2)^{k/2} exp(-x/2) / Gamma(k/2 + 1).
+    """
+    if x <= 0.0:
+        return 1.0
+    h = 0.5 * x
+    s, k = (math.erfc(math.sqrt(h)), 1) if dof % 2 else (math.exp(-h), 2)
+    while k < dof:
+        s += math.exp(0.5 * k * math.log(h) - h - math.lgamma(0.5 * k + 1.0))
+        k += 2
+    return s
+
+
+def chi2_quantile(alpha: float, dof: int) -> float:
+    """The chi-square(``dof``) quantile of 1 - alpha, so that P(X > q) = alpha.
+
+    Bisection on :func:`chi2_survival` to a relative 1e-12; ``alpha = 0`` gives inf
+    (a gate that never fires). For dof = 2 it is -2 ln(alpha).
+    """
+    if not 0.0 <= alpha < 1.0:
+        raise ValueError(f'alpha must be in [0, 1), not {alpha!r}')
+    if alpha == 0.0:
+        return math.inf
+    lo, hi = 0.0, 1.0
+    while chi2_survival(hi, dof) > alpha:
+        lo, hi = hi, 2.0 * hi
+    while hi - lo > 1e-12 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if chi2_survival(mid, dof) > alpha else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def eigenvalues_2x2(cov) -> Tuple[float, float]:
+    """Eigenvalues (lo, hi) of the symmetric part of a 2x2 matrix, without overflow.
+
+    ``(a + c)/2 -/+ hypot((a - c)/2, b)`` in Python floats: entries up to 1e308
+    give finite eigenvalues and no numpy overflow warning.
+    """
+    a, b, b2, c = (float(v) for v in np.asarray(cov, float).reshape(4))
+    half = 0.5 * a + 0.5 * c
+    rad = math.hypot(0.5 * a - 0.5 * c, 0.5 * b + 0.5 * b2)
+    return half - rad, half + rad
+
+
+def covariance_in_gate(cov, c_min: float, c_max: float, factor: float) -> bool:
+    """Whether every eigenvalue of ``cov`` [m^2] lies in [c_min / factor, factor c_max].
+
+    Assumption 1's bounds widened by ``factor`` >= 1: a covariance outside them is
+    not a localization a robot could have (with c_max = 0.01 m^2 and factor 1e3, a
+    standard deviation above 3.2 m, the arena's size, or below 32 um).
+    """
+    lo, hi = eigenvalues_2x2(cov)
+    return bool(lo >= c_min / factor and hi <= factor * c_max)
+
+
+def check_quaternion(x: float, y: float, z: float, w: float,
+                     tol: float = QUATERNION_TOLERANCE) -> Optional[str]:
+    """Reason an orientation quaternion is unusable (| |q|^2 - 1 | > tol), or None."""
+    n2 = float(x) * x + float(y) * y + float(z) * z + float(w) * w
+    return None if abs(n2 - 1.0) <= tol else QUATERNION
+
+
+def outside_arena(x: float, y: float, arena: Sequence[float], margin: float) -> bool:
+    """Whether a fix (x, y) [m] lies outside ``arena`` (xmin, xmax, ymin, ymax) by > margin."""
+    xmin, xmax, ymin, ymax = arena
+    return not (xmin - margin <= x <= xmax + margin and ymin - margin <= y <= ymax + margin)
+
+
+def range_bound(cov_i, cov_j, range_noise: float, q3: float, slack: float = 0.0) -> float:
+    """Largest honest | ||m_j - m_i|| - r_ij | [m]: the range gate of two beliefs.
+
+    With independent estimate errors e_i ~ N(0, C_i), e_j ~ N(0, C_j) and a range
+    error b ~ N(0, sigma_r^2), the triangle inequality gives
+    | ||m_j - m_i|| - r_ij | <= ||a|| + |b| with a = e_j - e_i ~ N(0, C_i + C_j), and
+    Cauchy-Schwarz ||a|| + |b| <= sqrt(lambda + sigma_r^2) sqrt(a^T (C_i + C_j)^-1 a
+    + b^2 / sigma_r^2), lambda = lambda_max(C_i + C_j); the last root is chi-square
+    with 3 dof. So the bound ``sqrt(q3 (lambda + sigma_r^2)) + slack``, q3 the
+    chi-square(3) quantile of 1 - alpha, is exceeded with probability <= alpha.
+    ``slack`` [m] covers motion between the stamps of the beliefs and the range.
+    """
+    lam = eigenvalues_2x2(np.asarray(cov_i, float) + np.asarray(cov_j, float))[1]
+    return math.sqrt(q3 * (lam + range_noise ** 2)) + slack
+
+
+def check_range(mean_i, cov_i, mean_j, cov_j, measured: float, range_noise: float,
+                q3: float, slack: float = 0.0) -> Optional[str]:
+    """Reason a neighbour's claimed mean is inconsistent with the measured range, or None.
+
+    See :func:`range_bound`; ``measured`` is r_ij [m] from this robot's range sensor.
+    """
+    claimed = math.hypot(*(np.asarray(mean_j, float) - np.asarray(mean_i, float)))
+    if abs(claimed - measured) > range_bound(cov_i, cov_j, range_noise, q3, slack):
+        return RANGE_MISMATCH
+    return None
+
+
+def detection_ranges(ids: Sequence[int], ranges: Sequence[float], own_id: int,
+                     n_robots: int) -> dict:
+    """Measured range [m] per detected id; empty when the sensor gives no ranges.
+
+    Only ids :func:`clean_detections` keeps, with a finite range >= 0; when an id
+    appears twice, its first range.
+    """
+    if len(ranges) != len(ids):
+        return {}
+    out = {}
+    for j, r in zip(ids, ranges):
+        j, r = int(j), float(r)
+        if 0 <= j < n_robots and j != own_id and j not in out and math.isfinite(r) \
+                and r >= 0.0:
+            out[j] = r
+    return out

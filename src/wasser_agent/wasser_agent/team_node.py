@@ -34,6 +34,8 @@ def main(args=None):
         pass
     finally:
         for node in nodes:
+            if node.summary():
+                print(node.summary(), flush=True)
             node.destroy_node()
         if holder is not None:
             holder.destroy_node()

@@ -28,3 +28,12 @@ uint32 covariance_above_c_max # filter steps whose covariance exceeded Assumptio
 uint16 n_neighbors            # neighbours used this step
 uint16 weight_saturations     # consensus weights saturated by the 1/(W2 - d_th) guard this step
 uint32 rejected_messages      # input messages rejected since start (bad values, ids, stamps)
+
+# Input plausibility gates (docs/safety.md, "Input plausibility gates"): inputs refused
+# since start, per gate (each also counted in rejected_messages).
+uint32 rejected_innovation      # fixes beyond the chi-square(2) innovation gate
+uint32 rejected_outside_arena   # fixes outside the arena by more than arena_gate_margin
+uint32 rejected_quaternion      # fixes whose orientation is not a unit quaternion
+uint32 rejected_covariance      # fixes and beliefs with an eigenvalue beyond the factor gate
+uint32 rejected_range_mismatch  # neighbour beliefs inconsistent with the measured range
+uint32 estimator_resets         # EKF re-initialisations after gate_reset_after rejections

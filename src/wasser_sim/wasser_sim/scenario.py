@@ -17,6 +17,7 @@ Units follow REP 103: metres, seconds, radians.  The arena is the Robotarium's
 import dataclasses
 import math
 from dataclasses import dataclass, field, fields
+from statistics import NormalDist
 from typing import List, Optional, Sequence
 
 import numpy as np
@@ -68,6 +69,12 @@ class Scenario:
     process_heading_noise: float = 0.005  # heading process noise std per step [rad]
     c_min: float = 1e-6                 # Assumption 1 eigenvalue bounds [m^2]
     c_max: float = 0.01
+    # input plausibility gates (docs/safety.md, "Input plausibility gates")
+    gate_false_alarm: float = 1e-6      # false-alarm probability per chi-square test (0: off)
+    gate_reset_after: int = 10          # EKF re-initialised after this many innovation rejects
+    arena_gate_margin: float = 1.0      # fixes farther outside the arena are refused [m]
+    covariance_gate_factor: float = 1e3   # eigenvalues beyond [c_min/f, f c_max] refused
+    range_noise: float = 0.0            # range-sensor std the range gate allows (sim: exact) [m]
     # sensing and safety
     sensing_range: float = 1.2          # R_s [m]
     d_th: float = 0.15                  # threshold distance of eqs. (3), (6), (7) [m]
@@ -171,6 +178,20 @@ def _validate(s: Scenario):
         need(name, getattr(s, name) >= 0, f'must be >= 0, not {getattr(s, name)}')
     need('noise_min_ratio', 0 < s.noise_min_ratio <= 1, 'must be in (0, 1]')
     need('c_max', s.c_min <= s.c_max, f'must be >= c_min ({s.c_min})')
+    need('gate_false_alarm', 0 <= s.gate_false_alarm < 1, 'must be in [0, 1)')
+    need('gate_reset_after', s.gate_reset_after >= 1, 'must be >= 1')
+    need('range_noise', s.range_noise >= 0, 'must be >= 0')
+    need('arena_gate_margin', s.arena_gate_margin >= 0, 'must be >= 0')
+    need('covariance_gate_factor', s.covariance_gate_factor >= 1, 'must be >= 1')
+    need('covariance_gate_factor', s.noise ** 2 <= s.covariance_gate_factor * s.c_max,
+         f'factor * c_max must be >= noise^2 = {s.noise ** 2:.3g} m^2, or every fix '
+         'this noise draws may be refused')
+    if s.gate_false_alarm > 0:
+        # An honest fix leaves the arena by the margin with probability <= gate_false_alarm.
+        z = NormalDist().inv_cdf(1.0 - s.gate_false_alarm)
+        need('arena_gate_margin', s.arena_gate_margin >= z * s.noise,
+             f'must be >= {z:.2f} noise = {z * s.noise:.3f} m (honest fixes would be refused '
+             f'more often than gate_false_alarm), not {s.arena_gate_margin}')
     need('eps', 0 < s.eps < 0.5, f'must be in (0, 0.5), not {s.eps}')
     need('sensing_range', s.sensing_range > s.d_th + s.connectivity_margin,
          'must exceed d_th + connectivity_margin')
