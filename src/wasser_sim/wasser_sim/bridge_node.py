@@ -272,7 +272,10 @@ class BridgeNode(Node):
             det.header.stamp, det.header.frame_id = stamp, self.out_frame
             det.robot_id, det.step = i, self.step
             det.sensing_range = float(c.sensing_range)
-            ids, ranges = computed[i]
+            # Ranges computed from the localizations are not a measurement: the agents'
+            # range gate would check the beliefs against their own noisy inputs (43 of
+            # ~3 600 honest beliefs refused in a 4-robot run). Only a sensor's count.
+            ids, ranges = computed[i][0], []
             if spec.detections_topic:
                 ids, ranges = self.external[i] if self.external[i] is not None else ([], [])
             det.ids, det.ranges = ids, ranges
