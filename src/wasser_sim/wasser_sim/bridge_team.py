@@ -22,9 +22,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from wasser_sim.bridge import BridgeConfig, bridge_scenario, load_robots_file, recorded_topics
 from wasser_sim.launch import DomainReservation, Managed, ProcessGroup, ros_env
+from wasser_sim.run_registry import RunRecord
 from wasser_sim.scenario import Scenario
-from wasser_sim.team import (_DONE_RE, RunError, RunResult, _params_file, _watch,
-                             prepare_run_dir, start_agents)
+from wasser_sim.team import (_DONE_RE, RunError, RunResult, StepLog, _monitor_file,
+                             _params_file, _watch, prepare_run_dir, start_agents,
+                             start_monitor)
 
 __all__ = ['BridgeRun', 'RunError', 'prepare_bridge_run', 'run_bridge_team',
            'start_bridge_team']
@@ -73,7 +75,8 @@ def prepare_bridge_run(scenario: Scenario, robots_file: str, out_dir: str, *,
 
 def start_bridge_team(group: ProcessGroup, run: BridgeRun, *,
                       extra_processes: Optional[Sequence[Tuple[str, List[str]]]] = None,
-                      start_timeout: float = 60.0) -> Dict[str, Managed]:
+                      start_timeout: float = 60.0,
+                      monitor_file: Optional[str] = None) -> Dict[str, Managed]:
     """Start the recorder, one agent per robot, ``extra_processes`` and then the bridge.
 
     Parameters
@@ -88,12 +91,15 @@ def start_bridge_team(group: ProcessGroup, run: BridgeRun, *,
     start_timeout : float
         The bridge gives up (exit 2, saying what is missing) when the team is
         not connected after this [s].
+    monitor_file : str, optional
+        Start the monitor (:mod:`wasser_eval.monitor_node`), which the bridge
+        waits for as it would for the recorder, and which summarizes the run here.
 
     Returns
     -------
     dict
-        Every process started, by name: ``recorder``, ``robot_<i>``, the extra
-        ones, ``bridge`` (the one expected to exit, after the last step).
+        Every process started, by name: ``recorder``, ``monitor``, ``robot_<i>``,
+        the extra ones, ``bridge`` (the one expected to exit, after the last step).
     """
     started = {}
     if run.bag is not None:
@@ -101,6 +107,8 @@ def start_bridge_team(group: ProcessGroup, run: BridgeRun, *,
             'recorder', 'wasser_eval.recorder_node', '--params-file',
             _params_file(run.out_dir, 'recorder', output=run.bag,
                          scenario_yaml=run.scenario_yaml, topics=run.topics))
+    if monitor_file:
+        started['monitor'] = start_monitor(group, run.out_dir, run.scenario_yaml, monitor_file)
     started.update(start_agents(group, run.scenario.n_robots, run.agents_file, lockstep=False))
     for name, argv in extra_processes or ():
         started[name] = group.start(name, list(argv))
@@ -108,7 +116,7 @@ def start_bridge_team(group: ProcessGroup, run: BridgeRun, *,
         'bridge', 'wasser_sim.bridge_node', '--params-file',
         _params_file(run.out_dir, 'bridge', robots_file=run.robots_file,
                      scenario_yaml=run.scenario_yaml, steps=run.scenario.steps,
-                     expected_subscribers=2 if run.bag is not None else 1,
+                     expected_subscribers=1 + (run.bag is not None) + bool(monitor_file),
                      start_timeout=float(start_timeout)),
         expected_exit=True)
     return started
@@ -136,7 +144,8 @@ def run_bridge_team(scenario: Scenario, robots_file: str, out_dir: str, *, durat
                     extra_processes: Optional[Sequence[Tuple[str, List[str]]]] = None,
                     localhost_only: Optional[bool] = None,
                     record_topics: Sequence[str] = (), start_timeout: float = 60.0,
-                    timeout_s: Optional[float] = None, grace_s: float = 5.0) -> RunResult:
+                    timeout_s: Optional[float] = None, grace_s: float = 5.0,
+                    monitor: bool = False) -> RunResult:
     """Run ``scenario`` on the robots of ``robots_file`` for ``duration_s`` seconds.
 
     Parameters
@@ -147,6 +156,10 @@ def run_bridge_team(scenario: Scenario, robots_file: str, out_dir: str, *, durat
         Keep discovery on the loopback; default: only when ``domain_id`` is None.
     record_topics : sequence of str
         Recorded besides the run's and the robots file's topics.
+    monitor : bool
+        Summarize the run with the monitor (meant for runs without a bag), as
+        :func:`wasser_sim.team.run_team` does; the run folder's ``run.json`` names
+        the run's domain, processes and e-stop topic while it lives.
 
     Raises
     ------
@@ -163,27 +176,39 @@ def run_bridge_team(scenario: Scenario, robots_file: str, out_dir: str, *, durat
         for note in run.notes:
             sys.stderr.write(f'run: bridge: {note}\n')
     local = (domain_id is None) if localhost_only is None else localhost_only
+    monitor_file = _monitor_file(out_dir) if monitor else None
     reservation = DomainReservation(domain_id)
     group = ProcessGroup(env=ros_env(reservation.domain_id, localhost_only=local),
                          log_dir=os.path.join(out_dir, 'logs'), grace_s=grace_s)
+    registry = RunRecord(out_dir, group.env, backend='bridge', mode='realtime',
+                         n_robots=run.scenario.n_robots, steps=run.scenario.steps,
+                         estop_topic=run.config.estop_topic or None)
+    group.on_start = lambda m: registry.add_process(m.name, m.pid)
     limit = timeout_s if timeout_s is not None else start_timeout + 1.5 * duration_s + 30.0
     t0 = time.monotonic()
+    state = 'failed'
     try:
         with group, _bridge_stopped_first(group):
             bridge = start_bridge_team(group, run, extra_processes=extra_processes,
-                                       start_timeout=start_timeout)['bridge']
-            _watch(group, bridge, run.scenario.steps, t0, limit, progress)
+                                       start_timeout=start_timeout,
+                                       monitor_file=monitor_file)['bridge']
+            log = StepLog(bridge.log_path)
+            _watch(group, bridge, run.scenario.steps, t0, limit, progress, log=log,
+                   realtime_dt=run.scenario.dt)
             wall = time.monotonic() - t0
             with open(bridge.log_path, 'rb') as handle:
                 done = _DONE_RE.findall(handle.read())
             stepping = float(done[-1][1]) if done else float('nan')
             group.stop()
+        state = 'finished'
     except KeyboardInterrupt:
+        state = 'interrupted'
         if progress:
             sys.stderr.write('\nrun: interrupted; stopping every process (robots to zero)\n')
         group.stop()
         raise
     finally:
+        registry.close(state)
         reservation.release()
     return RunResult(out_dir, run.bag, run.scenario.steps, wall, reservation.domain_id,
-                     stepping)
+                     stepping, step_times=log.step_times, monitor=monitor_file)

@@ -14,7 +14,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Callable, Dict, List, Optional
 
 #: Fast DDS maps a domain id to UDP ports; ids above 232 overflow the port range.
 MAX_DOMAIN_ID = 232
@@ -162,13 +162,15 @@ class ProcessGroup:
     fails.  Each process runs in its own session (process group), so a Ctrl-C in
     the terminal reaches only the orchestrator, which then stops them in order;
     each also gets SIGTERM from the kernel if the orchestrator itself dies
-    (:func:`die_with_parent`).
+    (:func:`die_with_parent`). ``on_start`` is told of every process started (the
+    run's ``run.json``, :mod:`wasser_sim.run_registry`).
     """
 
     env: Dict[str, str]
     log_dir: Optional[str] = None
     grace_s: float = 5.0
     procs: List[Managed] = field(default_factory=list)
+    on_start: Optional[Callable[[Managed], None]] = None
     _reaper: Optional[subprocess.Popen] = None
     _pid_file: Optional[str] = None
 
@@ -209,6 +211,8 @@ class ProcessGroup:
         managed = Managed(name, popen, log_path, expected_exit)
         self.procs.append(managed)
         self._watch_parent(popen.pid)
+        if self.on_start is not None:
+            self.on_start(managed)
         return managed
 
     def python(self, name: str, module: str, *ros_args: str, **kw) -> Managed:

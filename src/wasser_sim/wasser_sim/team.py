@@ -10,18 +10,27 @@ import re
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import yaml
 
 from wasser_agent.agent_core import AgentConfig
 from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_yaml, ros_env
+from wasser_sim.run_registry import RunRecord
 from wasser_sim.scenario import Scenario, agent_config
 
 _STEP_RE = re.compile(rb'step (\d+)/(\d+)')
 #: Most agent processes a run starts by default (see run_team's agents_per_process).
 MAX_AGENT_PROCESSES = 24
 _DONE_RE = re.compile(rb'done: (\d+) steps in ([0-9.]+) s')
+#: A simulator or bridge log line that times a step: ``[INFO] [<wall s>] [node]: ...``
+#: with ``team connected ...; step 0``, ``step k/N (...)`` or ``done: k steps ...``.
+_TIMED_STEP_RE = re.compile(rb'^\[\w+\] \[(\d+(?:\.\d+)?)\] \[[^\]]*\]: '
+                            rb'(?:team connected .*; step (0)$|step (\d+)/|done: (\d+) steps)')
+#: The monitor's summary in the run folder (wasser_eval.run_summary's format).
+MONITOR_FILE = 'monitor.json'
+#: Real-time mode warns when a window of steps runs below this fraction of 1/dt.
+REALTIME_FRACTION = 0.95
 
 
 class RunError(RuntimeError):
@@ -39,11 +48,76 @@ class RunResult:
     domain_id: int
     stepping_s: float = float('nan')   # from step 0 to the last step [s]
     faults: List[str] = field(default_factory=list)   # agents that died (tolerated)
+    #: (step, wall time [s]) from the simulator's or bridge's log: step 0, every 100th, last.
+    step_times: List[Tuple[int, float]] = field(default_factory=list)
+    monitor: Optional[str] = None      # the monitor's summary file (runs without a bag)
 
     @property
     def steps_per_s(self) -> float:
         """Steps per second of simulation proper (start-up excluded)."""
         return self.steps / self.stepping_s if self.stepping_s > 0 else float('nan')
+
+    @property
+    def rate_windows(self) -> List[Tuple[int, int, float]]:
+        """(first step, last step, steps per second) between logged steps."""
+        return rate_windows(self.step_times)
+
+    @property
+    def timed_steps_per_s(self) -> float:
+        """Steps per second from step 0 to the last logged step, by the log's clock."""
+        if len(self.step_times) < 2:
+            return float('nan')
+        (k0, t0), (k1, t1) = self.step_times[0], self.step_times[-1]
+        return (k1 - k0) / (t1 - t0) if t1 > t0 else float('nan')
+
+
+def rate_windows(step_times) -> List[Tuple[int, int, float]]:
+    """Steps per second between consecutive ``(step, wall time [s])`` points."""
+    out = []
+    for (k0, t0), (k1, t1) in zip(step_times, step_times[1:]):
+        if k1 > k0 and t1 > t0:
+            out.append((k0, k1, (k1 - k0) / (t1 - t0)))
+    return out
+
+
+class StepLog:
+    """Follow a simulator's (or bridge's) log: the latest step, and timed steps.
+
+    Reads only what was appended since the last call, so a long run's log is never
+    re-read.
+    """
+
+    def __init__(self, path: str):
+        self.path = path
+        self._offset = 0
+        self._rest = b''
+        self.last_step = -1
+        self.step_times: List[Tuple[int, float]] = []
+
+    def poll(self) -> List[Tuple[int, float]]:
+        """Read new lines; return the timed steps among them."""
+        if not self.path:
+            return []
+        try:
+            with open(self.path, 'rb') as handle:
+                handle.seek(self._offset)
+                data = handle.read()
+        except OSError:
+            return []
+        self._offset += len(data)
+        lines = (self._rest + data).split(b'\n')
+        self._rest = lines.pop()
+        new = []
+        for line in lines:
+            progress = _STEP_RE.findall(line)
+            if progress:
+                self.last_step = int(progress[-1][0])
+            timed = _TIMED_STEP_RE.match(line.rstrip(b'\r'))
+            if timed:
+                k = int(next(g for g in timed.groups()[1:] if g is not None))
+                new.append((k, float(timed.group(1))))
+        self.step_times += new
+        return new
 
 
 def _progress(done: int, total: int, t0: float, stream=sys.stderr):
@@ -60,7 +134,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
              command_timeout: float = 5.0, timeout_s: Optional[float] = None,
              grace_s: float = 5.0, tolerate_agent_faults: bool = False,
              agent_params: Optional[dict] = None,
-             agents_per_process: Optional[int] = None) -> RunResult:
+             agents_per_process: Optional[int] = None, monitor: bool = False) -> RunResult:
     """Run ``scenario`` through the ROS system and return where the bag is.
 
     With ``tolerate_agent_faults`` an agent that dies is reported in
@@ -74,6 +148,12 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     seen to find no more than 32 participants on a host (a 50-robot team of one
     process each never connected).
 
+    With ``monitor`` (meant for runs without a bag) the monitor node
+    (:mod:`wasser_eval.monitor_node`) watches the run from step 0 and leaves its
+    summary in ``RunResult.monitor`` for the verdict. The run folder's ``run.json``
+    (:mod:`wasser_sim.run_registry`) says where the run's processes are while it lives.
+    In real-time mode a window of 100 steps below 95 % of 1/dt is warned about.
+
     Raises
     ------
     RunError
@@ -84,12 +164,18 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
         raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
     bag_dir, scenario_yaml, params_file = prepare_run_dir(scenario, out_dir, record,
                                                           agent_params)
+    monitor_file = _monitor_file(out_dir) if monitor else None
 
     reservation = DomainReservation(domain_id)
     group = ProcessGroup(env=ros_env(reservation.domain_id), log_dir=os.path.join(
         out_dir, 'logs'), grace_s=grace_s)
+    # The simulator does not listen to an e-stop (only the bridge does).
+    registry = RunRecord(out_dir, group.env, backend='sim', mode=mode,
+                         n_robots=scenario.n_robots, steps=scenario.steps, estop_topic=None)
+    group.on_start = lambda m: registry.add_process(m.name, m.pid)
     limit = timeout_s if timeout_s is not None else 60.0 + 1.0 * scenario.steps
     t0 = time.monotonic()
+    state = 'failed'
     try:
         with group:
             if record:
@@ -99,32 +185,57 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 # Markers for Foxglove/RViz users who open the bag.
                 group.python('viz', 'wasser_eval.viz_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
+            if monitor_file:
+                start_monitor(group, out_dir, scenario_yaml, monitor_file)
             if agents_per_process is None:
                 agents_per_process = -(-scenario.n_robots // MAX_AGENT_PROCESSES)
             start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
                          agents_per_process)
+            # Step 0 waits for the recorder, else for the monitor, on every topic.
+            waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
             sim = group.python('simulator', 'wasser_sim.sim_node', '--params-file',
                                _params_file(out_dir, 'simulator', scenario_yaml=scenario_yaml,
                                             mode=mode, command_timeout=command_timeout,
-                                            record_node='recorder' if record else ''),
+                                            record_node=waits_for),
                                expected_exit=True)
+            log = StepLog(sim.log_path)
             faults = _watch(group, sim, scenario.steps, t0, limit, progress,
-                            tolerate_agent_faults)
+                            tolerate_agent_faults, log=log,
+                            realtime_dt=scenario.dt if mode == 'realtime' else None)
             wall = time.monotonic() - t0
             with open(sim.log_path, 'rb') as handle:
                 done = _DONE_RE.findall(handle.read())
             stepping = float(done[-1][1]) if done else float('nan')
-            # The recorder closes its bag on SIGINT/SIGTERM; agents just stop.
+            # The recorder closes its bag on SIGINT/SIGTERM, the monitor writes its
+            # summary; agents just stop.
             group.stop()
+        state = 'finished'
     except KeyboardInterrupt:
+        state = 'interrupted'
         if progress:
             sys.stderr.write('\nrun: interrupted; stopping every process\n')
         group.stop()
         raise
     finally:
+        registry.close(state)
         reservation.release()
     return RunResult(out_dir, bag_dir if record else None, scenario.steps, wall,
-                     reservation.domain_id, stepping, faults)
+                     reservation.domain_id, stepping, faults, log.step_times, monitor_file)
+
+
+def _monitor_file(out_dir: str) -> str:
+    """Where the monitor writes; an old summary in a re-used folder is removed first."""
+    path = os.path.join(out_dir, MONITOR_FILE)
+    if os.path.exists(path):
+        os.unlink(path)
+    return path
+
+
+def start_monitor(group: ProcessGroup, out_dir: str, scenario_yaml: str, output: str):
+    """Start the monitor (:mod:`wasser_eval.monitor_node`) that summarizes a run to ``output``."""
+    return group.python('monitor', 'wasser_eval.monitor_node', '--params-file',
+                        _params_file(out_dir, 'monitor', scenario_yaml=scenario_yaml,
+                                     output=output))
 
 
 def prepare_run_dir(scenario: Scenario, out_dir: str, record: bool,
@@ -179,13 +290,18 @@ def _params_file(out_dir: str, node: str, **params) -> str:
 
 
 def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progress: bool,
-           tolerate_agent_faults: bool = False) -> List[str]:
+           tolerate_agent_faults: bool = False, log: Optional[StepLog] = None,
+           realtime_dt: Optional[float] = None) -> List[str]:
     """Wait for the simulator to finish; raise RunError if anything dies or it overruns.
 
+    ``log`` follows the simulator's (or bridge's) log for the progress bar and the
+    step times; with ``realtime_dt`` every window of steps slower than
+    REALTIME_FRACTION / realtime_dt is warned about as it is logged.
     Returns the tolerated agent faults, one line each.
     """
     last = -1
     faults: List[str] = []
+    log = log if log is not None else StepLog(sim.log_path)
     while True:
         rc = sim.popen.poll()
         dead = group.dead()
@@ -201,6 +317,10 @@ def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progre
             names = ', '.join(f'{m.name} (pid {m.pid}, exit {m.popen.returncode})' for m in dead)
             detail = '\n'.join(f'--- {m.name} log ---\n{group.log_tail(m)}' for m in dead)
             raise RunError(f'process died during the run: {names}\n{detail}')
+        before = len(log.step_times)
+        log.poll()
+        if realtime_dt:
+            _warn_lag(log.step_times, before, realtime_dt)
         if rc is not None:
             if rc != 0:
                 raise RunError(f'simulator exited with {rc}\n{group.log_tail(sim)}')
@@ -210,10 +330,17 @@ def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progre
             return faults
         if time.monotonic() - t0 > limit:
             raise RunError(f'run overran its {limit:.0f} s limit\n{group.log_tail(sim)}')
-        if progress and sim.log_path and os.path.exists(sim.log_path):
-            with open(sim.log_path, 'rb') as handle:
-                matches = _STEP_RE.findall(handle.read()[-4096:])
-            if matches and int(matches[-1][0]) != last:
-                last = int(matches[-1][0])
-                _progress(last, steps, t0)
+        if progress and log.last_step != last:
+            last = log.last_step
+            _progress(last, steps, t0)
         time.sleep(0.2)
+
+
+def _warn_lag(step_times, first_new: int, dt: float, stream=sys.stderr):
+    """Warn of each new window of steps below REALTIME_FRACTION of 1/dt."""
+    target = 1.0 / dt
+    for k0, k1, rate in rate_windows(step_times[max(first_new - 1, 0):]):
+        if rate < REALTIME_FRACTION * target:
+            stream.write(f'\nrun: WARNING: real time lags: steps {k0}-{k1} at {rate:.1f} '
+                         f'steps/s, {rate / target:.0%} of 1/dt = {target:.1f}/s\n')
+            stream.flush()

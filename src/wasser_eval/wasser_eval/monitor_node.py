@@ -1,0 +1,209 @@
+"""Monitor node: what a run recorded without a bag still needs for its verdict.
+
+Node ``monitor`` (``wasser run --no-record``) listens to every topic the recorder
+would, so that the simulator (its ``record_node``) or the bridge
+(``expected_subscribers``) waits for it before step 0, and keeps in memory only the
+arrays a bag would give :func:`wasser_eval.run_data.from_bag`: true poses, beliefs and
+safety status per step, plus per robot the fixes it was sent, the steps it decided and
+its rejection counters.  Its summary (:mod:`wasser_eval.run_summary`) is scored by
+the very code that scores a bag, and written to ``output`` when the last step's ground
+truth is in and again on SIGINT/SIGTERM, once what was still queued is taken in.
+
+=============================  ========================================  ===
+``/clock``                     rosgraph_msgs/Clock                       in
+``/wasser/events``             std_msgs/String                           in
+``/robot_<i>/ground_truth``    nav_msgs/Odometry                         in
+``/robot_<i>/belief``          wasser_msgs/Belief                        in
+``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in
+``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   in (counted)
+``/robot_<i>/detections``      wasser_msgs/Detections                    in (ignored)
+``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (ignored)
+=============================  ========================================  ===
+"""
+import signal
+import sys
+import time
+
+import numpy as np
+import rclpy
+import yaml
+from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
+
+from wasser_agent.ros_spin import make_executor, spin_until
+from wasser_agent.stamps import stamp_ns
+from wasser_eval.run_data import RunData
+from wasser_eval.run_summary import fix_rejections, summarize, write_summary
+from wasser_msgs.msg import Belief, Detections, SafetyStatus
+
+#: Queue depth: a whole team's lockstep step arrives as one burst.
+DEPTH = 1000
+#: On SIGINT/SIGTERM, take in messages until none came for this long [s] ...
+DRAIN_QUIET_S = 0.3
+#: ... but no longer than this [s] (the run's grace period is 5 s).
+DRAIN_MAX_S = 2.0
+
+
+class Monitor(Node):
+    """Keep a run's per-step arrays and counts; write its summary (module docstring)."""
+
+    def __init__(self):
+        super().__init__('monitor')
+        scenario_yaml = self.declare_parameter('scenario_yaml', '', ParameterDescriptor(
+            description='the run scenario as YAML text (required)', read_only=True)).value
+        self.output = self.declare_parameter('output', '', ParameterDescriptor(
+            description='summary JSON file to write (required)', read_only=True)).value
+        if not scenario_yaml or not self.output:
+            raise ValueError("parameters 'scenario_yaml' and 'output' are required")
+        self.scenario = yaml.safe_load(scenario_yaml)
+        n, steps = int(self.scenario['n_robots']), int(self.scenario['steps'])
+        self.n, self.steps = n, steps
+        self.dt_ns = int(round(float(self.scenario['dt']) * 1e9))
+        self.poses = np.full((steps + 1, n, 3), np.nan)
+        self.means, self.fixes = np.full((steps, n, 2), np.nan), np.full((steps, n, 2), np.nan)
+        self.covs = np.full((steps, n, 2, 2), np.nan)
+        self.fix_covs = np.full((steps, n, 2, 2), np.nan)
+        self.u_nom, self.u = np.full((steps, n, 2), np.nan), np.full((steps, n, 2), np.nan)
+        self.fallback = np.zeros((steps, n), bool)
+        self.min_barrier = np.full((steps, n), np.nan)
+        self.decided = np.zeros((steps, n), bool)
+        self.fix_count = [0] * n
+        self.rejected = [0] * n
+        self.fix_rejected = [0] * n
+        self.events = []
+        self.written_final = False
+        self.last_message = time.monotonic()    # steady time of the latest message [s]
+        qos = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+        self.create_subscription(Clock, '/clock', lambda m: None, qos)
+        self.create_subscription(String, '/wasser/events', self._on_event, qos)
+        for i in range(n):
+            ns = f'/robot_{i}'
+            sub = self.create_subscription
+            sub(Odometry, f'{ns}/ground_truth', lambda m, i=i: self._on_truth(i, m), qos)
+            sub(Belief, f'{ns}/belief', lambda m, i=i: self._on_belief(i, m), qos)
+            sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m), qos)
+            sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
+            sub(Detections, f'{ns}/detections', lambda m: None, qos)
+            sub(Twist, f'{ns}/cmd_vel', lambda m: None, qos)
+        self.get_logger().info(f'watching {n} robots for {steps} steps; summary to '
+                               f'{self.output}')
+
+    # -- callbacks: the fields from_bag reads, into the same arrays ---------------------
+
+    def _on_truth(self, i: int, msg: Odometry):
+        self.last_message = time.monotonic()
+        k = int(round(stamp_ns(msg.header.stamp) / self.dt_ns))
+        if 0 <= k <= self.steps:
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            self.poses[k, i] = p.x, p.y, 2.0 * np.arctan2(q.z, q.w)
+            if k == self.steps and not self.written_final and \
+                    np.isfinite(self.poses[k]).all():
+                self.written_final = True
+                self.write()
+
+    def _on_belief(self, i: int, b: Belief):
+        self.last_message = time.monotonic()
+        k = int(b.step)
+        if 0 <= k < self.steps:
+            self.means[k, i] = b.x, b.y
+            self.covs[k, i] = np.asarray(b.covariance, float).reshape(2, 2)
+            self.fixes[k, i] = b.fix_x, b.fix_y
+            self.fix_covs[k, i] = np.asarray(b.fix_covariance, float).reshape(2, 2)
+
+    def _on_status(self, i: int, st: SafetyStatus):
+        self.last_message = time.monotonic()
+        k = int(st.step)
+        self.rejected[i] = max(self.rejected[i], int(st.rejected_messages))
+        self.fix_rejected[i] = max(self.fix_rejected[i], fix_rejections(st))
+        if 0 <= k < self.steps:
+            self.u_nom[k, i] = st.u_nominal
+            self.u[k, i] = st.u_applied
+            self.fallback[k, i] = bool(st.fallback)
+            self.min_barrier[k, i] = st.min_barrier
+            self.decided[k, i] = True
+
+    def _on_fix(self, i: int):
+        self.last_message = time.monotonic()
+        self.fix_count[i] += 1
+
+    def _on_event(self, msg: String):
+        self.events.append(msg.data)
+
+    # -- summary ---------------------------------------------------------------------------
+
+    def run_data(self):
+        """The arrays as :func:`wasser_eval.run_data.from_bag` cuts them, or None (< 2 steps)."""
+        complete = np.isfinite(self.poses).all(axis=(1, 2))
+        last = int(np.argmin(complete)) - 1 if not complete.all() else self.steps
+        if last < 1:
+            return None
+        cut = slice(0, last)
+        return RunData(self.scenario, self.poses[:last + 1].copy(), self.means[cut],
+                       self.covs[cut], self.fixes[cut], self.fix_covs[cut], self.u_nom[cut],
+                       self.u[cut], self.fallback[cut], self.min_barrier[cut],
+                       last < self.steps, 'monitor')
+
+    def write(self):
+        run = self.run_data()
+        if run is None:
+            summary = {'source': 'monitor',
+                       'error': "fewer than two steps with every robot's ground truth seen"}
+        else:
+            summary = summarize(run, self.fix_count, self.decided.sum(axis=0), self.rejected,
+                                self.fix_rejected, self.events, 'monitor')
+        write_summary(self.output, summary)
+
+
+def main(args=None):
+    """Watch until SIGINT or SIGTERM, take in what is still queued, then write the summary."""
+    # rclpy's own handlers would shut the context down at once, and what DDS still
+    # holds for this node (the last steps' status, on a loaded machine) would be lost:
+    # a signal only asks the loop to drain and stop.
+    stop = Future()
+
+    def ask_stop(signum, frame):
+        if not stop.done():
+            stop.set_result(signum)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, ask_stop)
+    signal.signal(signal.SIGTERM, ask_stop)
+    node = None
+    status = 0
+    try:
+        try:
+            node = Monitor()
+        except (KeyError, TypeError, ValueError, yaml.YAMLError) as err:
+            get_logger('monitor').fatal(str(err))
+            status = 1
+        else:
+            executor = make_executor(node)
+            spin_until(executor, stop)
+            # Drain: until nothing arrived for DRAIN_QUIET_S, at most DRAIN_MAX_S.
+            deadline = time.monotonic() + DRAIN_MAX_S
+            while time.monotonic() < deadline and \
+                    time.monotonic() - node.last_message < DRAIN_QUIET_S:
+                executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.write()    # before any DDS teardown, which has been seen to hang
+            finally:
+                node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(status)
+
+
+if __name__ == '__main__':
+    main()
