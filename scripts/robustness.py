@@ -140,11 +140,13 @@ def main():
               '(test_config_errors.py) |', '']
     (ROOT / 'docs').mkdir(exist_ok=True)
     doc = ROOT / 'docs' / 'robustness.md'
-    # Keep the control core's section, which scripts/core_report.py writes.
+    # Keep the sections written elsewhere: the run-integrity table (by hand, from the
+    # tests that check each row) and the control core's (scripts/core_report.py).
     old = doc.read_text() if doc.exists() else ''
-    begin, end = '<!-- core-v2 -->', '<!-- /core-v2 -->'
-    if begin in old and end in old:
-        parts += [begin + old.split(begin, 1)[1].split(end, 1)[0] + end, '']
+    for begin, end in (('<!-- integrity -->', '<!-- /integrity -->'),
+                       ('<!-- core-v2 -->', '<!-- /core-v2 -->')):
+        if begin in old and end in old:
+            parts += [begin + old.split(begin, 1)[1].split(end, 1)[0] + end, '']
     doc.write_text('\n'.join(parts))
     print(f'robustness: wrote {ROOT / "docs" / "robustness.md"}', file=sys.stderr)
 
