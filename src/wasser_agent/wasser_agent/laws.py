@@ -578,7 +578,14 @@ def _contacts(u, m_i, m_j, stretch, spacing, gains, disc=None):
         return u
     blocked = dirs[touching]
     free = np.asarray(solve_qp2(-blocked, np.zeros(len(blocked)), u).u, float)
-    outlier = math.hypot(*(centre - m_i)) > gains.outlier_factor * hex_packing_radius(n, spacing)
+    radius = hex_packing_radius(n, spacing)
+    reach = gains.outlier_factor * radius
+    if disc is not None:
+        # A robot resting against the team's edge is not an outlier: a quarter of a
+        # spacing beyond the disc at least (at N = 4 the factor alone left three robots
+        # rolling for good round a fourth on the meeting point).
+        reach = max(reach, radius + 0.25 * spacing)
+    outlier = math.hypot(*(centre - m_i)) > reach
     if not outlier:
         return free
     if math.hypot(*free) < 0.5 * math.hypot(*u):
