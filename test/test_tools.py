@@ -1,11 +1,12 @@
-"""`wasser ps`, `wasser echo` and `wasser estop`: the run registry, and a live bridge run.
+"""`wasser ps`, `wasser echo` and `wasser estop`: the run registry, and live runs.
 
 The registry tests need no ROS. The live test starts ``wasser run --backend bridge``
 in the background on a domain of its own (loopback only) with the fake fleet of
 test_bridge behind it, then uses the three tools as the README tells a user to: the
 run's processes and pids, the agents' commands, and an e-stop that holds every
-base at zero until it is released. Every wait polls with a deadline, and every
-process started is ended by PID.
+base at zero until it is released. A second live test does the same to a simulated
+run (``wasser run --mode realtime``) and judges it by the simulator's ground truth.
+Every wait polls with a deadline, and every process started is ended by PID.
 """
 import json
 import os
@@ -82,7 +83,8 @@ def _wasser(*args, env=None, limit_s=60):
 
 
 def test_estop_on_a_simulated_run_says_nothing_listens(registry):
-    # A live run.json as run_team writes it, this test process standing in for the run.
+    # A live run.json with no e-stop topic (as run_team wrote before the simulator
+    # listened to one), this test process standing in for the run.
     record = RunRecord(str(registry / 'run'), {'ROS_DOMAIN_ID': '121'}, backend='sim',
                        estop_topic=None)
     try:
@@ -206,6 +208,105 @@ def test_ps_echo_and_estop_on_a_live_bridge_run(tmp_path):
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+        for pid in pids:
+            if start_ticks(pid) is not None and pid != os.getpid():
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+        reservation.release()
+
+
+# ------------------------------------------------------------------ a live simulated run
+
+
+def _ground_truth(env, run, n_robots, count):
+    """The next ``count`` ground-truth messages of every robot: (stamp [ns], x, y, yaw-q, v, w).
+
+    One ``wasser echo`` per robot, all at once, so that they cover the same stretch.
+    """
+    procs = [subprocess.Popen([WASSER, 'echo', f'/robot_{i}/ground_truth', '-n', str(count),
+                               '--run', run], env=env, stdin=subprocess.DEVNULL,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(n_robots)]
+    try:
+        outs = [p.communicate(timeout=30) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    rows = []
+    for p, (stdout, stderr) in zip(procs, outs):
+        assert p.returncode == 0, stderr
+        msgs = [json.loads(line) for line in stdout.splitlines()]
+        assert len(msgs) == count
+        rows.append([(m['header']['stamp']['sec'] * 10**9 + m['header']['stamp']['nanosec'],
+                      m['pose']['pose']['position']['x'], m['pose']['pose']['position']['y'],
+                      m['pose']['pose']['orientation']['z'], m['twist']['twist']['linear']['x'],
+                      m['twist']['twist']['angular']['z']) for m in msgs])
+    return rows
+
+
+@pytest.mark.timeout(90)
+def test_estop_holds_every_simulated_robot_still_until_released(tmp_path):
+    # The world adds process noise to every robot at every step, commanded or not
+    # (world.World.apply): without it, a robot commanded zero stays exactly put.
+    scenario = tmp_path / 'still.yaml'
+    scenario.write_text('process_noise: 0.0\nprocess_heading_noise: 0.0\n')
+    reservation = DomainReservation()
+    env = ros_env(reservation.domain_id)      # loopback only, this domain alone
+    out = str(tmp_path / 'run')
+    run = subprocess.Popen([WASSER, 'run', str(scenario), '--robots', '3', '--steps',
+                            '100000', '--mode', 'realtime', '--no-record',
+                            '--domain-id', str(reservation.domain_id), '--out', out],
+                           env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, start_new_session=True)
+    pids = []
+    try:
+        sim_log = pathlib.Path(out) / 'logs' / 'simulator.log'
+        _poll(lambda: sim_log.exists() and b'team connected' in sim_log.read_bytes(),
+              bool, 45, run)
+        ps = _wasser('ps', '--run', out, '--json', env=env)
+        assert ps.returncode == 0, ps.stderr
+        pids = [json.loads(line)['pid'] for line in ps.stdout.splitlines()]
+
+        # estop: the simulator listens (exit 0, not 2) and integrates zero for everyone.
+        stop = _wasser('estop', '--run', out, env=env)
+        assert stop.returncode == 0, stop.stderr
+        assert 'e-stop engaged on /wasser/estop' in stop.stdout, stop.stdout
+        assert '/simulator' in stop.stdout, stop.stdout
+        held = _ground_truth(env, out, 3, 30)           # about 1 s at 1/dt = 30 Hz
+        for rows in held:
+            stamps = [r[0] for r in rows]
+            assert all(b > a for a, b in zip(stamps, stamps[1:])), stamps   # still stepping
+            assert {r[4:] for r in rows} == {(0.0, 0.0)}                     # applied: zero
+            first = rows[0][1:4]
+            assert max(abs(a - b) for r in rows for a, b in zip(r[1:4], first)) < 1e-9, rows
+
+        # release: the agents' commands move the robots again.
+        go = _wasser('estop', '--release', '--run', out, env=env)
+        assert go.returncode == 0 and 'e-stop released' in go.stdout, go.stderr
+
+        def moved():
+            return [i for i, rows in enumerate(_ground_truth(env, out, 3, 10))
+                    if max(abs(a - b) for r in rows for a, b in
+                           zip(r[1:4], held[i][0][1:4])) > 1e-6
+                    and any(r[4:] != (0.0, 0.0) for r in rows)]
+        _poll(moved, lambda m: m == [0, 1, 2], 30, run)
+        log = sim_log.read_text()
+        assert log.count('e-stop engaged') == 1 and log.count('e-stop released') == 1, log
+
+        # SIGTERM ends the run: every process stops.
+        os.kill(run.pid, signal.SIGTERM)
+        assert run.wait(timeout=60) == 143, run.stdout.read().decode()[-2000:]
+        _poll(lambda: [p for p in pids if start_ticks(p) is not None], lambda left: not left,
+              30)
+        assert read_run(out)['state'] == 'interrupted'
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+            run.wait()
         for pid in pids:
             if start_ticks(pid) is not None and pid != os.getpid():
                 try:

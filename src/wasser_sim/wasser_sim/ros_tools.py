@@ -16,7 +16,7 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Bool
 
-#: The bridge's e-stop (robots file ``estop_topic``): std_msgs/Bool, reliable, volatile.
+#: The run's e-stop (simulator and bridge ``estop_topic``): std_msgs/Bool, reliable, volatile.
 ESTOP_TOPIC = '/wasser/estop'
 #: The name the graph gives an endpoint whose node is not discovered yet.
 _UNKNOWN = '_NODE_NAME_UNKNOWN_'

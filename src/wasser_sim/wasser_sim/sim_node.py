@@ -9,6 +9,7 @@ Topics (``robot_<i>`` namespaces are absolute here, one per robot):
 ``/robot_<i>/ground_truth``    nav_msgs/Odometry                         out
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in (lockstep)
 ``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (real time)
+``<estop_topic>``              std_msgs/Bool: true = stop until false    in
 ``/wasser/scenario``           std_msgs/String (YAML, transient local)   out
 ``/wasser/events``             std_msgs/String                           out
 =============================  ========================================  ===========
@@ -22,6 +23,10 @@ Modes:
   is stopped for that step; the event is logged and published.
 - **realtime**: a timer at 1/dt integrates the latest ``cmd_vel`` of each robot
   (zero when none arrived within ``command_timeout``), as a real robot would.
+
+E-stop (``estop_topic``, as the bridge's): from a true until a false every robot's
+command is integrated as zero. The steps go on in either mode (the agents keep
+deciding, so a lockstep run does not stall); only the applied commands are zero.
 """
 import time
 
@@ -35,7 +40,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import String
+from std_msgs.msg import Bool, String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
@@ -67,6 +72,9 @@ class SimulatorNode(Node):
                         'before step 0 (empty: none)', read_only=True)).value
         self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
             description='give up when the team is not connected after this [s]')).value
+        estop_topic = p('estop_topic', '/wasser/estop', ParameterDescriptor(
+            description='std_msgs/Bool e-stop: true holds every robot at zero until false '
+                        '(empty: none)', read_only=True)).value
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"parameter 'mode' must be lockstep or realtime, not {self.mode!r}")
         if scenario_yaml:
@@ -98,6 +106,12 @@ class SimulatorNode(Node):
                                      lambda m, i=i: self._on_status(i, m), reliable)
             self.create_subscription(Twist, f'{ns}/cmd_vel',
                                      lambda m, i=i: self._on_cmd_vel(i, m), reliable)
+        if estop_topic:
+            # The bridge's QoS, so that `wasser estop` reaches either backend alike.
+            self.create_subscription(Bool, estop_topic, self._on_estop, QoSProfile(
+                depth=10, reliability=QoSReliabilityPolicy.RELIABLE))
+        self.estop = False
+        self.estop_steps = 0                # steps integrated at zero by the e-stop
         self.step = 0
         self.commands = {}                  # lockstep: robot -> (v, omega) for self.step
         self.latest_cmd = [None] * self.n   # realtime: (v, omega, wall time)
@@ -109,7 +123,8 @@ class SimulatorNode(Node):
         self.silent = set()                 # lockstep: robots not waited for
         self._start_timer = self.create_timer(0.1, self._wait_for_team)
         self.get_logger().info(f'{self.n} robots, {s.steps} steps of {s.dt} s, {self.mode}, '
-                               f'seed {s.seed}; waiting for the team')
+                               f'seed {s.seed}, e-stop on {estop_topic or "(none)"}; '
+                               'waiting for the team')
 
     # -- start-up ----------------------------------------------------------------
 
@@ -208,6 +223,17 @@ class SimulatorNode(Node):
         self.get_logger().warning(text)
         self.pub_events.publish(String(data=text))
 
+    def _on_estop(self, msg: Bool):
+        if bool(msg.data) == self.estop:
+            return
+        self.estop = bool(msg.data)
+        if self.estop:
+            self._event(f'step {self.step}: e-stop engaged: every robot commanded zero '
+                        'until released')
+        else:
+            self._event(f'step {self.step}: e-stop released: agent commands go through '
+                        'again')
+
     # -- lockstep ------------------------------------------------------------------
 
     def _on_status(self, i: int, msg: SafetyStatus):
@@ -257,6 +283,9 @@ class SimulatorNode(Node):
     # -- both ------------------------------------------------------------------------
 
     def _integrate(self, cmds):
+        if self.estop:
+            cmds = [(0.0, 0.0)] * self.n
+            self.estop_steps += 1
         self.last_cmd = cmds
         self.world.apply([c[0] for c in cmds], [c[1] for c in cmds])
         self.step += 1
@@ -272,7 +301,8 @@ class SimulatorNode(Node):
             elapsed = time.monotonic() - self.t_run
             self.get_logger().info(f'done: {self.step} steps in {elapsed:.1f} s '
                                    f'({self.step / max(elapsed, 1e-9):.1f} steps/s), '
-                                   f'{self.timeouts} command timeouts')
+                                   f'{self.timeouts} command timeouts, '
+                                   f'{self.estop_steps} steps held by the e-stop')
             self.done.set_result(0)
         else:
             self._publish_step()

@@ -169,9 +169,10 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     reservation = DomainReservation(domain_id)
     group = ProcessGroup(env=ros_env(reservation.domain_id), log_dir=os.path.join(
         out_dir, 'logs'), grace_s=grace_s)
-    # The simulator does not listen to an e-stop (only the bridge does).
+    # The simulator holds every robot at zero while /wasser/estop is true.
     registry = RunRecord(out_dir, group.env, backend='sim', mode=mode,
-                         n_robots=scenario.n_robots, steps=scenario.steps, estop_topic=None)
+                         n_robots=scenario.n_robots, steps=scenario.steps,
+                         estop_topic='/wasser/estop')
     group.on_start = lambda m: registry.add_process(m.name, m.pid)
     limit = timeout_s if timeout_s is not None else 60.0 + 1.0 * scenario.steps
     t0 = time.monotonic()
