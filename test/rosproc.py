@@ -1,5 +1,6 @@
 """Shared helpers for tests that start real ROS processes."""
 import contextlib
+import os
 
 from wasser_sim.launch import DomainReservation, ProcessGroup, ros_env
 
@@ -15,3 +16,17 @@ def ros_processes(tmp_path, grace_s: float = 3.0):
     finally:
         group.stop()
         reservation.release()
+
+
+def live_processes():
+    """(pid, argv) of every live, non-zombie process but this one, from /proc."""
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            cmd = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')
+            state = open(f'/proc/{entry}/stat', 'rb').read().split(b')')[-1].split()[0]
+        except OSError:
+            continue
+        if state != b'Z':
+            yield int(entry), cmd

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from rosproc import ros_processes
+from rosproc import live_processes, ros_processes
 from scipy.spatial.transform import Rotation
 
 from wasser_eval.bag import read_bag
@@ -603,16 +603,6 @@ def test_timeout_stops_a_bridge_run_with_every_robot_at_zero_and_nothing_left(tm
 
 
 def _pids_naming(token: str):
-    """Live, non-zombie processes with ``token`` in an argument (a run's folder)."""
-    found = []
-    for entry in os.listdir('/proc'):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
-        try:
-            cmd = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')
-            state = open(f'/proc/{entry}/stat', 'rb').read().split(b')')[-1].split()[0]
-        except OSError:
-            continue
-        if state != b'Z' and any(token.encode() in part for part in cmd[1:]):
-            found.append(int(entry))
-    return found
+    """Live processes with ``token`` in an argument (a run's folder)."""
+    return [pid for pid, cmd in live_processes()
+            if any(token.encode() in part for part in cmd[1:])]

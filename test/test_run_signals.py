@@ -13,28 +13,15 @@ import sys
 import time
 
 import pytest
+from rosproc import live_processes
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 WASSER = str(ROOT / 'scripts' / 'wasser')
 
 
-def _live_processes():
-    """(pid, argv) of every live, non-zombie process but this one."""
-    for entry in os.listdir('/proc'):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
-        try:
-            cmd = open(f'/proc/{entry}/cmdline', 'rb').read().split(b'\0')
-            state = open(f'/proc/{entry}/stat', 'rb').read().split(b')')[-1].split()[0]
-        except OSError:
-            continue
-        if state != b'Z':
-            yield int(entry), cmd
-
-
 def _run_pids(out_dir: str):
     """PIDs of live processes whose command line names the run folder (its children)."""
-    return [pid for pid, cmd in _live_processes()
+    return [pid for pid, cmd in live_processes()
             if any(out_dir.encode() in part for part in cmd[1:])
             and b'wasser' in b' '.join(cmd) and b'timeout' not in cmd[0]]
 
@@ -154,7 +141,7 @@ def test_a_child_that_ignores_sigterm_is_reaped_when_the_orchestrator_is_killed(
 
 def _run_pids_any(token: str):
     """Live processes with ``token`` as an argument."""
-    return [pid for pid, cmd in _live_processes() if token.encode() in cmd[1:]]
+    return [pid for pid, cmd in live_processes() if token.encode() in cmd[1:]]
 
 
 if __name__ == '__main__':

@@ -580,10 +580,10 @@ def _contacts(u, m_i, m_j, stretch, spacing, gains, disc=None):
     free = np.asarray(solve_qp2(-blocked, np.zeros(len(blocked)), u).u, float)
     radius = hex_packing_radius(n, spacing)
     reach = gains.outlier_factor * radius
-    if disc is not None:
-        # A robot resting against the team's edge is not an outlier: a quarter of a
-        # spacing beyond the disc at least (at N = 4 the factor alone left three robots
-        # rolling for good round a fourth on the meeting point).
+    if disc is not None and radius <= spacing:
+        # A team within one hexagonal shell (N <= 7): a robot resting against its edge
+        # is not an outlier, a quarter of a spacing beyond the disc at least (at N = 4
+        # the factor alone left three robots rolling for good round a fourth).
         reach = max(reach, radius + 0.25 * spacing)
     outlier = math.hypot(*(centre - m_i)) > reach
     if not outlier:
