@@ -84,19 +84,33 @@ class Monitor(Node):
         self.last_message = time.monotonic()    # steady time of the latest message [s]
         qos = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
-        self.create_subscription(Clock, '/clock', lambda m: None, qos)
+        self._qos = qos
         self.create_subscription(String, '/wasser/events', self._on_event, qos)
+        self._from_agents = []   # subscriptions to what the agents publish
         for i in range(n):
             ns = f'/robot_{i}'
             sub = self.create_subscription
             sub(Odometry, f'{ns}/ground_truth', lambda m, i=i: self._on_truth(i, m), qos)
-            sub(Belief, f'{ns}/belief', lambda m, i=i: self._on_belief(i, m), qos)
-            sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m), qos)
+            self._from_agents += [
+                sub(Belief, f'{ns}/belief', lambda m, i=i: self._on_belief(i, m), qos),
+                sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m),
+                    qos)]
             sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
             sub(Detections, f'{ns}/detections', lambda m: None, qos)
             sub(Twist, f'{ns}/cmd_vel', lambda m: None, qos)
         self.get_logger().info(f'watching {n} robots for {steps} steps; summary to '
                                f'{self.output}')
+        # The simulator starts step 0 once this node listens to /clock: subscribe there
+        # only when every agent's publisher is matched, or a short run under load ends
+        # before the monitor hears a robot at all (0 of 60 decisions counted).
+        self._clock_sub = None
+        self._ready_timer = self.create_timer(0.05, self._subscribe_clock_when_matched)
+
+    def _subscribe_clock_when_matched(self):
+        if all(sub.get_publisher_count() >= 1 for sub in self._from_agents):
+            self._ready_timer.cancel()
+            self._clock_sub = self.create_subscription(Clock, '/clock', lambda m: None,
+                                                       self._qos)
 
     # -- callbacks: the fields from_bag reads, into the same arrays ---------------------
 
