@@ -24,6 +24,7 @@ import functools
 import importlib
 import signal
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Set
@@ -45,6 +46,8 @@ from wasser_eval.bag import BagError, BagWriter, ensure_type, wasser_typestore
 
 #: Subscription queue depth: deep enough for a burst of a whole team's lockstep step.
 DEPTH = 1000
+#: The longest /clock is left unsubscribed while other subscriptions match [s].
+CLOCK_DEFER_MAX_S = 10.0
 
 
 @dataclass
@@ -101,6 +104,7 @@ class Recorder(Node):
                               custom_data={'wasser.log_time': 'system time of receipt'})
         self._system_clock = Clock(clock_type=ClockType.SYSTEM_TIME)
         self._recorded: Dict[str, _Recorded] = {}
+        self._t_start = time.monotonic()
         self._ignored: Set[str] = set()
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -128,11 +132,27 @@ class Recorder(Node):
             transient_local = all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
                                   for p in publishers)
             recorded = self._recorded.get(topic)
+            if recorded is None and topic == '/clock' and not self._matched():
+                # A lockstep simulator starts step 0 once the recorder listens to /clock:
+                # subscribe there last, when every other subscription has matched its
+                # publishers (seeing a subscription in the graph does not mean it has
+                # matched; under load the first belief of a step-0 robot was lost).
+                continue
             if recorded is None:
                 self._start(topic, types, publishers, reliable, transient_local)
             elif ((recorded.reliable and not reliable)
                   or (recorded.transient_local and not transient_local)):
                 self._weaken(topic, recorded, reliable, transient_local)
+
+    def _matched(self) -> bool:
+        """Every wanted topic is recorded and matched to its publishers (or 10 s passed)."""
+        if time.monotonic() - self._t_start > CLOCK_DEFER_MAX_S:
+            return True
+        if self._wanted and not (self._wanted - {'/clock'} - self._ignored
+                                 <= set(self._recorded)):
+            return False
+        return all(r.subscription.get_publisher_count() >= 1
+                   for r in self._recorded.values())
 
     def _start(self, topic: str, types: List[str], publishers, reliable: bool,
                transient_local: bool):
