@@ -561,22 +561,20 @@ def _contacts(u, m_i, m_j, stretch, spacing, gains, disc=None):
     along the contact, as discs under gravity do: an arch of robots that stop
     where they touch then opens instead of holding the team loose.
     """
-    stretch = np.asarray(stretch, float)
-    dirs = m_j - m_i
-    dirs = dirs / np.maximum(np.hypot(dirs[:, 0], dirs[:, 1]), 1e-12)[:, None]
+    touching = np.asarray(stretch, float) <= gains.contact_tolerance
+    if not touching.any():
+        return u
+    blocked = m_j[touching] - m_i           # unit vectors to the touching neighbours
+    blocked = blocked / np.maximum(np.hypot(blocked[:, 0], blocked[:, 1]), 1e-12)[:, None]
     centre, n = disc if disc else ((m_i + m_j.sum(axis=0)) / (len(m_j) + 1), len(m_j) + 1)
-    touching = stretch <= gains.contact_tolerance
-    if disc is not None and touching.any():
+    if disc is not None:
         out = m_j[touching] - centre
         gap_j = np.hypot(out[:, 0], out[:, 1])
         rest = 0.5 * hex_packing_radius(n, spacing)
         pull = np.minimum(gains.k_target * np.maximum(gap_j - rest, 0.0), gains.v_max)
         inward = -out / np.maximum(gap_j, 1e-12)[:, None]
-        along = pull * np.einsum('ij,ij->i', inward, -dirs[touching])
-        u = u + (np.maximum(along, 0.0)[:, None] * -dirs[touching]).sum(axis=0)
-    if not touching.any():
-        return u
-    blocked = dirs[touching]
+        along = pull * np.einsum('ij,ij->i', inward, -blocked)
+        u = u + (np.maximum(along, 0.0)[:, None] * -blocked).sum(axis=0)
     free = np.asarray(solve_qp2(-blocked, np.zeros(len(blocked)), u).u, float)
     radius = hex_packing_radius(n, spacing)
     reach = gains.outlier_factor * radius
