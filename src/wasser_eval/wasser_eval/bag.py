@@ -318,13 +318,28 @@ class BagData:
         return merged
 
 
+def resolve_bag_path(path) -> Path:
+    """The bag of ``path``: ``path`` itself, or ``path/bag`` for a ``wasser run`` folder.
+
+    A run folder (what ``wasser run`` prints as ``output in ...``) holds its bag in
+    ``bag/``; a folder that is itself a bag, or holds an MCAP file, is taken as it is.
+    """
+    path = Path(path)
+    inner = path / 'bag'
+    if (path.is_dir() and not (path / _METADATA).is_file() and not list(path.glob('*.mcap'))
+            and inner.is_dir()):
+        return inner
+    return path
+
+
 def read_bag(path, topic_regex: str = '.*') -> BagData:
     """Read a bag (directory, or a bare ``.mcap`` file) recorded by Wasser or ``ros2 bag``.
 
     Parameters
     ----------
     path : path
-        Bag directory with ``metadata.yaml``, or one ``.mcap`` file.
+        Bag directory with ``metadata.yaml``, one ``.mcap`` file, or a ``wasser run``
+        folder (its ``bag/``, see :func:`resolve_bag_path`).
     topic_regex : str
         Load only the messages of topics whose full name matches; every topic is still
         listed in :attr:`BagData.topics`.
@@ -336,7 +351,7 @@ def read_bag(path, topic_regex: str = '.*') -> BagData:
         directory, a truncated or corrupt MCAP file), or a recording that never closed
         (then the message says to run :func:`recover_bag`).
     """
-    path = Path(path)
+    path = resolve_bag_path(path)
     custom_data: Dict[str, str] = {}
     if not path.exists():
         raise BagError(f'{str(path)!r} does not exist')

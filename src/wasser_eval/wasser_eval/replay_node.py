@@ -54,7 +54,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability, QosReliability
 
 from wasser_agent.ros_spin import make_executor
-from wasser_eval.bag import BagError, read_bag, recover_bag, wasser_typestore
+from wasser_eval.bag import (BagError, read_bag, recover_bag, resolve_bag_path,
+                             wasser_typestore)
 
 #: Topics not replayed unless ``exclude`` says otherwise.
 DEFAULT_EXCLUDE = '/rosout|/parameter_events'
@@ -194,6 +195,7 @@ class Replayer(Node):
 
         if not self.bag:
             raise BagError("no bag given (parameter 'bag', or the BAG argument)")
+        self.bag = str(resolve_bag_path(self.bag))   # a run folder's bag/
         if self.recover:
             count = recover_bag(self.bag)
             self.get_logger().info(f'{self.bag}: complete, {count} messages')
@@ -305,8 +307,9 @@ class Replayer(Node):
 def _parse_cli(argv: Sequence[str]) -> List[Parameter]:
     """Parameters given as command-line options (``wasser replay BAG ...``)."""
     parser = argparse.ArgumentParser(
-        prog='replay', description='Republish a bag on its topics, with its timing.')
-    parser.add_argument('bag', nargs='?', help='bag directory or .mcap file')
+        prog='wasser replay', description='Republish a bag on its topics, with its timing.')
+    parser.add_argument('bag', nargs='?', metavar='BAG',
+                        help='run folder of wasser run, bag directory or .mcap file')
     parser.add_argument('--rate', type=float, help='speed factor (default 1.0)')
     parser.add_argument('--loop', action='store_true', default=None,
                         help='start over after the last message')
@@ -317,7 +320,8 @@ def _parse_cli(argv: Sequence[str]) -> List[Parameter]:
     parser.add_argument('--recover', action='store_true', default=None,
                         help='first complete a bag whose recorder was killed')
     parser.add_argument('--wait-timeout', type=float, metavar='S',
-                        help='longest wait for subscribers before the start [s]')
+                        help='longest wait for subscribers before the start [s] '
+                             '(default 5.0)')
     args = parser.parse_args(argv)
     given = {'bag': args.bag, 'rate': args.rate, 'loop': args.loop, 'topics': args.topics,
              'exclude': args.exclude, 'recover': args.recover,

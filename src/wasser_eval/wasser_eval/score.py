@@ -41,6 +41,26 @@ SCORE_KEYS = (
     # Steps on which a robot's filter had to recover a negative barrier, per robot-step.
     'recovery_fraction')
 
+#: Safety and health keys every task's headline shows, after its own.
+_HEADLINE_COMMON = ('min_pair_distance', 'collisions', 'components_final', 'qp_fallbacks',
+                    'recovery_fraction', 'converged')
+#: The headline metrics of a run, by task: what ``wasser run`` prints and ``wasser score``
+#: tabulates.  Each task leads with the quantity its success criterion judges.
+HEADLINE_KEYS = {
+    'rendezvous': ('hcost_initial', 'hcost_final', 'max_distance_to_centroid_final',
+                   'packing_radius') + _HEADLINE_COMMON,
+    'formation': ('formation_error_final', 'formation_rms_error_final',
+                  'formation_error_bound') + _HEADLINE_COMMON,
+    'target': ('target_time_s', 'target_radius', 'max_distance_to_centroid_final')
+    + _HEADLINE_COMMON,
+}
+
+
+def headline_keys(task: str):
+    """The headline score keys of ``task`` (see :data:`HEADLINE_KEYS`; rendezvous's else)."""
+    return HEADLINE_KEYS.get(task, HEADLINE_KEYS['rendezvous'])
+
+
 #: A rendezvous has converged when every robot is within this many hexagonal packing
 #: radii of the centroid. The ideal lattice is the tightest the filter allows; the slack
 #: leaves a quarter for packing defects and true positions off their beliefs, while a

@@ -40,6 +40,7 @@ from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, 
 
 import yaml
 
+from wasser_agent.laws import CONTROLLERS, TASKS
 from wasser_eval.score import SCORE_KEYS
 from wasser_sim.scenario import Scenario, ScenarioError, load_scenario
 
@@ -737,23 +738,33 @@ def build_parser() -> argparse.ArgumentParser:
         prog='wasser sweep',
         description='Run a grid of scenarios and score each into OUT/sweep.csv; rerun the '
                     'same command to resume an interrupted sweep.')
+    defaults = Grid()
     p.add_argument('--grid', help='grid YAML file (axes, base, scenario); flags override it')
     p.add_argument('--scenario', help='scenario YAML file: the base of every cell')
-    p.add_argument('--tasks', help='comma list, e.g. rendezvous,formation')
-    p.add_argument('--controllers', help='comma list, e.g. wasserstein,distance,gps')
-    p.add_argument('--beliefs', help="comma list of 'ekf' and 'raw'")
-    p.add_argument('--noise', help='comma list of fix standard deviations [m]')
-    p.add_argument('--robots', help='comma list or ranges of team sizes, e.g. 5,10')
-    p.add_argument('--seeds', help='comma list or ranges, e.g. 0-19')
-    p.add_argument('--steps', type=int, help='steps per run')
+    p.add_argument('--tasks', help=f'comma list of {", ".join(TASKS)} '
+                                   f'(default: {",".join(defaults.tasks)})')
+    p.add_argument('--controllers', help=f'comma list of {", ".join(CONTROLLERS)} '
+                                         f'(default: {",".join(defaults.controllers)})')
+    p.add_argument('--beliefs', help="comma list of 'ekf' and 'raw' (default: ekf)")
+    p.add_argument('--noise', help='comma list of fix standard deviations [m] '
+                                   f'(default: {",".join(map(str, defaults.noises))})')
+    p.add_argument('--robots', help='comma list or ranges of team sizes, e.g. 5,10 '
+                                    f'(default: {",".join(map(str, defaults.robots))})')
+    p.add_argument('--seeds', help='comma list or ranges, e.g. 0-19 '
+                                   f'(default: {",".join(map(str, defaults.seeds))})')
+    p.add_argument('--steps', type=int,
+                   help=f"steps per run (default: the scenario's, else "
+                        f"{Scenario.__dataclass_fields__['steps'].default})")
     p.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
                    help='fixed scenario override (YAML value); repeatable')
-    p.add_argument('--backend', choices=BACKENDS, default='reference')
+    p.add_argument('--backend', choices=BACKENDS, default='reference',
+                   help='reference: the in-process reference runner; ros: each cell '
+                        'through the ROS system, recorded (default: reference)')
     p.add_argument('--workers', type=int,
                    help='parallel processes (default: cores; 1 for --backend ros)')
     p.add_argument('--out', required=True, help='sweep folder (created; reused to resume)')
     p.add_argument('--by', default=','.join(GROUP_BY),
-                   help='columns grouping the summary table')
+                   help=f'columns grouping the summary table (default: {",".join(GROUP_BY)})')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     return p
 
