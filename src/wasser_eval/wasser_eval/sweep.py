@@ -22,6 +22,11 @@ the Scenario defaults) must match, else the sweep is refused.  The axes may
 change between runs (for example more seeds), since a key names all its axis
 values; rows of cells outside the current grid stay in the CSV but are not
 returned.
+
+Where the cells run: a local pool of worker processes (default), or, with
+``dask=SCHEDULER_ADDRESS`` (``wasser sweep --dask``), the workers of a Dask
+distributed cluster (``dask scheduler`` on one machine, ``dask worker ADDRESS`` on
+each); the calling process alone writes the folder, so resuming works the same.
 """
 import argparse
 import concurrent.futures as futures
@@ -308,7 +313,8 @@ class SweepRows(list):
 def run_sweep(grid: Grid, out_dir: str, backend: str = 'reference',
               workers: Optional[int] = None, progress: bool = True,
               run_cell: Optional[Callable[[Mapping, Optional[str]], dict]] = None,
-              in_process: Optional[bool] = None, stream=None) -> SweepRows:
+              in_process: Optional[bool] = None, stream=None,
+              dask: Optional[str] = None) -> SweepRows:
     """Run every unfinished cell of ``grid`` and return the rows of all its finished cells.
 
     Parameters
@@ -335,6 +341,13 @@ def run_sweep(grid: Grid, out_dir: str, backend: str = 'reference',
         (SIGTERM for 'reference'; SIGINT for 'ros', so that each team is shut down).
         With worker processes ('spawn'), a calling script must guard its entry point
         with ``if __name__ == '__main__':``.
+    dask : str, optional
+        Address of a Dask distributed scheduler (``tcp://host:8786``) or the path of
+        its ``--scheduler-file``: the cells run as tasks on that cluster's workers
+        instead of the local pool (``workers`` and ``in_process`` are then unused).
+        Rows, resuming and the CSV files are the same; only this process writes them.
+        Each worker must run in this project's environment (``scripts/env.sh``), and
+        for 'ros' see :func:`run_ros_cell` (``out_dir`` on a shared file system).
 
     Returns
     -------
@@ -396,7 +409,10 @@ def run_sweep(grid: Grid, out_dir: str, backend: str = 'reference',
         bar.draw()
         jobs = [(c, (run_cell, c.key, c.overrides, _run_dir(out_dir, backend, c)))
                 for c in todo]
-        if in_process:
+        if dask is not None:
+            if jobs:
+                _run_dask(jobs, dask, record, stream if progress else None)
+        elif in_process:
             for cell, args in jobs:
                 record(cell, _attempt(*args))
         elif jobs:
@@ -463,6 +479,61 @@ def _run_pool(jobs, workers: int, record: Callable, stop: int):
         _stop_workers(pool, stop)
         raise
     pool.shutdown(wait=True)
+
+
+def dask_client(address: str, timeout_s: float = 30.0):
+    """A ``distributed.Client`` of the scheduler at ``address`` (or a scheduler file).
+
+    Raises
+    ------
+    ValueError
+        When no scheduler answers there within ``timeout_s`` (the message says where).
+    """
+    try:
+        from distributed import Client
+    except ImportError as exc:   # pragma: no cover - a dependency of the project
+        raise ValueError(f'--dask needs the distributed package ({exc})') from None
+    kwargs = ({'scheduler_file': address} if os.path.isfile(address)
+              else {'address': address})
+    try:
+        return Client(timeout=timeout_s, **kwargs)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ValueError(f'--dask {address}: no Dask scheduler answers there '
+                         f'({type(exc).__name__}: {exc})') from None
+
+
+def _run_dask(jobs, address: str, record: Callable, stream=None):
+    """Run ``jobs`` as tasks of the Dask cluster at ``address``; record each as it ends.
+
+    One task per cell (``_attempt``, which never raises); a task lost with its worker
+    comes back as that cell's failure.  On Ctrl-C the cells not yet finished are
+    cancelled; the finished ones are already in the CSV.
+    """
+    from distributed import as_completed
+    client = dask_client(address)
+    try:
+        workers = client.scheduler_info().get('workers', {})
+        if stream is not None:
+            stream.write(f'sweep: Dask scheduler {client.scheduler.address}, '
+                         f'{len(workers)} workers\n')
+        # pure=False: a cell retried after a failure must run again, not be looked up.
+        pending = {client.submit(_attempt, *args, key=f'sweep-{cell.key}-{time.time_ns()}',
+                                 pure=False, retries=0): cell for cell, args in jobs}
+        try:
+            for future in as_completed(pending):
+                cell = pending[future]
+                try:
+                    outcome = future.result()
+                except Exception as exc:   # the worker died, or the task was lost
+                    outcome = {'key': cell.key, 'ok': False,
+                               'error': f'{type(exc).__name__}: {exc}',
+                               'traceback': traceback.format_exc()}
+                record(cell, outcome)
+        except BaseException:
+            client.cancel(list(pending))
+            raise
+    finally:
+        client.close()
 
 
 def _check_grid_file(out_dir: str, grid: Grid, backend: str, cells: List[Cell]):
@@ -762,6 +833,10 @@ def build_parser() -> argparse.ArgumentParser:
                         'through the ROS system, recorded (default: reference)')
     p.add_argument('--workers', type=int,
                    help='parallel processes (default: cores; 1 for --backend ros)')
+    p.add_argument('--dask', metavar='SCHEDULER_ADDRESS',
+                   help='run the cells on a Dask distributed cluster: the scheduler '
+                        "address (tcp://host:8786) or its --scheduler-file (default: "
+                        'the local pool of --workers processes)')
     p.add_argument('--out', required=True, help='sweep folder (created; reused to resume)')
     p.add_argument('--by', default=','.join(GROUP_BY),
                    help=f'columns grouping the summary table (default: {",".join(GROUP_BY)})')
@@ -809,11 +884,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f'wasser sweep: {exc}', file=sys.stderr)
         return 2
     n_cells = len(grid.cells())
-    print(f'sweep: {n_cells} cells, backend {args.backend}; output in {args.out}',
-          file=sys.stderr)
+    where = f'Dask cluster {args.dask}' if args.dask else 'local pool'
+    print(f'sweep: {n_cells} cells, backend {args.backend}, on the {where}; output in '
+          f'{args.out}', file=sys.stderr)
     try:
         rows = run_sweep(grid, args.out, backend=args.backend, workers=args.workers,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, dask=args.dask)
     except ValueError as exc:
         print(f'wasser sweep: {exc}', file=sys.stderr)
         return 2
