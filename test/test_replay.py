@@ -213,7 +213,9 @@ def test_replay_plan_topics_qos_and_timing(run_bag):
     assert (scenario.reliable, scenario.transient_local, scenario.count) == (True, True, 1)
     belief = next(t for t in every if t.name == '/robot_0/belief')
     assert (belief.msgtype, belief.reliable, belief.transient_local, belief.count) == (
-        'wasser_msgs/msg/Belief', True, False, STEPS)
+        'wasser_msgs/msg/Belief', True, True, STEPS)   # the agents' belief is latched
+    truth = next(t for t in every if t.name == '/robot_0/ground_truth')
+    assert (truth.reliable, truth.transient_local, truth.count) == (True, False, STEPS + 1)
     some = select_topics(connections, [r'/robot_\d/belief', '/clock'])
     assert [t.name for t in some] == ['/clock'] + [f'/robot_{i}/belief' for i in range(3)]
     assert [t.name for t in select_topics(connections, ['/rosout'], exclude='')] == ['/rosout']

@@ -31,7 +31,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, FixRejected, NeighborBelief
@@ -140,6 +140,22 @@ def _state_qos(depth: int = 50) -> QoSProfile:
                       history=QoSHistoryPolicy.KEEP_LAST)
 
 
+def _record_qos(depth: int = 50) -> QoSProfile:
+    """QoS of the belief and safety status: reliable and transient local.
+
+    DDS matches a publisher and a subscription on each side separately: the recorder
+    can see the agent's publisher (and the simulator start step 0) before the agent's
+    publisher has seen the recorder, and a volatile sample published in between is
+    never sent to it.  Transient local keeps the last ``depth`` samples and delivers
+    them once matched, so the bag has every step from 0 on.  Volatile subscribers
+    (teammates, visualisers) match it too and get no history.  ``cmd_vel`` stays
+    volatile: a robot base that connects late must not act on a stale command.
+    """
+    return QoSProfile(depth=depth, reliability=QoSReliabilityPolicy.RELIABLE,
+                      history=QoSHistoryPolicy.KEEP_LAST,
+                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+
+
 def _cov2(flat6x6, i0=0):
     c = np.asarray(flat6x6, float).reshape(6, 6)
     return c[i0:i0 + 2, i0:i0 + 2]
@@ -188,9 +204,9 @@ class AgentNode(Node):
         self.core = AgentCore(self.robot_id, self.config)
 
         qos = _state_qos()
-        self.pub_belief = self.create_publisher(Belief, 'belief', qos)
+        self.pub_belief = self.create_publisher(Belief, 'belief', _record_qos())
         self.pub_cmd = self.create_publisher(Twist, 'cmd_vel', qos)
-        self.pub_status = self.create_publisher(SafetyStatus, 'safety_status', qos)
+        self.pub_status = self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
         self.create_subscription(PoseWithCovarianceStamped, 'fix', self._on_fix, qos)
         self.create_subscription(Detections, 'detections', self._on_detections, qos)
         for j in range(self.config.n_robots):

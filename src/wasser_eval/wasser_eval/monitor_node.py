@@ -33,7 +33,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.logging import get_logger
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
@@ -85,6 +85,11 @@ class Monitor(Node):
         qos = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self._qos = qos
+        # The agents offer their belief and status transient local: a sample published
+        # before the agent's publisher has matched this subscription still arrives.
+        latched = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                             history=HistoryPolicy.KEEP_LAST,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(String, '/wasser/events', self._on_event, qos)
         self._from_agents = []   # subscriptions to what the agents publish
         for i in range(n):
@@ -92,9 +97,9 @@ class Monitor(Node):
             sub = self.create_subscription
             sub(Odometry, f'{ns}/ground_truth', lambda m, i=i: self._on_truth(i, m), qos)
             self._from_agents += [
-                sub(Belief, f'{ns}/belief', lambda m, i=i: self._on_belief(i, m), qos),
+                sub(Belief, f'{ns}/belief', lambda m, i=i: self._on_belief(i, m), latched),
                 sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m),
-                    qos)]
+                    latched)]
             sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
             sub(Detections, f'{ns}/detections', lambda m: None, qos)
             sub(Twist, f'{ns}/cmd_vel', lambda m: None, qos)

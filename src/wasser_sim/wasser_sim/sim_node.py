@@ -134,7 +134,9 @@ class SimulatorNode(Node):
         return {(e.node_namespace, e.node_name) for e in infos}
 
     def _team_connected(self) -> bool:
-        """Every agent and the recorder are matched on every topic of the run, by name.
+        """Every agent and the recorder are on every topic of the run, by name, and the
+        simulator's publishers have matched them (the agents' belief and status are
+        transient local, so their own step-0 samples reach a late match).
 
         Counting subscribers is not enough: a visualiser listening to a topic would
         stand in for a missing recorder, and the bag would lack the first steps.
@@ -143,19 +145,28 @@ class SimulatorNode(Node):
 
         def agent(j):
             return (f'/robot_{j}', 'agent')
-        if rec and not rec <= self._endpoints('/clock'):
+
+        def reached(publisher, topic, wanted) -> bool:
+            # In the graph by name, and matched on this publisher's side: DDS matches
+            # each side on its own, and a subscription seen in the graph may not yet be
+            # one this publisher sends to (a step-0 sample would then be lost to it).
+            return (wanted <= self._endpoints(topic)
+                    and publisher.get_subscription_count() >= len(wanted))
+        if rec and not reached(self.pub_clock, '/clock', rec):
             return False
         for i in range(self.n):
             ns = f'/robot_{i}'
-            for topic in ('fix', 'detections'):
-                if not {agent(i)} | rec <= self._endpoints(f'{ns}/{topic}'):
+            for topic, pub in (('fix', self.pub_fix[i]), ('detections', self.pub_det[i]),
+                               ('ground_truth', self.pub_gt[i])):
+                wanted = rec if topic == 'ground_truth' else {agent(i)} | rec
+                if not reached(pub, f'{ns}/{topic}', wanted):
                     return False
             mates = {agent(j) for j in range(self.n) if j != i}
             if not mates | rec <= self._endpoints(f'{ns}/belief'):
                 return False
             if agent(i) not in self._endpoints(f'{ns}/safety_status', publishers=True):
                 return False
-            for topic in ('ground_truth', 'safety_status', 'cmd_vel'):
+            for topic in ('safety_status', 'cmd_vel'):
                 if not rec <= self._endpoints(f'{ns}/{topic}'):
                     return False
         return True
