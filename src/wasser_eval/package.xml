@@ -18,6 +18,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-rosbags</exec_depend>
+  <!-- PyPI only (requirements.txt): foxglove-sdk serves the team to the Foxglove app -->
+  <exec_depend>python3-foxglove-sdk-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

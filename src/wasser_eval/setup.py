@@ -25,6 +25,7 @@ setup(
             'recorder = wasser_eval.recorder_node:main',
             'replay = wasser_eval.replay_node:main',
             'viz = wasser_eval.viz_node:main',
+            'foxglove = wasser_eval.foxglove_node:main',
         ],
     },
 )

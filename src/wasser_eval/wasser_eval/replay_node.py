@@ -27,6 +27,10 @@ Node ``replay``.  The recorded CDR bytes are published as they are (rclpy publis
 * End: waits (at most ``ack_timeout``) until reliable subscribers acknowledged every
   message, and exits 0; 1 when the bag cannot be read (a message, no traceback), 130
   when interrupted.
+* ``foxglove_port`` (``--foxglove [PORT]``): also serves the team to the Foxglove app
+  over its WebSocket protocol (:class:`wasser_eval.foxglove_server.TeamServer`), drawn
+  from the replayed robots' topics at their recorded simulation time; the replay then
+  starts as soon as a Foxglove client subscribes (or after ``wait_timeout``).
 * ``recover``: first completes a bag whose recorder was killed
   (:func:`wasser_eval.bag.recover_bag`; it rewrites the bag in place).
 """
@@ -63,6 +67,8 @@ DEFAULT_EXCLUDE = '/rosout|/parameter_events'
 DEPTH = 1000
 #: Longest single wait between two messages, so that a shutdown is seen quickly [s].
 _SLICE_S = 0.1
+#: The robots' topics that the Foxglove server draws from.
+_ROBOT_TOPIC = re.compile(r'/robot_(\d+)/(ground_truth|belief|detections|safety_status)')
 
 
 # ------------------------------------------------------------------ the plan (no ROS)
@@ -184,6 +190,11 @@ class Replayer(Node):
             description='start anyway after waiting this long for subscribers [s]',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)],
             read_only=True)).value
+        self.foxglove_port = p('foxglove_port', -1, ParameterDescriptor(
+            description='also serve the team to the Foxglove app on this WebSocket port '
+                        '(0: any free one; -1: do not serve)',
+            integer_range=[IntegerRange(from_value=-1, to_value=65535, step=1)],
+            read_only=True)).value
         self.ack_timeout = p('ack_timeout', 5.0, ParameterDescriptor(
             description='at the end, wait this long for reliable deliveries [s]',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)],
@@ -230,9 +241,47 @@ class Replayer(Node):
             raise BagError(f'{self.bag}: no topic to replay (topics {patterns or "all"}, '
                            f'exclude {self.exclude!r})')
         self.total = sum(t.count for t in self.topics)
+        self.fox = None
+        if self.foxglove_port >= 0:
+            self._start_foxglove()
         self.get_logger().info(
             f'replaying {self.total} messages on {len(self.topics)} topics from '
             f'{self.bag} at {self.rate:g}x{" in a loop" if self.loop else ""}')
+
+    def _start_foxglove(self):
+        from wasser_eval.foxglove_server import TeamServer
+        from wasser_eval.markers import MarkerSettings
+        scenario = read_bag(self.bag, topic_regex='(?!)').scenario or {}
+        self.fox = TeamServer(port=self.foxglove_port)
+        self.fox_settings = MarkerSettings.from_scenario(scenario)
+        self.fox_frame = str(scenario.get('frame', 'map'))
+        self.fox_range = float(scenario.get('sensing_range', 1.2))
+        self.fox_n = int(scenario.get('n_robots', 0))
+        self.get_logger().info(f'serving {self.fox_n} robots to Foxglove on '
+                               f'ws://127.0.0.1:{self.fox.port} (subprotocol '
+                               'foxglove.sdk.v1); the replay starts when a client watches')
+
+    def _serve(self, reader, connection, rawdata, state, gate):
+        """Feed one replayed message to the Foxglove server (robots' inputs only)."""
+        found = _ROBOT_TOPIC.fullmatch(connection.topic)
+        if found is None:
+            return
+        from wasser_eval import foxglove_scene as fs
+        msg = reader.deserialize(rawdata, connection.msgtype)
+        kind = found.group(2)
+        if kind == 'ground_truth':
+            i = int(found.group(1))
+            fs.on_truth(state, i, msg)
+            t_ns = fs.stamp_of(msg)
+            if gate.truth(i, t_ns):
+                self.fox.publish(self.fox_settings, state, t_ns, self.fox_frame,
+                                 self.fox_range)
+        elif kind == 'belief':
+            fs.on_belief(state, msg)
+        elif kind == 'detections':
+            fs.on_detections(state, msg)
+        else:
+            fs.on_safety(state, msg)
 
     # ------------------------------------------------------------------ phases
 
@@ -244,7 +293,10 @@ class Replayer(Node):
         while rclpy.ok():
             missing = [t for t, pub in self.publishers_by_topic.items()
                        if pub.get_subscription_count() < need]
-            if not missing:
+            if self.fox is not None and self.fox.watched():
+                self.get_logger().info('a Foxglove client watches; starting')
+                return True
+            if not missing and (self.fox is None or self.wait_for_subscribers == 0):
                 self.get_logger().info(f'every topic has {need} subscribers after '
                                        f'{time.monotonic() - t0:.1f} s; starting')
                 return True
@@ -267,6 +319,9 @@ class Replayer(Node):
                 conns = [c for c in reader.connections if c.topic in connections_wanted]
                 start = time.monotonic()
                 first: Optional[int] = None
+                if self.fox is not None:
+                    from wasser_eval import foxglove_scene as fs
+                    state, gate = fs.TeamState(), fs.StepGate(self.fox_n)
                 for connection, log_time, rawdata in reader.messages(connections=conns):
                     if first is None:
                         first = log_time
@@ -281,6 +336,8 @@ class Replayer(Node):
                     self.max_lateness = max(self.max_lateness, time.monotonic() - due)
                     self.publishers_by_topic[connection.topic].publish(bytes(rawdata))
                     published += 1
+                    if self.fox is not None:
+                        self._serve(reader, connection, rawdata, state, gate)
             if not self.loop or first is None:
                 break
         return published
@@ -319,13 +376,17 @@ def _parse_cli(argv: Sequence[str]) -> List[Parameter]:
                         help=f"topics not replayed (default '{DEFAULT_EXCLUDE}')")
     parser.add_argument('--recover', action='store_true', default=None,
                         help='first complete a bag whose recorder was killed')
+    parser.add_argument('--foxglove', type=int, nargs='?', const=8765, metavar='PORT',
+                        help='also serve the team to the Foxglove app on ws://localhost:PORT '
+                             '(PORT default 8765, 0: any free one); the replay starts '
+                             'when a client watches, or after --wait-timeout')
     parser.add_argument('--wait-timeout', type=float, metavar='S',
                         help='longest wait for subscribers before the start [s] '
                              '(default 5.0)')
     args = parser.parse_args(argv)
     given = {'bag': args.bag, 'rate': args.rate, 'loop': args.loop, 'topics': args.topics,
              'exclude': args.exclude, 'recover': args.recover,
-             'wait_timeout': args.wait_timeout}
+             'wait_timeout': args.wait_timeout, 'foxglove_port': args.foxglove}
     return [Parameter(name, value=value) for name, value in given.items()
             if value is not None]
 
@@ -367,6 +428,8 @@ def main(argv: Optional[Sequence[str]] = None):
         status = 130
     finally:
         if node is not None:
+            if node.fox is not None:
+                node.fox.close()
             node.destroy_node()
         rclpy.try_shutdown()
     sys.exit(status)

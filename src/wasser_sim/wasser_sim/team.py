@@ -134,7 +134,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
              command_timeout: float = 5.0, timeout_s: Optional[float] = None,
              grace_s: float = 5.0, tolerate_agent_faults: bool = False,
              agent_params: Optional[dict] = None,
-             agents_per_process: Optional[int] = None, monitor: bool = False) -> RunResult:
+             agents_per_process: Optional[int] = None, monitor: bool = False,
+             viz: bool = True, foxglove_port: Optional[int] = None) -> RunResult:
     """Run ``scenario`` through the ROS system and return where the bag is.
 
     With ``tolerate_agent_faults`` an agent that dies is reported in
@@ -153,6 +154,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     summary in ``RunResult.monitor`` for the verdict. The run folder's ``run.json``
     (:mod:`wasser_sim.run_registry`) says where the run's processes are while it lives.
     In real-time mode a window of 100 steps below 95 % of 1/dt is warned about.
+    ``viz`` starts the marker node with the recorder (``wasser run`` draws the markers
+    into the bag after the run instead, from step 0); ``foxglove_port`` starts
+    :mod:`wasser_eval.foxglove_node`, which serves the run to the Foxglove app there.
 
     Raises
     ------
@@ -183,8 +187,13 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 group.python('recorder', 'wasser_eval.recorder_node', '--params-file',
                              _params_file(out_dir, 'recorder', output=bag_dir,
                                           scenario_yaml=scenario_yaml))
-                # Markers for Foxglove/RViz users who open the bag.
-                group.python('viz', 'wasser_eval.viz_node', '-p',
+                if viz:
+                    # Markers for Foxglove/RViz users who open the bag.
+                    group.python('viz', 'wasser_eval.viz_node', '-p',
+                                 f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
+            if foxglove_port is not None:
+                group.python('foxglove', 'wasser_eval.foxglove_node', '-p',
+                             f'port:={int(foxglove_port)}', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
             if monitor_file:
                 start_monitor(group, out_dir, scenario_yaml, monitor_file)

@@ -1,0 +1,78 @@
+"""Serve the team to the Foxglove app over its WebSocket protocol, with the Foxglove SDK.
+
+No rclpy: :class:`TeamServer` takes a :class:`wasser_eval.foxglove_scene.TeamState` and
+a step's simulation time, and logs the scene, the frame transforms, the time series and
+the safety table (:mod:`wasser_eval.foxglove_scene`) on JSON channels of a
+``foxglove.start_server`` WebSocket server (subprotocol ``foxglove.sdk.v1``).  The
+server advertises the ``Time`` capability and broadcasts each step's simulation time,
+so the app's clock is the run's.  A step is only drawn when some client subscribes to a
+channel, so an unwatched server costs next to nothing.
+"""
+from typing import Optional
+
+import foxglove
+from foxglove.websocket import Capability
+
+from wasser_eval.foxglove_scene import (SCHEMAS, TOPIC_SAFETY, TOPIC_SCENE, TOPIC_TEAM,
+                                        TOPIC_TRANSFORMS, TeamState, frame_transforms,
+                                        scene_update, team_safety, team_series)
+from wasser_eval.markers import MarkerSettings
+
+#: Default port of ``--foxglove`` (Foxglove's own default).
+DEFAULT_PORT = 8765
+
+
+class TeamServer:
+    """A Foxglove WebSocket server with the team's four channels.
+
+    Parameters
+    ----------
+    port : int
+        TCP port; 0 picks a free one (see :attr:`port`).
+    host : str
+        Address to listen on: ``127.0.0.1`` (this machine only) or ``0.0.0.0`` (any).
+    name : str
+        Server name the app shows.
+    """
+
+    def __init__(self, port: int = DEFAULT_PORT, host: str = '127.0.0.1',
+                 name: str = 'wasser'):
+        self._context = foxglove.Context()
+        self.server = foxglove.start_server(name=name, host=host, port=port,
+                                            capabilities=[Capability.Time],
+                                            context=self._context)
+        self.channels = {topic: foxglove.Channel(topic, schema=schema, context=self._context)
+                         for topic, schema in SCHEMAS.items()}
+        self.published = 0
+
+    @property
+    def port(self) -> int:
+        """The port the server listens on."""
+        return self.server.port
+
+    def watched(self) -> bool:
+        """Whether any client subscribes to a channel."""
+        return any(channel.has_sinks() for channel in self.channels.values())
+
+    def publish(self, settings: MarkerSettings, state: TeamState, t_ns: int,
+                frame: str = 'map', sensing_range: Optional[float] = None) -> bool:
+        """Broadcast ``t_ns`` as the time and log the step; False when nobody watches."""
+        self.server.broadcast_time(int(t_ns))
+        if not self.watched():
+            return False
+        payloads = {
+            TOPIC_SCENE: lambda: scene_update(settings, state, t_ns, frame),
+            TOPIC_TRANSFORMS: lambda: frame_transforms(state, t_ns, frame),
+            TOPIC_TEAM: lambda: team_series(state, t_ns, sensing_range or 1.2),
+            TOPIC_SAFETY: lambda: team_safety(state, t_ns),
+        }
+        for topic, make in payloads.items():
+            channel = self.channels[topic]
+            if channel.has_sinks():
+                channel.log(make(), log_time=int(t_ns))
+        self.published += 1
+        return True
+
+    def close(self):
+        """Stop the server (clients see it close)."""
+        self.server.stop()

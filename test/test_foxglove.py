@@ -1,0 +1,252 @@
+"""Foxglove: a live run served over the Foxglove WebSocket protocol, read by our own client
+(the `websockets` package speaking the protocol, not the SDK's client), and the scene
+drawn into the bag, read back by rosbags and by our readers."""
+import json
+import re
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from rosbags.highlevel import AnyReader
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from wasser_eval.bag import read_bag
+from wasser_eval.foxglove_bag import add_scene, scene_typestore
+from wasser_sim.launch import DomainReservation, ProcessGroup, ros_env
+
+ROOT = Path(__file__).resolve().parents[1]
+N_ROBOTS, STEPS = 3, 300
+SUBPROTOCOL = 'foxglove.sdk.v1'
+CHANNELS = {'/wasser/scene': 'foxglove.SceneUpdate',
+            '/wasser/transforms': 'foxglove.FrameTransforms',
+            '/wasser/team': 'wasser.TeamSeries', '/wasser/safety': 'wasser.TeamSafety'}
+_PORT_RE = re.compile(r'on ws://127\.0\.0\.1:(\d+) ')
+# Binary server opcodes of the protocol.
+MESSAGE_DATA, TIME = 0x01, 0x02
+
+
+class FoxgloveClient:
+    """A minimal client of the Foxglove WebSocket protocol (JSON control, binary data)."""
+
+    def __init__(self, ws):
+        self.ws = ws
+        self.server_info = None
+        self.channels = {}          # topic -> advertised channel
+        self.subscriptions = {}     # subscription id -> topic
+        self.messages = {}          # topic -> [(log time ns, decoded JSON)]
+        self.times = []             # server time broadcasts [ns]
+
+    def receive(self, timeout: float) -> bool:
+        try:
+            frame = self.ws.recv(timeout=timeout)
+        except TimeoutError:
+            return True
+        except ConnectionClosed:
+            return False
+        if isinstance(frame, str):
+            msg = json.loads(frame)
+            if msg['op'] == 'serverInfo':
+                self.server_info = msg
+            elif msg['op'] == 'advertise':
+                for channel in msg['channels']:
+                    self.channels[channel['topic']] = channel
+        elif frame[0] == MESSAGE_DATA:
+            sub_id, log_time = struct.unpack_from('<IQ', frame, 1)
+            topic = self.subscriptions[sub_id]
+            self.messages.setdefault(topic, []).append((log_time, json.loads(frame[13:])))
+        elif frame[0] == TIME:
+            self.times.append(struct.unpack_from('<Q', frame, 1)[0])
+        return True
+
+    def subscribe(self, topics):
+        subs = []
+        for k, topic in enumerate(topics, start=1):
+            self.subscriptions[k] = topic
+            subs.append({'id': k, 'channelId': self.channels[topic]['id']})
+        self.ws.send(json.dumps({'op': 'subscribe', 'subscriptions': subs}))
+
+
+def wait_for_port(log: Path, proc, timeout: float) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if log.exists():
+            found = _PORT_RE.search(log.read_text(errors='replace'))
+            if found:
+                return int(found.group(1))
+        assert proc.poll() is None, 'the run ended before its Foxglove server listened'
+        time.sleep(0.05)
+    pytest.fail(f'no Foxglove server in {log} after {timeout} s')
+
+
+def watch(port: int, proc, timeout: float) -> FoxgloveClient:
+    """Connect, subscribe to every channel, and read until the run ends (or timeout)."""
+    with connect(f'ws://127.0.0.1:{port}', subprotocols=[SUBPROTOCOL], open_timeout=10,
+                 max_size=None) as ws:
+        assert ws.subprotocol == SUBPROTOCOL
+        client = FoxgloveClient(ws)
+        deadline = time.monotonic() + timeout
+        while len(client.channels) < len(CHANNELS) and time.monotonic() < deadline:
+            assert client.receive(1.0), 'the server closed before it advertised its channels'
+        client.subscribe(sorted(CHANNELS))
+        while time.monotonic() < deadline and proc.poll() is None:
+            if not client.receive(0.5):
+                break
+    return client
+
+
+@pytest.fixture(scope='module')
+def live_run(tmp_path_factory):
+    """``wasser run --foxglove 0`` with a client watching it; (run folder, client)."""
+    out = tmp_path_factory.mktemp('foxglove') / 'run'
+    reservation = DomainReservation()
+    group = ProcessGroup(env=ros_env(reservation.domain_id), grace_s=10.0)
+    try:
+        run = group.start('wasser_run', [
+            sys.executable, str(ROOT / 'scripts' / 'wasser'), 'run', '--robots', str(N_ROBOTS),
+            '--steps', str(STEPS), '--seed', '3', '--out', str(out), '--foxglove', '0',
+            '--domain-id', str(reservation.domain_id)], expected_exit=True)
+        port = wait_for_port(out / 'logs' / 'foxglove.log', run.popen, 90)
+        client = watch(port, run.popen, 180)
+        assert run.popen.wait(timeout=120) == 0
+        yield out, client
+    finally:
+        group.stop()
+        reservation.release()
+
+
+def truth_by_stamp(bag_dir):
+    bag = read_bag(bag_dir, r'/robot_\d+/ground_truth')
+    out = {}
+    for i in range(N_ROBOTS):
+        for m in bag.topic_messages(f'/robot_{i}/ground_truth'):
+            s = m.msg.header.stamp
+            out[(i, s.sec * 10**9 + s.nanosec)] = m.msg.pose.pose.position
+    return out
+
+
+@pytest.mark.timeout(400)
+def test_a_live_run_serves_its_channels_with_their_schemas(live_run):
+    _, client = live_run
+    assert client.server_info is not None and 'time' in client.server_info['capabilities']
+    for topic, schema_name in CHANNELS.items():
+        channel = client.channels[topic]
+        assert channel['encoding'] == 'json' and channel['schemaEncoding'] == 'jsonschema'
+        assert channel['schemaName'] == schema_name
+        assert json.loads(channel['schema'])['title'] == schema_name
+
+
+@pytest.mark.timeout(400)
+def test_live_scene_robots_stand_where_the_bag_says(live_run):
+    out, client = live_run
+    truth = truth_by_stamp(out / 'bag')
+    scenes = client.messages.get('/wasser/scene', [])
+    assert len(scenes) >= 20, f'only {len(scenes)} scenes received'
+    dt_ns = round(0.033 * 1e9)
+    for log_time, scene in scenes:
+        robots = {e['id']: e for e in scene['entities'] if e['id'].startswith('robot_')}
+        assert sorted(robots) == [f'robot_{i}' for i in range(N_ROBOTS)]
+        for i in range(N_ROBOTS):
+            entity = robots[f'robot_{i}']
+            t = entity['timestamp']
+            assert t['sec'] * 10**9 + t['nsec'] == log_time and log_time % dt_ns == 0
+            p = entity['cylinders'][0]['pose']['position']
+            position = truth[(i, log_time)]
+            assert (p['x'], p['y']) == (position.x, position.y)
+            assert entity['frame_id'] == 'map'
+    # Sim time drives the server's clock: every broadcast time is a step's stamp.
+    assert client.times and all(t % dt_ns == 0 and t <= STEPS * dt_ns for t in client.times)
+    frames = client.messages['/wasser/transforms'][-1][1]['transforms']
+    assert [f['child_frame_id'] for f in frames] == [f'robot_{i}' for i in range(N_ROBOTS)]
+    series = client.messages['/wasser/team'][-1][1]
+    assert len(series['speeds']) == N_ROBOTS and series['min_pair_distance'] > 0
+    assert series['hcost'] > 0 and series['lambda2'] > 0
+    table = client.messages['/wasser/safety'][-1][1]['robots']
+    assert sorted(r['robot'] for r in table) == list(range(N_ROBOTS))
+
+
+@pytest.mark.timeout(400)
+def test_the_bag_carries_the_scene_tf_and_markers_from_step_0(live_run):
+    out, _ = live_run
+    bag_dir = out / 'bag'
+    truth = truth_by_stamp(bag_dir)
+    stamps = sorted({t for (_, t) in truth})
+    with AnyReader([bag_dir]) as reader:      # rosbags alone, from the stored definitions
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types['/wasser/scene'] == 'foxglove_msgs/msg/SceneUpdate'
+        assert types['/tf'] == 'tf2_msgs/msg/TFMessage'
+        assert types['/wasser/markers'] == 'visualization_msgs/msg/MarkerArray'
+        wanted = [c for c in reader.connections if c.topic in ('/wasser/scene', '/tf',
+                                                               '/wasser/markers')]
+        got = {'/wasser/scene': [], '/tf': [], '/wasser/markers': []}
+        for connection, _, raw in reader.messages(connections=wanted):
+            got[connection.topic].append(reader.deserialize(raw, connection.msgtype))
+    assert len(got['/wasser/scene']) == len(got['/tf']) == len(stamps) == STEPS + 1
+
+    def ns(t):
+        return t.sec * 10**9 + t.nanosec
+    for k, (scene, tf, markers) in enumerate(zip(*got.values())):
+        robots = {e.id: e for e in scene.entities if e.id.startswith('robot_')}
+        for i in range(N_ROBOTS):
+            position = truth[(i, stamps[k])]
+            c = robots[f'robot_{i}'].cylinders[0].pose.position
+            assert (c.x, c.y) == (position.x, position.y)
+            transform = tf.transforms[i]
+            assert ns(transform.header.stamp) == stamps[k]
+            assert transform.header.frame_id == 'map'
+            assert transform.child_frame_id == f'robot_{i}'
+            assert transform.transform.translation.x == position.x
+        drawn = [m for m in markers.markers if m.ns == 'robots']
+        assert len(drawn) == N_ROBOTS, f'marker array {k} has {len(drawn)} robots'
+        assert ns(markers.markers[0].header.stamp) == stamps[k]
+    # Our readers still read the bag, and the run folder stands for it.
+    score = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'wasser'), 'score',
+                            '--json', str(out)], capture_output=True, text=True, timeout=120)
+    assert score.returncode == 0, score.stderr
+    assert json.loads(score.stdout)['steps'] == STEPS
+
+
+def test_drawing_twice_replaces_the_scene(live_run, tmp_path):
+    import shutil
+    out, _ = live_run
+    copy = tmp_path / 'bag'
+    shutil.copytree(out / 'bag', copy)
+    before = read_bag(copy, '(?!)').counts
+    assert add_scene(copy) == STEPS + 1
+    after = read_bag(copy, '(?!)').counts
+    assert after == before
+    assert 'foxglove_msgs/msg/SceneUpdate' in scene_typestore().fielddefs
+
+
+@pytest.mark.timeout(400)
+def test_replay_serves_a_bag_to_foxglove(live_run, tmp_path):
+    out, _ = live_run
+    reservation = DomainReservation()
+    log = tmp_path / 'replay.log'
+    group = ProcessGroup(env=ros_env(reservation.domain_id), grace_s=10.0,
+                         log_dir=str(tmp_path))
+    try:
+        replay = group.start('replay', [
+            sys.executable, str(ROOT / 'scripts' / 'wasser'), 'replay', str(out),
+            '--foxglove', '0', '--wait-timeout', '60',
+            '--topics', r'/robot_\d+/.*', '/wasser/scenario'], expected_exit=True)
+        port = wait_for_port(log, replay.popen, 60)
+        client = watch(port, replay.popen, 120)
+        assert replay.popen.wait(timeout=60) == 0
+    finally:
+        group.stop()
+        reservation.release()
+    truth = truth_by_stamp(out / 'bag')
+    scenes = client.messages.get('/wasser/scene', [])
+    assert len(scenes) >= 20
+    for log_time, scene in scenes:
+        for e in scene['entities']:
+            if e['id'].startswith('robot_'):
+                p = e['cylinders'][0]['pose']['position']
+                position = truth[(int(e['id'][6:]), log_time)]
+                assert (p['x'], p['y']) == (position.x, position.y)
+    dt_ns = round(0.033 * 1e9)
+    assert client.times and all(t % dt_ns == 0 for t in client.times)
