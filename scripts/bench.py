@@ -11,7 +11,9 @@ noisy, shared machine compare as ratios:
    with the speed-ups (c)/(a) and (c)/(b);
 2. the reference runner (whole loop in one process): ms per step;
 3. the ROS system in lockstep: steps/s, real-time factor, CPU and memory per
-   agent process, sampled from /proc;
+   agent process, sampled from /proc; and (section ``foxglove``) the real-time
+   factor at N = 10 with ``--foxglove`` and a client on every channel, as a ratio
+   to runs without it, alternated in the same invocation;
 4. real-time mode: latency from a fix being published to the command computed
    from it arriving, measured by a harness node against real agent processes.
 
@@ -452,6 +454,87 @@ def bench_ros(table: Table, quick: bool, full: bool, ref_ms: dict):
     return out
 
 
+# -- 3b. ROS lockstep with the Foxglove server watched --------------------------------------
+
+_FOXGLOVE_PORT_RE = re.compile(rb'on ws://127\.0\.0\.1:(\d+) ')
+
+
+def _foxglove_watcher(log_path: str, stop: threading.Event, counts: dict):
+    """A Foxglove WebSocket client that subscribes to every channel and drains them."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+    port = None
+    while port is None and not stop.is_set():
+        try:
+            with open(log_path, 'rb') as handle:
+                found = _FOXGLOVE_PORT_RE.search(handle.read())
+            port = int(found.group(1)) if found else None
+        except OSError:
+            pass
+        stop.wait(0.05)
+    if port is None:
+        return
+    with connect(f'ws://127.0.0.1:{port}', subprotocols=['foxglove.sdk.v1'],
+                 max_size=None) as ws:
+        subscribed = False
+        while not stop.is_set():
+            try:
+                frame = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except ConnectionClosed:
+                return
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg['op'] == 'advertise' and not subscribed:
+                    ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
+                        {'id': c['id'], 'channelId': c['id']} for c in msg['channels']]}))
+                    subscribed = True
+            elif frame[0] == 1:
+                counts['messages'] = counts.get('messages', 0) + 1
+
+
+def bench_foxglove(table: Table, quick: bool):
+    """N = 10 lockstep with and without ``--foxglove`` (a client watching every channel)."""
+    from wasser_sim import team
+    n, steps = 10, (200 if quick else 600)
+    pairs = 1 if quick else 2
+    rates = {False: [], True: []}
+    served = 0
+    for _ in range(pairs):
+        for with_server in (False, True):
+            tmp = tempfile.mkdtemp(prefix='wasser-bench-')
+            stop, counts = threading.Event(), {}
+            watcher = threading.Thread(target=_foxglove_watcher, daemon=True, args=(
+                os.path.join(tmp, 'logs', 'foxglove.log'), stop, counts))
+            if with_server:
+                watcher.start()
+            try:
+                team.run_team(scenario_for(n, steps), tmp, record=False, progress=False,
+                              agents_per_process=1, timeout_s=120.0 + 2.0 * steps,
+                              foxglove_port=0 if with_server else None)
+                with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
+                    done = _DONE_RATE_RE.findall(handle.read())
+                rates[with_server].append(float(done[-1][2]))
+            except Exception as exc:  # a failed run is reported, the benchmark goes on
+                table.row(f'Foxglove N = {n}: run failed ({type(exc).__name__})', math.nan, '')
+                print(exc, file=sys.stderr)
+            finally:
+                stop.set()
+                if with_server:
+                    watcher.join(5.0)
+                    served += counts.get('messages', 0)
+                shutil.rmtree(tmp, ignore_errors=True)
+    if not rates[False] or not rates[True]:
+        return
+    base, fox = float(np.median(rates[False])), float(np.median(rates[True]))
+    table.row(f'ROS lockstep N = {n}: real-time factor without a Foxglove server '
+              f'({steps} steps, median of {len(rates[False])})', base * DT, 'x', '1.00')
+    table.row(f'ROS lockstep N = {n}: real-time factor with --foxglove, one client on '
+              f'every channel ({served} messages)', fox * DT, 'x',
+              f'{fox / base:.2f} of without')
+
+
 # -- 4. real-time latency -----------------------------------------------------------------
 
 
@@ -670,7 +753,7 @@ def main():
     parser.add_argument('--full', action='store_true', help='also the ROS system at N = 50')
     parser.add_argument('--profile', action='store_true',
                         help='also print cProfile of run_reference at N = 50, 20 steps')
-    parser.add_argument('--only', default='safety,reference,ros,latency',
+    parser.add_argument('--only', default='safety,reference,ros,foxglove,latency',
                         help='comma-separated sections to run')
     parser.add_argument('--latency-harness', type=int, help=argparse.SUPPRESS)
     parser.add_argument('--duration', type=float, default=5.0, help=argparse.SUPPRESS)
@@ -702,6 +785,10 @@ def main():
     if 'ros' in only:
         table.section('ROS system, lockstep (no recording)', 'ratio')
         bench_ros(table, args.quick, args.full, ref_ms)
+    if 'foxglove' in only:
+        table.section('ROS system, lockstep, with the Foxglove server (wasser run --foxglove)',
+                      'ratio')
+        bench_foxglove(table, args.quick)
     if 'latency' in only:
         from wasser_agent.agent_core import AgentCore, NeighborBelief
         from wasser_sim.scenario import agent_config

@@ -250,3 +250,21 @@ def test_replay_serves_a_bag_to_foxglove(live_run, tmp_path):
                 assert (p['x'], p['y']) == (position.x, position.y)
     dt_ns = round(0.033 * 1e9)
     assert client.times and all(t % dt_ns == 0 for t in client.times)
+
+
+def test_the_layout_is_generated_and_names_served_topics():
+    import importlib.util
+    from wasser_eval.foxglove_scene import SCHEMAS
+    path = ROOT / 'docs' / 'foxglove' / 'make_layout.py'
+    spec = importlib.util.spec_from_file_location('make_layout', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    committed = (ROOT / 'docs' / 'foxglove' / 'wasser.json').read_text()
+    assert committed == module.layout().to_json() + '\n', 'rerun docs/foxglove/make_layout.py'
+    text = json.dumps(json.loads(committed))
+    used = set(re.findall(r'"(/wasser/\w+)', text))
+    assert {'/wasser/scene', '/wasser/team', '/wasser/safety'} <= used
+    assert used <= set(SCHEMAS) | {'/wasser/markers'}
+    for field in re.findall(r'/wasser/team\.(\w+)', text):
+        assert field in SCHEMAS['/wasser/team']['properties'], field
+    assert '"panelType":"ThreeDee"' in committed and '"panelType":"Table"' in committed
