@@ -22,7 +22,7 @@ import signal
 import rclpy
 import yaml
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
@@ -30,7 +30,7 @@ from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_eval import foxglove_scene as fs
-from wasser_eval.foxglove_server import DEFAULT_PORT, TeamServer
+from wasser_eval.foxglove_server import DEFAULT_MAX_RATE, DEFAULT_PORT, TeamServer
 from wasser_eval.markers import MarkerSettings
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
@@ -54,6 +54,10 @@ class FoxgloveNode(Node):
             read_only=True)).value
         self.robot_ns = p('robot_namespace', '/robot_{id}', ParameterDescriptor(
             description='namespace of robot {id} topics', read_only=True)).value
+        max_rate = p('max_rate', DEFAULT_MAX_RATE, ParameterDescriptor(
+            description='most steps drawn per second of wall time [Hz] (0: every step)',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1000.0)],
+            read_only=True)).value
         depth = p('depth', 100, ParameterDescriptor(
             description='subscription queue depth',
             integer_range=[IntegerRange(from_value=1, to_value=10000, step=1)],
@@ -66,7 +70,7 @@ class FoxgloveNode(Node):
         self.state = fs.TeamState()
         self.gate = fs.StepGate(self.n_robots)
         self._subscribed = set()
-        self.server = TeamServer(port=port, host=host)
+        self.server = TeamServer(port=port, host=host, max_rate=max_rate)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(String, '/wasser/scenario', self._on_scenario, latched)

@@ -6,8 +6,11 @@ the safety table (:mod:`wasser_eval.foxglove_scene`) on JSON channels of a
 ``foxglove.start_server`` WebSocket server (subprotocol ``foxglove.sdk.v1``).  The
 server advertises the ``Time`` capability and broadcasts each step's simulation time,
 so the app's clock is the run's.  A step is only drawn when some client subscribes to a
-channel, so an unwatched server costs next to nothing.
+channel, so an unwatched server costs next to nothing, and at most ``max_rate`` steps
+per second of wall time are drawn (a lockstep run goes faster than any eye; the time
+is broadcast for every step), so that watching does not slow the run it shows.
 """
+import time
 from typing import Optional
 
 import foxglove
@@ -20,6 +23,8 @@ from wasser_eval.markers import MarkerSettings
 
 #: Default port of ``--foxglove`` (Foxglove's own default).
 DEFAULT_PORT = 8765
+#: Default most steps drawn per second of wall time [Hz].
+DEFAULT_MAX_RATE = 20.0
 
 
 class TeamServer:
@@ -33,10 +38,14 @@ class TeamServer:
         Address to listen on: ``127.0.0.1`` (this machine only) or ``0.0.0.0`` (any).
     name : str
         Server name the app shows.
+    max_rate : float
+        Most steps drawn per second of wall time [Hz]; 0: every step.
     """
 
     def __init__(self, port: int = DEFAULT_PORT, host: str = '127.0.0.1',
-                 name: str = 'wasser'):
+                 name: str = 'wasser', max_rate: float = DEFAULT_MAX_RATE):
+        self.min_period = 1.0 / max_rate if max_rate > 0 else 0.0
+        self._last_drawn = -float('inf')
         self._context = foxglove.Context()
         self.server = foxglove.start_server(name=name, host=host, port=port,
                                             capabilities=[Capability.Time],
@@ -56,10 +65,13 @@ class TeamServer:
 
     def publish(self, settings: MarkerSettings, state: TeamState, t_ns: int,
                 frame: str = 'map', sensing_range: Optional[float] = None) -> bool:
-        """Broadcast ``t_ns`` as the time and log the step; False when nobody watches."""
+        """Broadcast ``t_ns`` as the time and log the step; False when it is not drawn
+        (nobody watches, or the last step was drawn less than ``1 / max_rate`` ago)."""
         self.server.broadcast_time(int(t_ns))
-        if not self.watched():
+        now = time.monotonic()
+        if now - self._last_drawn < self.min_period or not self.watched():
             return False
+        self._last_drawn = now
         payloads = {
             TOPIC_SCENE: lambda: scene_update(settings, state, t_ns, frame),
             TOPIC_TRANSFORMS: lambda: frame_transforms(state, t_ns, frame),
