@@ -27,30 +27,57 @@ DOC = ROOT / 'docs' / 'robustness.md'
 BEGIN, END = '<!-- core-v2 -->', '<!-- /core-v2 -->'
 OBSTACLES = '[[0.0, 0.3, 0.15], [0.6, -0.2, 0.12]]'
 BIG = 'arena=[-3.2, 3.2, -2.0, 2.0]'
-#: (folder, wasser sweep arguments). N = 50 and 100 formations use a 1.75 m circle, the
-#: largest the (-3.2, 3.2, -2, 2) arena holds (a circle with neighbours 2 d_eff apart
-#: would need a radius of about 3 m at N = 50).
-SWEEPS = (
-    ('n10', '--tasks rendezvous,formation --noise 0.05,0.15 --robots 10 --seeds 0-19 '
-            '--steps 900'),
-    ('n10_target', f'--tasks target --noise 0.05,0.15 --robots 10 --seeds 0-19 --steps 900 '
-                   f'--set "obstacles={OBSTACLES}"'),
-    ('n50', f'--tasks rendezvous --noise 0.05,0.1 --robots 50 --seeds 0-4 --steps 1800 '
-            f'--set "{BIG}"'),
-    ('n50_target', f'--tasks target --noise 0.05 --robots 50 --seeds 0-4 --steps 1200 '
-                   f'--set "{BIG}"'),
-    ('n50_formation', f'--tasks formation --noise 0.05 --robots 50 --seeds 0-4 '
-                      f'--steps 2400 --set "{BIG}" --set formation_radius=1.75'),
-    ('n100', f'--tasks rendezvous,target --noise 0.05 --robots 100 --seeds 0-2 --steps 1800 '
-             f'--set "{BIG}"'),
-    ('n100_formation', f'--tasks formation --noise 0.05 --robots 100 --seeds 0-2 --steps 2400 '
-                       f'--set "{BIG}" --set formation_radius=1.75'),
-)
+#: Neighbours on a formation's circle are at least this far apart [m]: twice the
+#: spacing the filter enforces once the beliefs have settled (0.192 m at noise 0.05,
+#: 0.200 m at 0.15, N = 10 runs), the issue's "2 d_eff".
+FORMATION_CHORD = 0.4
+#: Room beyond the formation's circle on every side of its square arena [m].
+FORMATION_PAD = 0.7
 
 
-def run(workers: int) -> None:
+def formation_settings(n: int) -> str:
+    """``--set`` arguments of an N-robot pinned formation: the circle of chord
+    FORMATION_CHORD about (0, 0), in a square arena that holds it.
+
+    At N = 50 that circle (3.19 m) does not fit the (-3.2, 3.2, -2, 2) arena of the
+    other tasks, so formations get their own arena.
+    """
+    radius = FORMATION_CHORD / (2.0 * math.sin(math.pi / n))
+    a = round(radius + FORMATION_PAD, 2)
+    return (f'--set formation_radius={radius:.4f} --set "formation_centre=[0.0, 0.0]" '
+            f'--set "arena=[{-a}, {a}, {-a}, {a}]"')
+
+
+def sweeps(seeds_50: str, seeds_100: str) -> tuple:
+    """(folder, wasser sweep arguments) of every acceptance cell.
+
+    The issue asks for noise 0.05 and 0.15, with 0.1 where the team does not fit the
+    arena at 0.15 (N = 100 in the (-3.2, 3.2, -2, 2) arena holds at most 84 robots at
+    the Assumption 2 spacing of noise 0.15).
+    """
+    return (
+        ('n10', '--tasks rendezvous,formation --noise 0.05,0.15 --robots 10 --seeds 0-19 '
+                '--steps 900'),
+        ('n10_target', f'--tasks target --noise 0.05,0.15 --robots 10 --seeds 0-19 '
+                       f'--steps 900 --set "obstacles={OBSTACLES}"'),
+        ('n50', f'--tasks rendezvous,target --noise 0.05,0.15 --robots 50 --seeds {seeds_50} '
+                f'--steps 1200 --set "{BIG}"'),
+        ('n50_formation', f'--tasks formation --noise 0.05,0.15 --robots 50 '
+                          f'--seeds {seeds_50} --steps 1500 {formation_settings(50)}'),
+        ('n100', f'--tasks rendezvous,target --noise 0.05,0.1 --robots 100 '
+                 f'--seeds {seeds_100} --steps 1500 --set "{BIG}"'),
+        ('n100_formation', f'--tasks formation --noise 0.05,0.1 --robots 100 '
+                           f'--seeds {seeds_100} --steps 2400 {formation_settings(100)}'),
+    )
+
+
+#: The issue's seeds: 20 per cell, 10 at N = 100.
+SWEEPS = sweeps('0-19', '0-9')
+
+
+def run(workers: int, cells: tuple) -> None:
     import shlex
-    for folder, args in SWEEPS:
+    for folder, args in cells:
         cmd = ([str(ROOT / 'scripts' / 'wasser'), 'sweep', '--backend', 'reference',
                 '--workers', str(workers), '--out', str(OUT / folder)] + shlex.split(args))
         print('core_report:', ' '.join(cmd[1:]), file=sys.stderr)
@@ -67,7 +94,7 @@ def table() -> list:
              'max share < enforced | converged | one component | recovery (mean / max) | '
              'time to target [s] |',
              '|---|---|---|---|---|---|---|---|---|---|---|']
-    for folder, _ in SWEEPS:
+    for folder in dict.fromkeys(f for f, _ in SWEEPS):
         path = OUT / folder / 'sweep.csv'
         if not path.exists():
             continue
@@ -101,7 +128,11 @@ def write(lines: list) -> None:
                'results in `runs/core/`). Reference runner, default law (`spacing`), '
                'Wasserstein controller, EKF beliefs; N = 10 in the default arena (the target '
                'among the default obstacles), N = 50 and 100 in (-3.2, 3.2, -2, 2) (target in '
-               'the open arena; formations on a 1.75 m circle). "share < d_th": fraction of '
+               'the open arena). Formations at N = 50 and 100 are pinned at (0, 0) on the '
+               f'circle whose neighbours are {FORMATION_CHORD} m (twice the enforced spacing) '
+               'apart, 3.19 m and 6.37 m, in a square arena reaching '
+               f'{FORMATION_PAD} m beyond it (the circle does not fit the other arena). '
+               '"share < d_th": fraction of '
                'neighbouring pair-steps with a true distance below 0.15 m (eps = 0.05); '
                '"enforced": below d_th plus the derived buffer. Recovery: robot-steps on '
                'which a barrier was negative (docs/safety.md).', ''] + lines + ['', END]
@@ -120,9 +151,23 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--run', action='store_true', help='run or resume the sweeps first')
     parser.add_argument('--workers', type=int, default=2)
+    parser.add_argument('--seeds-50', default='0-19', metavar='SEEDS',
+                        help='seeds of the N = 50 cells (default: 0-19, the issue\'s 20)')
+    parser.add_argument('--seeds-100', default='0-9', metavar='SEEDS',
+                        help='seeds of the N = 100 cells (default: 0-9, the issue\'s 10)')
+    parser.add_argument('--only', metavar='FOLDER[,FOLDER]',
+                        help='run only these sweeps, e.g. n10,n10_target')
     args = parser.parse_args()
     if args.run:
-        run(args.workers)
+        cells = sweeps(args.seeds_50, args.seeds_100)
+        if args.only:
+            wanted = set(args.only.split(','))
+            unknown = wanted - {f for f, _ in cells}
+            if unknown:
+                parser.error(f'--only: unknown sweep(s) {sorted(unknown)}; '
+                             f'known: {[f for f, _ in cells]}')
+            cells = tuple(c for c in cells if c[0] in wanted)
+        run(args.workers, cells)
     write(table())
 
 

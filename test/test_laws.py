@@ -7,9 +7,9 @@ import scipy.linalg
 
 from wasser_agent.gaussian import w2
 from wasser_agent.packing import hex_packing_radius
-from wasser_agent.laws import (CONTROLLERS, TASKS, LawGains, circle_distances,
-                               circle_positions, guarded_weights, nominal_control,
-                               target_attraction)
+from wasser_agent.laws import (CONTROLLERS, TASKS, LawGains, assign_circle_slots,
+                               circle_distances, circle_positions, guarded_weights,
+                               nominal_control, target_attraction)
 
 #: The paper's laws as written (the default 'spacing' law is tested below).
 PAPER = LawGains(law='paper')
@@ -276,6 +276,13 @@ def loop_spacing(controller, task, mi, Ci, mj, Cj, spacing, slots, target, g):
         elif D > spacing[k]:
             u -= (D - spacing[k]) * diff / e
     u *= g.k_spacing
+    if task == 'formation' and target is not None:
+        # eq. (S3'): the pinned formation; each term capped on its own.
+        cap = g.target_cohesion * g.v_max
+        u = u if math.hypot(*u) <= cap else u * cap / math.hypot(*u)
+        pin = g.k_target * (target - (mi - slots[0]))
+        n = math.hypot(*pin)
+        u = u + (pin if n <= g.v_max else pin * g.v_max / n)
     if task in ('rendezvous', 'target'):
         cap = g.v_max * (g.target_cohesion if task in ('target', 'rendezvous') else 1.0)
         u = u if math.hypot(*u) <= cap else u * cap / math.hypot(*u)
@@ -308,6 +315,8 @@ def test_spacing_law_against_loop(controller, task):
         off = rng.uniform(0.01, 0.3)
         slots = (mi + rng.uniform(-off, off, 2), mj + rng.uniform(-off, off, (K, 2)))
         target = rng.uniform(-1.0, 1.0, 2)
+        if task == 'formation' and _ % 2:
+            target = None           # a free formation: consensus only
         res = nominal_control(controller, task, mi, Ci, mj, Cj, gains=SPACING, d_th=0.05,
                               target=target, spacing=spacing, slots=slots)
         ref = loop_spacing(controller, task, mi, Ci, mj, Cj, spacing, slots, target, SPACING)
@@ -445,3 +454,73 @@ def test_spacing_formation_reaches_the_shape_over_a_chain():
         m = m + 0.02 * u
     err = (m - m.mean(0)) - (slots - slots.mean(0))
     assert np.abs(err).max() < 1e-6
+
+
+def test_jammed_outlier_rolls_toward_the_emptier_side():
+    """Eq. (S2): with more of the team on one side of its pull, a jammed outlier rolls
+    the other way (two outliers side by side roll apart, not into each other)."""
+    s = 0.2
+    mi = np.array([-0.4, 0.0])
+    touch = mi + s * np.array([[np.cos(0.5), np.sin(0.5)], [np.cos(-0.5), np.sin(-0.5)]])
+    core = np.array([[0.3, 0.0], [0.4, 0.2], [0.4, -0.2], [0.6, 0.0]])
+    for side in (1.0, -1.0):
+        beside = mi + np.array([0.05, side * 0.3])     # another outlier on that side
+        mj = np.vstack([touch, core, beside])
+        res = nominal_control('distance', 'rendezvous', mi, None, mj, None, gains=SPACING,
+                              d_th=0.1, spacing=np.full(len(mj), s))
+        assert -side * res.u[1] > 0.1 * SPACING.v_max, (side, res.u)
+
+
+def test_circle_distances_are_the_distances_of_the_slot_positions():
+    rng = np.random.default_rng(0)
+    slots = rng.permutation(7)
+    P = circle_positions(7, 0.8, centre=(0.3, -0.2), slots=slots)
+    D = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    np.testing.assert_allclose(circle_distances(7, 0.8, slots), D, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(P - (0.3, -0.2), axis=1), 0.8)
+    identity = circle_positions(7, 0.8, slots=range(7))
+    np.testing.assert_allclose(circle_positions(7, 0.8), identity)
+    with pytest.raises(ValueError, match='permutation'):
+        circle_positions(3, 1.0, slots=[0, 0, 1])
+
+
+def test_assign_circle_slots_is_the_cheapest_assignment_near_the_circle():
+    """Robots scattered about the circle get the slots of the brute-force optimum over
+    all n! assignments (summed squared distance), about a given centre and about their
+    centroid; robots on the circle keep the slot they stand on."""
+    import itertools
+    rng = np.random.default_rng(4)
+    n, radius = 6, 1.0
+    for trial in range(20):
+        ang = rng.uniform(0, 2 * np.pi, n)
+        r = radius * rng.uniform(0.6, 1.3, n)
+        centre = rng.uniform(-1, 1, 2) if trial % 2 else None
+        P = np.stack([r * np.cos(ang), r * np.sin(ang)], -1)
+        P = P + (centre if centre is not None else 0.0)
+        c = P.mean(axis=0) if centre is None else centre
+        ring = circle_positions(n, radius, centre=c)
+
+        def cost(slots):
+            return float(((P - ring[list(slots)]) ** 2).sum())
+        best = min(itertools.permutations(range(n)), key=cost)
+        got = assign_circle_slots(P, radius, centre)
+        assert sorted(got) == list(range(n))
+        assert cost(got) == pytest.approx(cost(best), rel=1e-12, abs=1e-12), trial
+    slots = rng.permutation(n)
+    on_circle = circle_positions(n, radius, centre=(1.0, 2.0), slots=slots)
+    assert assign_circle_slots(on_circle, radius) == tuple(slots)
+
+
+def test_pinned_formation_reaches_its_slots_about_the_centre_without_any_edge():
+    """Eq. (S3'): with a centre every robot converges to centre + o_i on its own."""
+    n, centre = 5, np.array([0.4, -0.3])
+    slots = circle_positions(n, 0.5)
+    rng = np.random.default_rng(1)
+    m = rng.uniform(-1, 1, (n, 2))
+    for _ in range(2000):
+        u = np.array([nominal_control('distance', 'formation', m[i], None, np.zeros((0, 2)),
+                                      None, gains=SPACING, d_th=0.1, target=centre,
+                                      slots=(slots[i], slots[:0])).u for i in range(n)])
+        assert np.all(np.linalg.norm(u, axis=1) <= SPACING.v_max + 1e-12)
+        m = m + 0.033 * u
+    np.testing.assert_allclose(m, centre + slots, atol=1e-6)

@@ -29,6 +29,11 @@ def test_scenario_and_agent_defaults_agree():
     ({'frame': '/map'}, 'frame'),
     ({'frame': 'my map'}, 'frame'),
     ({'frame': 3}, 'frame'),
+    ({'task': 'formation', 'formation_slots': [0, 1, 2]}, 'formation_slots'),
+    ({'n_robots': 3, 'formation_slots': [0, 1, 1]}, 'formation_slots'),
+    ({'n_robots': 3, 'formation_slots': [0, 1, 2.0]}, 'formation_slots'),
+    ({'formation_centre': [0.0]}, 'formation_centre'),
+    ({'formation_centre': [1.2, 0.0], 'formation_radius': 0.5}, 'formation_centre'),
 ])
 def test_bad_fields_are_named(overrides, field):
     with pytest.raises(ScenarioError) as err:
@@ -60,3 +65,19 @@ def test_random_initial_poses_satisfy_assumption_2_and_connect(n):
     d = np.linalg.norm(p[:, None] - p[None], axis=-1) + 1e9 * np.eye(n)
     assert d.min() >= initial_separation(s)
     assert n_components(adjacency(p, s.sensing_range)) == 1
+
+
+def test_formation_slots_follow_the_initial_directions_and_reach_the_agents():
+    """Unset, a formation's slots come from the initial poses (the runners resolve them
+    once); set, they are kept; other tasks are untouched."""
+    from wasser_agent.laws import assign_circle_slots
+    from wasser_sim.scenario import with_formation_slots
+    s = load_scenario(n_robots=6, task='formation', seed=2)
+    poses = World(s).poses
+    resolved = with_formation_slots(s, poses)
+    assert resolved.formation_slots == list(assign_circle_slots(poses[:, :2], 0.5))
+    assert agent_config(resolved).formation_slots == tuple(resolved.formation_slots)
+    assert with_formation_slots(resolved, poses[::-1]) is resolved
+    rendezvous = load_scenario(n_robots=6, seed=2)
+    assert with_formation_slots(rendezvous, poses) is rendezvous
+    assert agent_config(rendezvous).formation_slots == ()

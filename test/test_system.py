@@ -11,6 +11,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from wasser_eval.bag import read_bag
 from wasser_eval.run_data import from_bag
@@ -22,8 +23,15 @@ from wasser_sim.team import run_team
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def test_lockstep_run_reproduces_the_reference_runner(tmp_path):
-    scenario = load_scenario(n_robots=3, steps=120, seed=3)
+@pytest.mark.parametrize('task', ['rendezvous', 'formation'])
+def test_lockstep_run_reproduces_the_reference_runner(tmp_path, task):
+    if task == 'rendezvous':
+        scenario = load_scenario(n_robots=3, steps=120, seed=3)
+    else:
+        # A pinned formation whose slots are not the ids: they reach every agent's
+        # parameters (an integer array) and the bag's scenario.
+        scenario = load_scenario(n_robots=4, steps=60, seed=3, task='formation',
+                                 formation_centre=[0.0, 0.0])
     # Generous timeouts: on a loaded machine a late command must not stop a robot
     # (that is logged as an event and would rightly break the equivalence).
     result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
@@ -40,6 +48,9 @@ def test_lockstep_run_reproduces_the_reference_runner(tmp_path):
     assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12
     # Metrics from the bag equal the reference runner's metrics (issue 5).
     assert score_bag(result.bag) == {**score_trajectory(reference), 'bag': result.bag}
+    if task == 'formation':
+        assert recorded.scenario['formation_slots'] == [3, 2, 0, 1] \
+            == reference.scenario.formation_slots
 
 
 def test_five_robots_rendezvous_safely_end_to_end(tmp_path):

@@ -70,6 +70,8 @@ class AgentConfig:
     clip_speed: bool = True             # clip v so the realized velocity meets the CBF rows
     max_neighbors: int = 16             # rows reserved in the local QP
     formation_radius: float = 0.5       # [m]
+    formation_slots: Sequence[int] = ()   # circle slot of each robot (empty: the ids)
+    formation_centre: Sequence[float] = ()   # pinned circle centre [m] (empty: free)
     target: Sequence[float] = (1.2, 0.6)   # [m]
     k_consensus: float = 1.0            # paper law gain
     k_spacing: float = 2.0              # 'spacing' law spring gain [1/s]
@@ -118,6 +120,13 @@ class AgentConfig:
         for name in ('arena_gate_margin', 'range_noise'):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f'{name} must be >= 0, not {getattr(self, name)!r}')
+        if len(self.formation_centre) not in (0, 2):
+            raise ValueError('formation_centre must be empty or (x, y), '
+                             f'not {tuple(self.formation_centre)!r}')
+        if len(self.formation_slots) and sorted(self.formation_slots) != list(
+                range(self.n_robots)):
+            raise ValueError(f'formation_slots must be a permutation of 0..{self.n_robots - 1}'
+                             f', not {list(self.formation_slots)!r}')
 
     @classmethod
     def field_names(cls) -> List[str]:
@@ -222,11 +231,17 @@ class AgentCore:
         self.obstacles = np.asarray(config.obstacles, float).reshape(-1, 3)
         self.filter = LocalSafetyFilter(config.max_neighbors, len(self.obstacles),
                                         config.safety_params())
-        self._d_des = (circle_distances(config.n_robots, config.formation_radius)
-                       if config.task == 'formation' else None)
+        formation = config.task == 'formation'
+        slots = config.formation_slots or None
+        self._d_des = (circle_distances(config.n_robots, config.formation_radius, slots)
+                       if formation else None)
         self._target = np.asarray(config.target, float)
-        self._slots = (circle_positions(config.n_robots, config.formation_radius)
-                       if config.task == 'formation' else None)
+        self._slots = (circle_positions(config.n_robots, config.formation_radius,
+                                        slots=slots) if formation else None)
+        if formation:
+            # A formation is pinned to its centre when one is given, else free (eq. S3).
+            self._target = (np.asarray(config.formation_centre, float)
+                            if len(config.formation_centre) else None)
         self._kappa = kappa_eps(config.eps)
         # Plausibility gates (docs/safety.md, "Input plausibility gates").
         self.nis_gate = chi2_quantile(config.gate_false_alarm, 2)

@@ -69,6 +69,8 @@ PARAMETER_DOCS = {
     'clip_speed': 'clip v so the motion along the heading meets the CBF rows',
     'max_neighbors': 'neighbour rows reserved in the local QP (closest kept beyond)',
     'formation_radius': 'circle formation radius [m]',
+    'formation_slots': 'circle slot of each robot, a permutation of 0..N-1 (empty: the ids)',
+    'formation_centre': 'pinned circle centre [x, y] (m); empty: free (the team agrees on it)',
     'target': 'common target x, y [m] (task target)',
     'k_consensus': 'gain on the consensus / formation sum (paper law)',
     'k_spacing': "spring gain of the 'spacing' law [1/s]",
@@ -123,6 +125,13 @@ def config_from_parameters(node: Node) -> AgentConfig:
                 raise ValueError('parameter obstacles: length must be a multiple of 3 '
                                  '(x, y, r per obstacle)')
             values[f.name] = [flat[i:i + 3] for i in range(0, len(flat), 3)]
+            continue
+        if f.name in ('formation_slots', 'formation_centre'):
+            # Typed declarations: an empty list has no type of its own in ROS 2.
+            kind = (Parameter.Type.INTEGER_ARRAY if f.name == 'formation_slots'
+                    else Parameter.Type.DOUBLE_ARRAY)
+            param = node.declare_parameter(f.name, kind, _descriptor(f.name, default))
+            values[f.name] = tuple(param.value) if param.value is not None else ()
             continue
         if isinstance(default, tuple):
             default = [float(v) for v in default]

@@ -56,7 +56,7 @@ __all__ = [
     'CONTROLLERS', 'TASKS', 'LAWS', 'LawGains', 'spacing_weights', 'LawResult',
     'guarded_weights',
     'pair_distances', 'rendezvous_term', 'formation_term', 'target_attraction',
-    'circle_distances', 'circle_positions', 'nominal_control',
+    'assign_circle_slots', 'circle_distances', 'circle_positions', 'nominal_control',
 ]
 
 CONTROLLERS = ('wasserstein', 'distance', 'gps')
@@ -346,8 +346,19 @@ def target_attraction(m_i, target, k_target, speed_cap):
     return u
 
 
-def circle_positions(n, radius, centre=(0.0, 0.0)):
-    """Vertices of a regular ``n``-gon: robot ``i`` at angle ``2 pi i / n``.
+def _slot_indices(n, slots):
+    """Slot index of every robot: ``slots`` (a permutation of ``range(n)``) or the ids."""
+    if slots is None or len(slots) == 0:
+        return np.arange(n)
+    idx = np.asarray(slots, dtype=int).reshape(-1)
+    if len(idx) != n or not np.array_equal(np.sort(idx), np.arange(n)):
+        raise ValueError(f'formation slots must be a permutation of 0..{n - 1}, got '
+                         f'{list(idx)}')
+    return idx
+
+
+def circle_positions(n, radius, centre=(0.0, 0.0), slots=None):
+    """Vertices of a regular ``n``-gon: robot ``i`` at angle ``2 pi k_i / n``.
 
     Parameters
     ----------
@@ -357,21 +368,25 @@ def circle_positions(n, radius, centre=(0.0, 0.0)):
         Circle radius (m).
     centre : array_like, shape (2,), optional
         Circle centre (m).
+    slots : sequence of int, optional
+        Slot ``k_i`` of each robot, a permutation of ``0 .. n-1``
+        (:func:`assign_circle_slots`); default the robot ids.
 
     Returns
     -------
     numpy.ndarray, shape (n, 2)
         Positions (m).
     """
-    ang = 2.0 * np.pi * np.arange(n) / n
+    ang = 2.0 * np.pi * _slot_indices(n, slots) / n
     return np.asarray(centre, dtype=float) + radius * np.stack([np.cos(ang), np.sin(ang)], -1)
 
 
-def circle_distances(n, radius):
+def circle_distances(n, radius, slots=None):
     """Desired distances ``d_ij^des`` of the circle formation (Sec. V-B).
 
-    ``d_ij = 2 r sin(pi |i - j| / n)``: the chord between robots ``i`` and
-    ``j`` of a regular ``n``-gon of radius ``r`` (see :func:`circle_positions`).
+    ``d_ij = 2 r sin(pi |k_i - k_j| / n)``: the chord between the slots ``k_i`` and
+    ``k_j`` of robots ``i`` and ``j`` on a regular ``n``-gon of radius ``r`` (see
+    :func:`circle_positions`; the slots default to the robot ids).
 
     Parameters
     ----------
@@ -379,14 +394,55 @@ def circle_distances(n, radius):
         Number of robots.
     radius : float
         Circle radius (m).
+    slots : sequence of int, optional
+        Slot of each robot (a permutation of ``0 .. n-1``).
 
     Returns
     -------
     numpy.ndarray, shape (n, n)
         Symmetric distances (m) with zero diagonal.
     """
-    idx = np.arange(n)
+    idx = _slot_indices(n, slots)
     return 2.0 * radius * np.sin(np.pi * np.abs(idx[:, None] - idx[None, :]) / n)
+
+
+def assign_circle_slots(positions, radius, centre=None):
+    """Give the robots the circle slots that minimise their summed squared distance.
+
+    The planning step of a large formation: with slots taken in id order, robots
+    cross the whole team to reach theirs, and a team of 50 or more gridlocks under
+    the safety filter.  The assignment that minimises the sum of squared distances
+    from the robots to their slots is the one whose straight paths do not cross
+    (CAPT, Turpin, Michael and Kumar 2014: two paths that crossed could swap goals
+    and lower the sum), so each robot heads for a slot in its own direction.
+    Solved exactly (Hungarian method, ``scipy.optimize.linear_sum_assignment``).
+
+    Parameters
+    ----------
+    positions : array_like, shape (n, 2)
+        Robot positions when the formation starts (m).
+    radius : float
+        Circle radius (m).
+    centre : array_like, shape (2,), optional
+        Circle centre (m); default the centroid of ``positions`` (where consensus
+        on ``m_i - o_i`` (eq. S3) centres the circle).
+
+    Returns
+    -------
+    tuple of int
+        Slot of each robot (slot ``k`` at angle ``2 pi k / n``), a permutation of
+        ``0 .. n-1``.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    p = np.asarray(positions, dtype=float).reshape(-1, 2)
+    c = p.mean(axis=0) if centre is None else np.asarray(centre, dtype=float)
+    ring = circle_positions(len(p), radius, centre=c)
+    cost = ((p[:, None, :] - ring[None, :, :]) ** 2).sum(axis=-1)
+    robots, slots = linear_sum_assignment(cost)
+    out = np.empty(len(p), dtype=int)
+    out[robots] = slots
+    return tuple(int(k) for k in out)
 
 
 def _check_name(kind, value, valid):
@@ -502,6 +558,12 @@ def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obst
         o_i, o_j = (np.asarray(o, float) for o in slots)
         weights = np.full(len(m_j), 1.0 / max(len(m_j), 1))
         u = gains.k_spacing * (weights @ ((m_j - o_j) - (m_i - o_i)).reshape(-1, 2))
+        if target is not None:
+            # A pinned formation (eq. S3'): the centre each robot's slot implies is
+            # also pulled to the given centre, so every robot converges to its slot
+            # there even while the graph is split; the consensus keeps the shape.
+            pin = gains.k_target * (np.asarray(target, float) - (m_i - o_i))
+            u = _cap(u, gains.target_cohesion * gains.v_max) + _cap(pin, gains.v_max)
         return LawResult(_cap(u, gains.v_max), weights, dist, 0)
     euclid = np.linalg.norm(m_i - m_j, axis=-1)
     weights = spacing_weights(dist, euclid, spacing, gains.distance_floor)
@@ -535,6 +597,10 @@ def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obst
     if obstacles is not None and len(obstacles):
         u = _skirt_obstacles(u, m_i, np.asarray(obstacles, float).reshape(-1, 3), gains)
     return LawResult(_cap(u, gains.v_max), weights, dist, 0)
+
+
+#: Neighbours within this many spacings decide a jammed outlier's roll sense.
+ROLL_REACH = 2.5
 
 
 def _contacts(u, m_i, m_j, stretch, spacing, gains, disc=None):
@@ -587,8 +653,32 @@ def _contacts(u, m_i, m_j, stretch, spacing, gains, disc=None):
     if not outlier:
         return free
     if math.hypot(*free) < 0.5 * math.hypot(*u):
-        return u + gains.roll_sign * np.array((-u[1], u[0]))
+        side = np.array((-u[1], u[0]))
+        return u + _roll_sense(side, m_i, m_j, spacing, gains.roll_sign) * side
     return u
+
+
+def _roll_sense(side, m_i, m_j, spacing, tie_sign):
+    """Sense (+1 along ``side``, -1 against it) in which a jammed outlier rolls.
+
+    Toward the emptier side: the neighbours within ``ROLL_REACH`` spacings, each
+    weighted by its lateral offset over its squared distance, say on which side of
+    the pull the team is crowded, and the robot rolls the other way.  Two outliers
+    next to each other then roll apart instead of head on, and a team that came
+    together long on one axis fills out the other (with senses fixed by id, a
+    50-robot rendezvous froze as an ellipse 1.5 times as long as wide).
+    ``tie_sign`` (by id) decides when the sides balance.
+    """
+    rel = m_j - m_i
+    d2 = np.einsum('ij,ij->i', rel, rel)
+    near = d2 <= (ROLL_REACH * spacing) ** 2
+    if not near.any():
+        return tie_sign
+    lateral = (rel[near] @ side) / np.maximum(d2[near], 1e-12)
+    crowd = float(lateral.sum())
+    if abs(crowd) <= 1e-9 * float(np.abs(lateral).sum()):
+        return tie_sign
+    return -1.0 if crowd > 0.0 else 1.0
 
 
 def _skirt_obstacles(u, m_i, obstacles, gains):

@@ -185,7 +185,7 @@ def task_cost(run) -> Tuple[np.ndarray, str]:
     """
     s, P = run.scenario, run.positions
     if s['task'] == 'formation':
-        d_des = circle_distances(P.shape[1], s['formation_radius'])
+        d_des = circle_distances(P.shape[1], s['formation_radius'], s.get('formation_slots'))
         return M.formation_error(P, d_des, s['sensing_range']), r'$V_F$ [m]'
     return M.hcost(P, s['sensing_range']), 'Hcost [m]'
 

@@ -227,7 +227,7 @@ def score_run(run: RunData) -> Dict[str, object]:
     together = bool(comps[-1] == 1 and spread <= PACKING_SLACK * packing)
     formation_rms = formation_bound = None
     if s['task'] == 'formation':
-        d_des = circle_distances(n, s['formation_radius'])
+        d_des = circle_distances(n, s['formation_radius'], s.get('formation_slots'))
         error = M.formation_error(P, d_des, R_s)
         formation_final = float(error[-1])
         formation_rms = formation_rms_error(P[-1], d_des)

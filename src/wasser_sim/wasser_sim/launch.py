@@ -278,10 +278,12 @@ def agent_parameters_yaml(config_values: dict) -> str:
 
     params = {}
     for key, value in config_values.items():
+        if key in ('obstacles', 'formation_slots', 'formation_centre') and not len(value):
+            continue    # an empty list has no type in a ROS parameter file
         if key == 'obstacles':
-            if not value:
-                continue    # an empty list has no type in a ROS parameter file
             value = [float(v) for row in value for v in row]
+        elif key == 'formation_slots':
+            value = [int(v) for v in value]
         elif isinstance(value, tuple):
             value = [float(v) for v in value]
         params[key] = value

@@ -17,7 +17,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from wasser_agent.agent_core import AgentCore, NeighborBelief
-from wasser_sim.scenario import Scenario, agent_config
+from wasser_sim.scenario import Scenario, agent_config, with_formation_slots
 from wasser_sim.world import World
 
 #: Order of the per-kind active-constraint counts in :attr:`Trajectory.active`.
@@ -66,9 +66,9 @@ def run_reference(scenario: Scenario,
 
     ``progress(k, steps)``, when given, is called after every step.
     """
-    s = scenario
+    world = World(scenario)
+    s = with_formation_slots(scenario, world.poses)
     n, T = s.n_robots, s.steps
-    world = World(s)
     config = agent_config(s)
     agents = [AgentCore(i, config) for i in range(n)]
     out = {name: np.zeros(shape) for name, shape in (

@@ -23,7 +23,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 from wasser_agent.agent_core import BELIEF_MODES, AgentConfig
-from wasser_agent.laws import CONTROLLERS, LAWS, TASKS
+from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, assign_circle_slots
 from wasser_agent.safety import kappa_eps
 from wasser_agent.unicycle import MAPPINGS
 
@@ -59,6 +59,10 @@ class Scenario:
     belief: str = 'ekf'                 # ekf: filtered beliefs; raw: the fix itself (paper)
     law: str = 'spacing'                # spacing: weights vanish at the safe spacing; paper
     formation_radius: float = 0.5       # circle formation radius [m]
+    formation_centre: Optional[Sequence[float]] = None   # pinned circle centre [m]; None: free
+    # circle slot of each robot (a permutation of 0..N-1); None: each robot gets the slot
+    # in its own direction (assign_circle_slots on the initial poses; run by the runners)
+    formation_slots: Optional[List[int]] = None
     target: Optional[Sequence[float]] = None   # common target [m]; default (1.2, 0.6)
     obstacles: List[List[float]] = field(default_factory=list)  # [[x, y, r], ...] [m]
     # localization noise (fixes); covariance re-drawn each step (paper Sec. V)
@@ -201,6 +205,26 @@ def _validate(s: Scenario):
     if s.target is not None:
         need('target', isinstance(s.target, (list, tuple)) and len(s.target) == 2,
              'must be [x, y]')
+    if s.formation_centre is not None:
+        c = s.formation_centre
+        need('formation_centre', isinstance(c, (list, tuple)) and len(c) == 2
+             and all(isinstance(v, (int, float)) and math.isfinite(v) for v in c),
+             f'must be [x, y] or null, not {c!r}')
+        if arena is not None and len(arena) == 4:
+            fits = (arena[0] + s.boundary_margin <= c[0] - s.formation_radius
+                    and c[0] + s.formation_radius <= arena[1] - s.boundary_margin
+                    and arena[2] + s.boundary_margin <= c[1] - s.formation_radius
+                    and c[1] + s.formation_radius <= arena[3] - s.boundary_margin)
+            need('formation_centre', fits,
+                 f'the circle of radius {s.formation_radius} m about {list(c)} leaves the '
+                 f'arena {list(arena)} (less its boundary_margin {s.boundary_margin} m)')
+    if s.formation_slots is not None:
+        slots = s.formation_slots
+        need('formation_slots', isinstance(slots, (list, tuple))
+             and all(isinstance(k, int) and not isinstance(k, bool) for k in slots)
+             and sorted(slots) == list(range(s.n_robots)),
+             f'must be a permutation of 0..{s.n_robots - 1} (one slot per robot) or null, '
+             f'not {slots!r}')
     if s.initial_poses is not None:
         poses = s.initial_poses
         need('initial_poses', isinstance(poses, (list, tuple)) and len(poses) == s.n_robots
@@ -295,4 +319,22 @@ def agent_config(s: Scenario) -> AgentConfig:
     # exact solve, and a dropped connectivity row can split the team.
     values['max_neighbors'] = max(1, s.n_robots - 1)
     values['arena'] = tuple(s.arena)
+    values['formation_centre'] = tuple(s.formation_centre or ())
+    values['formation_slots'] = tuple(s.formation_slots or ())
     return AgentConfig(**values)
+
+
+def with_formation_slots(s: Scenario, positions) -> Scenario:
+    """``s`` with its formation slots resolved from the robots' initial ``positions``.
+
+    A formation scenario without ``formation_slots`` gives each robot the circle slot
+    in its own direction from the circle's centre (``formation_centre``, else the
+    centroid of ``positions``: :func:`wasser_agent.laws.assign_circle_slots`).  Every
+    runner calls this once, before its agents start, so the agents, the bag and the
+    score all see the same slots.  Other scenarios are returned as they are.
+    """
+    if s.task != 'formation' or s.formation_slots is not None:
+        return s
+    slots = assign_circle_slots(np.asarray(positions, float)[:, :2], s.formation_radius,
+                                s.formation_centre)
+    return dataclasses.replace(s, formation_slots=list(slots))

@@ -17,7 +17,8 @@ import yaml
 from wasser_agent.agent_core import AgentConfig
 from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_yaml, ros_env
 from wasser_sim.run_registry import RunRecord
-from wasser_sim.scenario import Scenario, agent_config
+from wasser_sim.scenario import Scenario, agent_config, with_formation_slots
+from wasser_sim.world import World
 
 _STEP_RE = re.compile(rb'step (\d+)/(\d+)')
 #: Most agent processes a run starts by default (see run_team's agents_per_process).
@@ -166,6 +167,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     """
     if mode not in ('lockstep', 'realtime'):
         raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
+    # The formation slots from the initial poses the simulator will draw (as the
+    # reference runner does), so every process and the bag share them.
+    scenario = with_formation_slots(scenario, World(scenario).poses)
     bag_dir, scenario_yaml, params_file = prepare_run_dir(scenario, out_dir, record,
                                                           agent_params)
     monitor_file = _monitor_file(out_dir) if monitor else None
