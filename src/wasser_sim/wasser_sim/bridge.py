@@ -51,6 +51,9 @@ _ROBOT_OPTIONAL = {
     'ground_truth_topic': None,
     'ground_truth_type': 'odometry',
     'command_frame': 'base_link',
+    'noise_scale': 1.0,
+    'noise_axis_ratio': 1.0,
+    'noise_orientation': 0.0,
 }
 
 
@@ -75,6 +78,11 @@ class RobotSpec:
     ground_truth_topic: Optional[str] = None  # true pose (mocap); None: the localization
     ground_truth_type: str = 'odometry'       # a key of LOCALIZATION_TYPES
     command_frame: str = 'base_link'          # frame_id of TwistStamped commands
+    # uneven localization: this robot's covariance floor is min_position_std times
+    # noise_scale along its major axis, noise_axis_ratio times that along the minor one
+    noise_scale: float = 1.0                  # multiplier of min_position_std (> 0)
+    noise_axis_ratio: float = 1.0             # minor / major floor std, in (0, 1]
+    noise_orientation: float = 0.0            # major axis angle in the map frame [rad]
 
 
 @dataclass(frozen=True)
@@ -217,6 +225,16 @@ def _robots(entries) -> Tuple[RobotSpec, ...]:
                 _topic(f'{where}.{key}', v[key])
         if not isinstance(v['command_frame'], str):
             raise BridgeConfigError(f'{where}.command_frame', 'must be a string')
+        _positive(f'{where}.noise_scale', v['noise_scale'])
+        ratio = _positive(f'{where}.noise_axis_ratio', v['noise_axis_ratio'])
+        if ratio > 1.0:
+            raise BridgeConfigError(f'{where}.noise_axis_ratio',
+                                    f'must be in (0, 1] (minor over major axis), not {ratio!r}')
+        angle = v['noise_orientation']
+        if isinstance(angle, bool) or not isinstance(angle, (int, float)) \
+                or not math.isfinite(angle):
+            raise BridgeConfigError(f'{where}.noise_orientation',
+                                    f'must be a finite angle [rad], not {angle!r}')
         specs.append(RobotSpec(
             robot_id=rid, localization_topic=v['localization_topic'],
             localization_type=_kind(f'{where}.localization_type', v['localization_type'],
@@ -226,7 +244,9 @@ def _robots(entries) -> Tuple[RobotSpec, ...]:
             detections_topic=v['detections_topic'], ground_truth_topic=v['ground_truth_topic'],
             ground_truth_type=_kind(f'{where}.ground_truth_type', v['ground_truth_type'],
                                     LOCALIZATION_TYPES),
-            command_frame=v['command_frame']))
+            command_frame=v['command_frame'], noise_scale=float(v['noise_scale']),
+            noise_axis_ratio=float(v['noise_axis_ratio']),
+            noise_orientation=float(v['noise_orientation'])))
     for key in ('localization_topic', 'command_topic'):
         seen = {}
         for s in specs:
@@ -508,13 +528,35 @@ class PlanarFix:
         return cov
 
 
+def covariance_floor(C, std: float, axis_ratio: float = 1.0, orientation: float = 0.0):
+    """``C`` (2x2) raised to at least the floor ellipse ``F`` in every direction [m^2].
+
+    ``F = Rot(orientation) diag(std^2, (axis_ratio std)^2) Rot^T``.  Whitened by ``F``,
+    the eigenvalues of ``C`` are raised to 1 and the result mapped back, so the result
+    is >= both ``C`` and ``F`` (Loewner order) and equals ``C`` where ``C >= F``.  With
+    ``axis_ratio`` 1 it is the eigenvalue floor ``max(lambda, std^2)``.
+    """
+    C = np.asarray(C, float)
+    if axis_ratio == 1.0:
+        lam, vec = np.linalg.eigh(C)
+        return (vec * np.maximum(lam, std ** 2)) @ vec.T
+    c, s = math.cos(orientation), math.sin(orientation)
+    half = np.array([[c, -s], [s, c]]) * np.array([std, axis_ratio * std])   # F^1/2 Rot-wise
+    inv = np.linalg.inv(half)
+    lam, vec = np.linalg.eigh(inv @ C @ inv.T)
+    out = half @ ((vec * np.maximum(lam, 1.0)) @ vec.T) @ half.T
+    return 0.5 * (out + out.T)
+
+
 def planar_fix(position: Sequence[float], quaternion: Sequence[float],
                covariance36: Sequence[float], min_position_std: float,
-               min_heading_std: float) -> PlanarFix:
+               min_heading_std: float, axis_ratio: float = 1.0,
+               orientation: float = 0.0) -> PlanarFix:
     """Reduce a pose with covariance (REP 103 order x, y, z, rx, ry, rz) to a planar fix.
 
-    The position covariance is the upper-left 2x2 block, symmetrized, with its
-    eigenvalues raised to at least ``min_position_std**2`` (many odometry and
+    The position covariance is the upper-left 2x2 block, symmetrized, raised to at
+    least the floor ellipse of ``min_position_std`` (major axis at ``orientation``,
+    minor ``axis_ratio`` times it: :func:`covariance_floor`; many odometry and
     mocap sources report zeros, which no Gaussian belief can be); the heading
     variance is element (5, 5), raised to at least ``min_heading_std**2``.
 
@@ -540,10 +582,7 @@ def planar_fix(position: Sequence[float], quaternion: Sequence[float],
         raise ValueError('non-finite covariance')
     if c2[0, 0] < 0 or c2[1, 1] < 0 or cov[5, 5] < 0:
         raise ValueError('negative variance in the covariance (unknown covariance?)')
-    c2 = 0.5 * (c2 + c2.T)
-    lam, vec = np.linalg.eigh(c2)
-    lam = np.maximum(lam, min_position_std ** 2)
-    c2 = (vec * lam) @ vec.T
+    c2 = covariance_floor(0.5 * (c2 + c2.T), min_position_std, axis_ratio, orientation)
     heading = yaw_from_quaternion(*(c / norm for c in q))
     return PlanarFix(px, py, heading, c2, max(float(cov[5, 5]), min_heading_std ** 2))
 

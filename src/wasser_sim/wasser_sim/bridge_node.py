@@ -180,11 +180,14 @@ class BridgeNode(Node):
         if not self._frame_ok(i, topic, msg.header.frame_id):
             return None
         pose = msg.pose.pose
+        spec = self.config.robots[i]
         try:
             return planar_fix((pose.position.x, pose.position.y),
                               (pose.orientation.x, pose.orientation.y, pose.orientation.z,
                                pose.orientation.w), msg.pose.covariance,
-                              self.config.min_position_std, self.config.min_heading_std)
+                              self.config.min_position_std * spec.noise_scale,
+                              self.config.min_heading_std, spec.noise_axis_ratio,
+                              spec.noise_orientation)
         except ValueError as exc:
             self.rejected[i] += 1
             self.get_logger().warning(f'{topic}: rejected: {exc}', throttle_duration_sec=5.0)

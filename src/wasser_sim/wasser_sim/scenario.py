@@ -71,6 +71,10 @@ class Scenario:
     heading_noise: float = 0.02         # heading fix standard deviation [rad]
     process_noise: float = 0.001        # position process noise std per step [m]
     process_heading_noise: float = 0.005  # heading process noise std per step [rad]
+    # uneven localization (docs/uncertainty_law.md): one entry per robot; None: even
+    noise_scale: Optional[List[float]] = None       # multiplier of robot i's fix std (> 0)
+    noise_axis_ratio: Optional[List[float]] = None  # minor/major fix std in (0, 1]; None: random
+    noise_orientation: Optional[List[float]] = None  # major axis angle [rad]; None: random
     c_min: float = 1e-6                 # Assumption 1 eigenvalue bounds [m^2]
     c_max: float = 0.01
     # input plausibility gates (docs/safety.md, "Input plausibility gates")
@@ -187,15 +191,17 @@ def _validate(s: Scenario):
     need('range_noise', s.range_noise >= 0, 'must be >= 0')
     need('arena_gate_margin', s.arena_gate_margin >= 0, 'must be >= 0')
     need('covariance_gate_factor', s.covariance_gate_factor >= 1, 'must be >= 1')
-    need('covariance_gate_factor', s.noise ** 2 <= s.covariance_gate_factor * s.c_max,
-         f'factor * c_max must be >= noise^2 = {s.noise ** 2:.3g} m^2, or every fix '
-         'this noise draws may be refused')
+    _validate_uneven_noise(s, need)
+    top = largest_fix_std(s)
+    need('covariance_gate_factor', top ** 2 <= s.covariance_gate_factor * s.c_max,
+         f'factor * c_max must be >= (noise * max noise_scale)^2 = {top ** 2:.3g} m^2, or '
+         'every fix this noise draws may be refused')
     if s.gate_false_alarm > 0:
         # An honest fix leaves the arena by the margin with probability <= gate_false_alarm.
         z = NormalDist().inv_cdf(1.0 - s.gate_false_alarm)
-        need('arena_gate_margin', s.arena_gate_margin >= z * s.noise,
-             f'must be >= {z:.2f} noise = {z * s.noise:.3f} m (honest fixes would be refused '
-             f'more often than gate_false_alarm), not {s.arena_gate_margin}')
+        need('arena_gate_margin', s.arena_gate_margin >= z * top,
+             f'must be >= {z:.2f} noise * max noise_scale = {z * top:.3f} m (honest fixes '
+             f'would be refused more often than gate_false_alarm), not {s.arena_gate_margin}')
     need('eps', 0 < s.eps < 0.5, f'must be in (0, 0.5), not {s.eps}')
     need('sensing_range', s.sensing_range > s.d_th + s.connectivity_margin,
          'must exceed d_th + connectivity_margin')
@@ -244,22 +250,53 @@ def _validate(s: Scenario):
          f'{initial_separation(s):.3f} m (at most {capacity} at this noise, d_th and eps)')
 
 
+def _validate_uneven_noise(s: Scenario, need):
+    """The per-robot localization fields: None, or one finite number per robot."""
+    for name, ok, what in (
+            ('noise_scale', lambda v: v > 0, 'numbers > 0'),
+            ('noise_axis_ratio', lambda v: 0 < v <= 1, 'numbers in (0, 1]'),
+            ('noise_orientation', lambda v: True, 'finite angles [rad]')):
+        values = getattr(s, name)
+        if values is None:
+            continue
+        need(name, isinstance(values, (list, tuple)) and len(values) == s.n_robots
+             and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                     and math.isfinite(v) and ok(v) for v in values),
+             f'must be null or a list of n_robots ({s.n_robots}) {what}, not {values!r}')
+    need('noise_orientation', s.noise_orientation is None or s.noise_axis_ratio is not None,
+         'needs noise_axis_ratio (an orientation of a random ellipse means nothing)')
+
+
+def noise_scales(s: Scenario) -> np.ndarray:
+    """Per-robot multipliers (N,) of the fix standard deviation (all 1 when unset)."""
+    if s.noise_scale is None:
+        return np.ones(s.n_robots)
+    return np.asarray(s.noise_scale, float)
+
+
+def largest_fix_std(s: Scenario) -> float:
+    """Largest standard deviation [m] of any robot's fix: ``noise`` times its largest scale."""
+    return s.noise * float(noise_scales(s).max())
+
+
 def initial_separation(s: Scenario) -> float:
     """Smallest initial pair distance [m]: Assumption 2, d_eff (8) plus a 0.05 m margin.
 
     At step 0 a belief is at most as uncertain as the first fix, whose standard
-    deviation is at most ``noise``, so lambda_max(C_i + C_j) <= 2 noise^2.
+    deviation is at most ``noise`` times the robot's ``noise_scale``, so
+    lambda_max(C_i + C_j) <= 2 (noise max_i scale_i)^2.
     """
-    return s.d_th + kappa_eps(s.eps) * math.sqrt(2.0) * s.noise + 0.05
+    return s.d_th + kappa_eps(s.eps) * math.sqrt(2.0) * largest_fix_std(s) + 0.05
 
 
 def obstacle_clearance(s: Scenario) -> float:
     """Smallest initial distance [m] from an obstacle's surface, as Assumption 2 for robots.
 
     The filter's obstacle margin at step 0 is at most ``obstacle_d_th + kappa_eps noise``
-    (plus the look-ahead), so a robot placed this far out starts inside the safe set.
+    (noise times the largest ``noise_scale``; plus the look-ahead), so a robot placed this
+    far out starts inside the safe set.
     """
-    return s.obstacle_d_th + kappa_eps(s.eps) * s.noise + s.lookahead + 0.05
+    return s.obstacle_d_th + kappa_eps(s.eps) * largest_fix_std(s) + s.lookahead + 0.05
 
 
 def load_scenario(path: Optional[str] = None, **overrides) -> Scenario:

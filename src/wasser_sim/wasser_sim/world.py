@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from wasser_agent.unicycle import wrap_angle
-from wasser_sim.scenario import Scenario, initial_separation, obstacle_clearance
+from wasser_sim.scenario import Scenario, initial_separation, noise_scales, obstacle_clearance
 
 #: Smallest fix standard deviation [m]: keeps fix covariances SPD when noise = 0.
 MIN_FIX_STD = 1e-4
@@ -157,11 +157,23 @@ class World:
         Each robot's fix covariance is R = Rot(phi) diag(s1^2, s2^2) Rot(phi)^T with
         s1, s2 ~ U[noise_min_ratio * noise, noise] and phi ~ U[0, pi); the fix is the
         true position plus a N(0, R) error.  Headings get N(0, heading_noise^2).
+
+        Uneven localization: robot i's s1, s2 are multiplied by ``noise_scale[i]``;
+        with ``noise_axis_ratio`` its ellipse keeps s2 = ratio_i s1 (anisotropic), at
+        the fixed angle ``noise_orientation[i]`` when given.  The same numbers are
+        drawn in the same order whatever these fields are, so every controller and
+        regime of a seed sees the same noise draws.
         """
         s, n = self.scenario, self.n
         top = max(s.noise, MIN_FIX_STD)
         std = self.rng.uniform(max(s.noise_min_ratio * top, MIN_FIX_STD), top, size=(n, 2))
         phi = self.rng.uniform(0.0, np.pi, size=n)
+        if s.noise_axis_ratio is not None:
+            std[:, 1] = std[:, 0] * np.asarray(s.noise_axis_ratio, float)
+        if s.noise_orientation is not None:
+            phi = np.asarray(s.noise_orientation, float).copy()
+        if s.noise_scale is not None or s.noise_axis_ratio is not None:
+            std = np.maximum(std * noise_scales(s)[:, None], MIN_FIX_STD)
         c, si = np.cos(phi), np.sin(phi)
         rot = np.stack([np.stack([c, -si], -1), np.stack([si, c], -1)], -2)   # (n, 2, 2)
         scaled = rot * std[:, None, :]                                        # Rot diag(std)
