@@ -570,3 +570,49 @@ def theorem1_bound(m0, d_th, R_s, c_max, c_min=0.0, gain=1.0):
     ratio = (np.sqrt(D ** 2 + c_delta) - d_th) / np.where(A, gap, 1.0)
     delta = float(np.max(ratio[A]) - 1.0) if np.any(A) else 0.0
     return RateBound(lam, delta, convergence_rate_bound(lam, delta))
+
+
+def path_length(P):
+    """Total path length of the team [m]: ``sum_i sum_k ||p_i(k+1) - p_i(k)||``.
+
+    Parameters
+    ----------
+    P : array_like, shape (T, N, 2)
+        Positions [m]; NaN steps are skipped.
+
+    Returns
+    -------
+    float
+        Summed over robots and steps [m].
+    """
+    P = _positions(P)
+    step = np.linalg.norm(np.diff(P, axis=0), axis=-1)
+    return float(np.nansum(step))
+
+
+def commanded_path_length(u, dt):
+    """Control effort as a distance [m]: ``sum_i sum_k ||u_i(k)|| dt``.
+
+    The path the filtered commands ask for, free of the process noise that the
+    true path (:func:`path_length`) adds at every step even to a robot at rest.
+
+    Parameters
+    ----------
+    u : array_like, shape (T, N, 2)
+        Applied planar velocities [m/s]; NaN steps are skipped.
+    dt : float
+        Step [s].
+    """
+    u = np.asarray(u, float)
+    return float(np.nansum(np.linalg.norm(u, axis=-1)) * dt)
+
+
+def recovery_steps_per_robot(recovery):
+    """Steps on which each robot's filter recovered a negative barrier, shape (N,).
+
+    Parameters
+    ----------
+    recovery : array_like of bool, shape (T, N)
+        Per step and robot: the filter was in recovery.
+    """
+    return np.asarray(recovery, bool).sum(axis=0)

@@ -39,7 +39,10 @@ SCORE_KEYS = (
     'enforced_spacing', 'packing_radius', 'formation_rms_error_final',
     'formation_error_bound', 'target_radius', 'chance_violation_rate_enforced',
     # Steps on which a robot's filter had to recover a negative barrier, per robot-step.
-    'recovery_fraction')
+    'recovery_fraction',
+    # Control effort and recoveries (issue 16): the team's commanded path (sum of
+    # ||u|| dt) and true path [m], and recovery steps per robot (mean, worst robot).
+    'path_length', 'path_length_true', 'recovery_steps_per_robot', 'recovery_steps_max')
 
 #: Safety and health keys every task's headline shows, after its own.
 _HEADLINE_COMMON = ('min_pair_distance', 'collisions', 'components_final', 'qp_fallbacks',
@@ -242,6 +245,7 @@ def score_run(run: RunData) -> Dict[str, object]:
                                  s.get('k_consensus', 1.0)).rate
     except ValueError:
         bound = float('nan')
+    recoveries = M.recovery_steps_per_robot(run.fallback)
     target_time = radius = None
     if s['task'] == 'target':
         target = np.asarray(s.get('target') or (1.2, 0.6), float)
@@ -280,6 +284,10 @@ def score_run(run: RunData) -> Dict[str, object]:
         'chance_violation_rate_enforced': optional_float(
             M.chance_violation_rate(P, R_s, enforced_threshold(s))),
         'recovery_fraction': float(run.fallback.mean()) if run.fallback.size else 0.0,
+        'path_length': M.commanded_path_length(run.u, dt),
+        'path_length_true': M.path_length(P),
+        'recovery_steps_per_robot': float(recoveries.mean()) if recoveries.size else 0.0,
+        'recovery_steps_max': int(recoveries.max()) if recoveries.size else 0,
     }
     if s['task'] == 'formation':
         out['converged'] = bool(comps[-1] == 1 and formation_rms <= formation_bound)
