@@ -26,6 +26,7 @@ from wasser_agent.laws import (CONTROLLERS, LAWS, TASKS, LawGains, circle_distan
 from wasser_agent.barriers import (kappa_eps, lambda_max_2x2, lookahead_step_error,
                                    relative_neighborhood, resolve_buffer)
 from wasser_agent.safety import LocalSafetyFilter, SafetyParams, SafetyResult
+from wasser_agent.uncertainty_law import information_meeting, rest_lengths
 from wasser_agent.unicycle import MAPPINGS, lookahead_to_unicycle, to_unicycle
 
 BELIEF_MODES = ('ekf', 'raw')
@@ -405,7 +406,8 @@ class AgentCore:
             p_i, p_j = q_i, q_j
         d_des = (self._d_des[self.robot_id, [nb.robot_id for nb in neighbors]]
                  if self._d_des is not None else None)
-        meeting = self._meet([nb.meeting for nb in neighbors])
+        meeting = self._meet([nb.meeting for nb in neighbors],
+                             own.cov, [nb.cov for nb in neighbors])
         target = self._target
         if c.task == 'rendezvous' and c.law == 'spacing':
             target = meeting + ahead_i   # the meeting point, for the controlled point
@@ -414,7 +416,9 @@ class AgentCore:
             slots = (self._slots[self.robot_id], self._slots[[nb.robot_id for nb in neighbors]])
         law = nominal_control(c.controller, c.task, p_i, own.cov, p_j, C_j, gains=self.gains,
                               d_th=c.d_th, d_des=d_des, target=target,
-                              spacing=self._spacing(own.cov, C_j), slots=slots,
+                              spacing=self._spacing(own.cov, C_j, own.fix_cov,
+                                                    [nb.fix_cov for nb in neighbors]),
+                              slots=slots,
                               obstacles=self._obstacle_margins(own.cov),
                               team_size=c.n_robots)
         if c.safety:
@@ -486,7 +490,7 @@ class AgentCore:
             v = min(max(v, lo), hi) if lo <= hi else 0.0
         return v, omega
 
-    def _meet(self, estimates):
+    def _meet(self, estimates, C_i=None, C_j=()):
         """Eq. (S5): replace this robot's meeting-point estimate by the mean of its own
         and its neighbours' (equal-neighbour averaging); returns it.
 
@@ -496,7 +500,11 @@ class AgentCore:
         1/N took hundreds, long enough for clusters to form round their own estimates.
         """
         known = [np.asarray(z, float) for z in estimates if z is not None]
-        if known:
+        if known and self.config.controller == 'uncertainty':
+            # Eq. (U2): well-localized robots anchor the meeting point.
+            C_k = [c for z, c in zip(estimates, C_j) if z is not None]
+            self.meeting = information_meeting(self.meeting, C_i, known, C_k)
+        elif known:
             self.meeting = (self.meeting + np.sum(known, axis=0)) / (len(known) + 1)
         return self.meeting
 
@@ -510,7 +518,7 @@ class AgentCore:
         out[:, 2] += c.obstacle_d_th + c.control_lookahead + self._kappa * sig
         return out
 
-    def _spacing(self, C_i, C_j):
+    def _spacing(self, C_i, C_j, R_i=None, R_j=()):
         """Rest lengths s_ij of the 'spacing' law [m]: the CBF's margin plus a slack.
 
         The Wasserstein law knows the covariances, so its robots stop at the
@@ -519,6 +527,12 @@ class AgentCore:
         """
         c = self.config
         base = c.d_th + c.buffer + 2.0 * c.control_lookahead + c.spacing_slack
+        if c.controller == 'uncertainty' and len(C_j):
+            # Eq. (U1): the margin with the buffer of the pair's own belief jitter.
+            return rest_lengths(C_i, R_i, C_j, R_j, base=base, buffer=c.buffer,
+                                kappa=self._kappa, process_noise=c.process_noise,
+                                sigmas=c.barrier_sigmas, gamma=c.cbf_gain, dt=c.dt,
+                                belief=c.belief)
         if c.controller != 'wasserstein' or not len(C_j):
             return base
         return base + self._kappa * np.sqrt(np.maximum(lambda_max_2x2(C_i + C_j), 0.0))

@@ -12,6 +12,9 @@ Three controllers are compared in the paper:
     GPS-based baseline [24]; raw position fixes are taken as exact. The caller
     passes the fixes as ``m_i``/``m_j``; rendezvous uses the unweighted
     Laplacian, formation the Euclidean law of eqs. (20)-(21).
+``'uncertainty'``
+    Our own law, ``wasser_agent.uncertainty_law`` (docs/uncertainty_law.md):
+    jitter-aware rest lengths and information-weighted consensus.
 
 and three tasks: ``'rendezvous'`` (Sec. IV-A), ``'formation'`` (Sec. IV-C,
 circle formation of Sec. V-B) and ``'target'`` (rendezvous plus attraction to
@@ -59,7 +62,7 @@ __all__ = [
     'assign_circle_slots', 'circle_distances', 'circle_positions', 'nominal_control',
 ]
 
-CONTROLLERS = ('wasserstein', 'distance', 'gps')
+CONTROLLERS = ('wasserstein', 'distance', 'gps', 'uncertainty')
 TASKS = ('rendezvous', 'formation', 'target')
 LAWS = ('spacing', 'paper')
 
@@ -523,6 +526,14 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
         raise ValueError("task 'formation' needs d_des")
     if task == 'target' and target is None:
         raise ValueError("task 'target' needs target")
+    if controller == 'uncertainty' and gains.law == 'spacing':
+        # Our own law (docs/uncertainty_law.md), in its own module.
+        from .uncertainty_law import uncertainty_control
+        return uncertainty_control(task, m_i, C_i, m_j, C_j, gains=gains, d_th=d_th,
+                                   target=target, spacing=spacing, slots=slots,
+                                   obstacles=obstacles, team_size=team_size)
+    if controller == 'uncertainty':
+        controller = 'distance'   # the paper's equations have no such law: its baseline
     if gains.law == 'spacing':
         return _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots,
                             obstacles, team_size)
