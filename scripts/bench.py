@@ -494,21 +494,75 @@ def _foxglove_watcher(log_path: str, stop: threading.Event, counts: dict):
                 counts['messages'] = counts.get('messages', 0) + 1
 
 
+class _FoxgloveCpu(threading.Thread):
+    """CPU of the run's Foxglove node (% of one core) over the stepping window, as
+    ProcSampler measures the agents': from ``team connected`` to ``done:``."""
+
+    def __init__(self, sim_log: str, period: float = 0.2):
+        super().__init__(daemon=True)
+        self.sim_log, self.period = sim_log, period
+        self.first = self.last = None
+        self.stop_event = threading.Event()
+
+    def _pid(self):
+        me = str(os.getpid())
+        for entry in filter(str.isdigit, os.listdir('/proc')):
+            try:
+                with open(f'/proc/{entry}/stat') as handle:
+                    if handle.read().rsplit(')', 1)[1].split()[1] != me:
+                        continue
+                with open(f'/proc/{entry}/cmdline', 'rb') as handle:
+                    if b'wasser_eval.foxglove_node' in handle.read():
+                        return int(entry)
+            except (OSError, IndexError):
+                continue
+        return None
+
+    def run(self):
+        pid = None
+        while not self.stop_event.is_set():
+            try:
+                with open(self.sim_log, 'rb') as handle:
+                    text = handle.read()
+            except OSError:
+                text = b''
+            if b'done:' in text:
+                return
+            if b'team connected' in text:
+                pid = pid or self._pid()
+                sample = _proc_sample(pid) if pid else None
+                if sample is not None:
+                    self.first = self.first or (time.monotonic(), sample[0])
+                    self.last = (time.monotonic(), sample[0])
+            self.stop_event.wait(self.period)
+
+    def percent(self) -> float:
+        if self.first is None or self.last[0] - self.first[0] < 0.5:
+            return math.nan
+        return 100 * (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
+
+
 def bench_foxglove(table: Table, quick: bool):
-    """N = 10 lockstep with and without ``--foxglove`` (a client watching every channel)."""
+    """N = 10 lockstep with and without ``--foxglove`` (a client watching every channel).
+
+    Runs alternate in pairs whose order flips each time (without, with, with, without,
+    ...), so that a drift of the machine's load falls on both sides; medians compare.
+    """
     from wasser_sim import team
     n, steps = 10, (200 if quick else 600)
-    pairs = 1 if quick else 2
+    pairs = 1 if quick else 4
     rates = {False: [], True: []}
-    served = 0
-    for _ in range(pairs):
-        for with_server in (False, True):
+    served, node_cpu = 0, []
+    for k in range(pairs):
+        for with_server in ((False, True) if k % 2 == 0 else (True, False)):
             tmp = tempfile.mkdtemp(prefix='wasser-bench-')
             stop, counts = threading.Event(), {}
             watcher = threading.Thread(target=_foxglove_watcher, daemon=True, args=(
                 os.path.join(tmp, 'logs', 'foxglove.log'), stop, counts))
+            cpu = _FoxgloveCpu(os.path.join(tmp, 'logs', 'simulator.log'))
             if with_server:
                 watcher.start()
+                cpu.start()
             try:
                 team.run_team(scenario_for(n, steps), tmp, record=False, progress=False,
                               agents_per_process=1, timeout_s=120.0 + 2.0 * steps,
@@ -516,6 +570,8 @@ def bench_foxglove(table: Table, quick: bool):
                 with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
                     done = _DONE_RATE_RE.findall(handle.read())
                 rates[with_server].append(float(done[-1][2]))
+                print(f'foxglove pair {k}: {"with" if with_server else "without"} '
+                      f'{float(done[-1][2]) * DT:.3f} x', file=sys.stderr)
             except Exception as exc:  # a failed run is reported, the benchmark goes on
                 table.row(f'Foxglove N = {n}: run failed ({type(exc).__name__})', math.nan, '')
                 print(exc, file=sys.stderr)
@@ -523,7 +579,10 @@ def bench_foxglove(table: Table, quick: bool):
                 stop.set()
                 if with_server:
                     watcher.join(5.0)
+                    cpu.stop_event.set()
+                    cpu.join(5.0)
                     served += counts.get('messages', 0)
+                    node_cpu.append(cpu.percent())
                 shutil.rmtree(tmp, ignore_errors=True)
     if not rates[False] or not rates[True]:
         return
@@ -531,8 +590,10 @@ def bench_foxglove(table: Table, quick: bool):
     table.row(f'ROS lockstep N = {n}: real-time factor without a Foxglove server '
               f'({steps} steps, median of {len(rates[False])})', base * DT, 'x', '1.00')
     table.row(f'ROS lockstep N = {n}: real-time factor with --foxglove, one client on '
-              f'every channel ({served} messages)', fox * DT, 'x',
-              f'{fox / base:.2f} of without')
+              f'every channel ({served} messages, median of {len(rates[True])})', fox * DT,
+              'x', f'{fox / base:.2f} of without')
+    table.row(f'ROS lockstep N = {n}: CPU of the Foxglove node while stepping (median)',
+              float(np.nanmedian(node_cpu)) if node_cpu else math.nan, '% of core', '')
 
 
 # -- 4. real-time latency -----------------------------------------------------------------

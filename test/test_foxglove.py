@@ -268,3 +268,130 @@ def test_the_layout_is_generated_and_names_served_topics():
     for field in re.findall(r'/wasser/team\.(\w+)', text):
         assert field in SCHEMAS['/wasser/team']['properties'], field
     assert '"panelType":"ThreeDee"' in committed and '"panelType":"Table"' in committed
+
+
+# -- Reading fields straight from the CDR bytes (what the live node decodes) ------------
+
+def _filled(msg, rng):
+    """``msg`` with every field random: strings and sequences of random lengths, so that
+    every alignment case of the walk comes up."""
+    from rosidl_parser import definition as idl
+    for name, t in zip(msg.get_fields_and_field_types(), msg.SLOT_TYPES):
+        if isinstance(t, idl.NamespacedType):
+            _filled(getattr(msg, name), rng)
+        elif isinstance(t, idl.AbstractString):
+            setattr(msg, name, 'ab' * rng.randrange(0, 7))
+        elif isinstance(t, (idl.Array, idl.AbstractSequence)):
+            n = t.size if isinstance(t, idl.Array) else rng.randrange(0, 6)
+            real = t.value_type.typename in ('double', 'float')
+            setattr(msg, name, [rng.random() if real else rng.randrange(0, 200)
+                                for _ in range(n)])
+        elif t.typename == 'boolean':
+            setattr(msg, name, rng.random() < 0.5)
+        elif t.typename in ('double', 'float'):
+            setattr(msg, name, rng.random() * 10 - 5)
+        else:
+            setattr(msg, name, rng.randrange(0, 200))
+    return msg
+
+
+def _field(msg, path):
+    for name in path.split('.'):
+        msg = getattr(msg, name)
+    return msg if isinstance(msg, (str, bool, int, float)) else tuple(msg)
+
+
+@pytest.mark.parametrize('type_name', ['wasser_msgs/SafetyStatus', 'wasser_msgs/Belief',
+                                       'wasser_msgs/Detections', 'nav_msgs/Odometry',
+                                       'sensor_msgs/CameraInfo'])
+def test_cdr_reader_reads_every_field_as_deserialization_does(type_name):
+    """Every field, alone and all together in either order, equals what
+    deserialize_message gives (CameraInfo: a sequence and strings before fixed arrays)."""
+    import importlib
+    import random
+    from rclpy.serialization import serialize_message
+    from wasser_eval.foxglove_cdr import CdrReader, StampReader, _leaves
+    package, name = type_name.split('/')
+    cls = getattr(importlib.import_module(f'{package}.msg'), name)
+    paths = [path for path, _ in _leaves(cls)]
+    readers = [CdrReader(cls, [path]) for path in paths]
+    readers += [CdrReader(cls, paths), CdrReader(cls, paths[::-1])]
+    stamp = StampReader(cls)
+    rng = random.Random(7)
+    for _ in range(100):
+        msg = _filled(cls(), rng)
+        raw = serialize_message(msg)
+        for reader in readers:
+            assert reader.values(raw) == tuple(_field(msg, p) for p in reader.paths)
+        assert stamp(raw) == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def test_cdr_reader_refuses_what_it_cannot_walk():
+    from sensor_msgs.msg import JointState
+    from wasser_eval.foxglove_cdr import CdrReader
+    from wasser_msgs.msg import SafetyStatus
+    with pytest.raises(ValueError, match='no primitive field'):
+        CdrReader(SafetyStatus, ['no_such_field'])
+    with pytest.raises(ValueError, match='no CDR walk'):
+        CdrReader(JointState, ['position'])          # after a sequence of strings
+    with pytest.raises(ValueError, match='not plain CDR'):
+        CdrReader(SafetyStatus, ['recovery']).values(b'\x00\x07\x00\x00' + bytes(200))
+
+
+def test_cdr_reader_hands_other_encapsulations_to_its_fallback():
+    from rclpy.serialization import serialize_message
+    from wasser_eval.foxglove_cdr import CdrReader
+    from wasser_msgs.msg import Detections
+    msg = Detections(robot_id=4, ids=[1, 2])
+    seen = []
+
+    def fallback(raw, msg_type):
+        seen.append(raw[:2])
+        return msg
+    reader = CdrReader(Detections, ['ids', 'robot_id'], fallback)
+    assert reader.values(serialize_message(msg)) == ((1, 2), 4) and not seen
+    assert reader.values(b'\x00\x07' + bytes(30)) == ((1, 2), 4) and seen == [b'\x00\x07']
+
+
+def test_the_node_decodes_the_team_as_the_messages_say():
+    """The node's partial decodes give the same team state as whole messages."""
+    import random
+    from rclpy.serialization import serialize_message
+    from wasser_eval import foxglove_node as fn
+    from wasser_eval import foxglove_scene as fs
+    from nav_msgs.msg import Odometry
+    from wasser_msgs.msg import Belief, Detections, SafetyStatus
+    rng = random.Random(3)
+    whole, partial = fs.TeamState(), fs.TeamState()
+    for i in range(4):
+        truth, belief = _filled(Odometry(), rng), _filled(Belief(), rng)
+        belief.robot_id = i
+        detections, safety = _filled(Detections(), rng), _filled(SafetyStatus(), rng)
+        detections.robot_id = safety.robot_id = i
+        fs.on_truth(whole, i, truth)
+        fs.on_belief(whole, belief)
+        fs.on_detections(whole, detections)
+        fs.on_safety(whole, safety)
+        fs.on_truth(partial, i, fn._TRUTH.message(serialize_message(truth)))
+        fs.on_belief(partial, fn._BELIEF.message(serialize_message(belief)))
+        fs.on_detections(partial, fn._DETECTIONS.message(serialize_message(detections)))
+        fs.on_safety(partial, fn._SAFETY.message(serialize_message(safety)), count=False)
+        partial.recoveries_total += fn._RECOVERY.values(serialize_message(safety))[0]
+    covs = (whole.covs, partial.covs)
+    whole.covs = partial.covs = {}
+    assert whole == partial
+    assert all((covs[0][i] == covs[1][i]).all() for i in covs[0]) and covs[0].keys() == \
+        covs[1].keys()
+
+
+def test_a_step_is_drawn_with_its_own_ground_truths():
+    """A robot's next step arriving before a teammate's current one does not move it in
+    the current step's drawing."""
+    from wasser_eval.foxglove_scene import StepGate
+    gate = StepGate(2)
+    assert not gate.truth(0, 10, 'r0 k10')
+    assert not gate.truth(0, 20, 'r0 k20')
+    assert gate.truth(1, 10, 'r1 k10')
+    assert gate.payloads == {0: 'r0 k10', 1: 'r1 k10'}
+    assert not gate.truth(0, 10, 'late') and gate.truth(1, 20, 'r1 k20')
+    assert gate.payloads == {0: 'r0 k20', 1: 'r1 k20'}

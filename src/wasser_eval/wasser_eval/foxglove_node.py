@@ -14,9 +14,24 @@ safety table; see :mod:`wasser_eval.foxglove_scene`) at that step's simulation t
 ws://``host``:``port``         Foxglove WebSocket (``foxglove.sdk.v1``)  out
 =============================  ========================================  ===
 
-Every subscription is best effort (a viewer must never hold a lockstep publisher up),
-keep-last ``depth``.  The node logs ``serving ... on ws://HOST:PORT`` once it listens.
+Every subscription is best effort (a viewer must never hold a lockstep publisher up).
+The node is built to take as little CPU from the run as it can (a lockstep team on few
+cores slows by what its viewer takes; docs/performance.md, "Foxglove server"):
+
+- it subscribes raw and reads from the bytes only the fields it shows, only for the steps
+  it draws (at most ``max_rate`` a second), and of every message only a ground truth's
+  stamp and a safety status's ``recovery`` flag (the recovery total counts every step;
+  :mod:`wasser_eval.foxglove_cdr`);
+- only ground truths (keep-last ``depth``) wake it.  Safety statuses (keep-last
+  ``depth``) are taken, without an executor, as each ground truth of their robot
+  arrives; beliefs and detections (keep-last 1: only the latest is shown) when a step is
+  drawn;
+- its threads run at niceness ``nice``, so that on a busy machine the run's own
+  processes get the CPU first.
+
+The node logs ``serving ... on ws://HOST:PORT`` once it listens.
 """
+import os
 import signal
 
 import rclpy
@@ -25,14 +40,54 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_eval import foxglove_scene as fs
+from wasser_eval.foxglove_cdr import CdrReader, StampReader
 from wasser_eval.foxglove_server import DEFAULT_MAX_RATE, DEFAULT_PORT, TeamServer
 from wasser_eval.markers import MarkerSettings
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
+
+# What the node reads of each message (wasser_eval.foxglove_scene.on_*: the same names).
+_TRUTH_FIELDS = [f'pose.pose.{f}' for f in (
+    'position.x', 'position.y', 'orientation.x', 'orientation.y', 'orientation.z',
+    'orientation.w')] + ['twist.twist.linear.x', 'twist.twist.linear.y']
+_SAFETY_FIELDS = ['robot_id', 'solver_status', 'recovery', 'fallback', 'min_barrier',
+                  'n_neighbors', 'rejected_messages']
+_STAMP = StampReader(Odometry, deserialize_message)
+_RECOVERY = CdrReader(SafetyStatus, ['recovery'], deserialize_message)
+_TRUTH = CdrReader(Odometry, _TRUTH_FIELDS, deserialize_message)
+_BELIEF = CdrReader(Belief, ['robot_id', 'x', 'y', 'covariance'], deserialize_message)
+_DETECTIONS = CdrReader(Detections, ['robot_id', 'ids'], deserialize_message)
+_SAFETY = CdrReader(SafetyStatus, _SAFETY_FIELDS, deserialize_message)
+
+
+def _take_all(sub):
+    """Every message waiting in ``sub``'s queue (raw bytes), oldest first."""
+    out = []
+    with sub.handle:
+        while True:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                return out
+            out.append(taken[0])
+
+
+def yield_cpu(nice: int):
+    """Add ``nice`` to the niceness of every thread of this process (Linux: per thread;
+    threads started later inherit their starter's)."""
+    if nice <= 0:
+        return
+    for tid in os.listdir('/proc/self/task'):
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid),
+                           min(19, os.getpriority(os.PRIO_PROCESS, int(tid)) + nice))
+        except OSError:         # a thread that ended meanwhile
+            pass
 
 
 class FoxgloveNode(Node):
@@ -59,11 +114,27 @@ class FoxgloveNode(Node):
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1000.0)],
             read_only=True)).value
         depth = p('depth', 100, ParameterDescriptor(
-            description='subscription queue depth',
+            description='queue depth of the ground truth and safety status subscriptions',
             integer_range=[IntegerRange(from_value=1, to_value=10000, step=1)],
+            read_only=True)).value
+        self.nice = p('nice', 10, ParameterDescriptor(
+            description='niceness added to the node (0: none): the run it shows comes first',
+            integer_range=[IntegerRange(from_value=0, to_value=19, step=1)],
             read_only=True)).value
         self._qos = QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
                                reliability=ReliabilityPolicy.BEST_EFFORT)
+        self._latest_qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                                      reliability=ReliabilityPolicy.BEST_EFFORT)
+        # Subscriptions read on demand: on a node that no executor spins.
+        self._inputs = rclpy.create_node(f'{self.get_name()}_inputs',
+                                         namespace=self.get_namespace(),
+                                         context=self.context,
+                                         start_parameter_services=False,
+                                         enable_rosout=False,
+                                         parameter_overrides=[Parameter('use_sim_time',
+                                                                        value=False)])
+        self._safety_subs, self._belief_subs, self._detection_subs = {}, {}, {}
+        self._safety_raw = {}       # robot -> latest safety status not yet decoded
         self.settings = MarkerSettings()
         self.frame = 'map'
         self.sensing_range = 1.2
@@ -101,21 +172,55 @@ class FoxgloveNode(Node):
                 continue
             ns = self.robot_ns.format(id=i)
             self.create_subscription(Odometry, f'{ns}/ground_truth',
-                                     lambda m, i=i: self._on_truth(i, m), self._qos)
-            self.create_subscription(Belief, f'{ns}/belief',
-                                     lambda m: fs.on_belief(self.state, m), self._qos)
-            self.create_subscription(Detections, f'{ns}/detections',
-                                     lambda m: fs.on_detections(self.state, m), self._qos)
-            self.create_subscription(SafetyStatus, f'{ns}/safety_status',
-                                     lambda m: fs.on_safety(self.state, m), self._qos)
+                                     lambda raw, i=i: self._on_truth(i, raw), self._qos,
+                                     raw=True)
+            inputs = self._inputs.create_subscription
+            self._safety_subs[i] = inputs(SafetyStatus, f'{ns}/safety_status', _ignore,
+                                          self._qos, raw=True)
+            self._belief_subs[i] = inputs(Belief, f'{ns}/belief', _ignore,
+                                          self._latest_qos, raw=True)
+            self._detection_subs[i] = inputs(Detections, f'{ns}/detections', _ignore,
+                                             self._latest_qos, raw=True)
             self._subscribed.add(i)
 
-    def _on_truth(self, i: int, msg: Odometry):
-        fs.on_truth(self.state, i, msg)
-        t_ns = fs.stamp_of(msg)
-        if self.gate.truth(i, t_ns):
-            self.server.publish(self.settings, self.state, t_ns, self.frame,
-                                self.sensing_range)
+    def _take_safety(self, i: int):
+        """Count robot ``i``'s waiting safety statuses' recoveries; keep the latest."""
+        taken = _take_all(self._safety_subs[i])
+        if taken:
+            recovered = sum(bool(_RECOVERY.values(raw)[0]) for raw in taken)
+            self.state.recoveries_total += recovered
+            self._safety_raw[i] = taken[-1]
+
+    def _on_truth(self, i: int, raw: bytes):
+        if i in self._safety_subs:
+            self._take_safety(i)
+        t_ns = _STAMP(raw)
+        if self.gate.truth(i, t_ns, raw) and self.server.due(t_ns):
+            self._decode_step()
+            self.server.draw(self.settings, self.state, t_ns, self.frame,
+                             self.sensing_range)
+
+    def _decode_step(self):
+        """Bring :attr:`state` to the step just completed: its ground truths, and each
+        robot's latest belief, detections and safety status."""
+        state = self.state
+        for i, raw in self.gate.payloads.items():
+            fs.on_truth(state, i, _TRUTH.message(raw))
+        for i in self._safety_subs:
+            self._take_safety(i)
+        for raw in self._safety_raw.values():
+            fs.on_safety(state, _SAFETY.message(raw), count=False)
+        self._safety_raw.clear()
+        for subs, reader, on in ((self._belief_subs, _BELIEF, fs.on_belief),
+                                 (self._detection_subs, _DETECTIONS, fs.on_detections)):
+            for sub in subs.values():
+                taken = _take_all(sub)
+                if taken:
+                    on(state, reader.message(taken[-1]))
+
+
+def _ignore(_raw):
+    """Callback of a subscription that no executor spins (never called)."""
 
 
 def main(args=None):
@@ -125,6 +230,7 @@ def main(args=None):
     node = None
     try:
         node = FoxgloveNode()
+        yield_cpu(node.nice)
         spin_until(make_executor(node))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -132,6 +238,7 @@ def main(args=None):
         if node is not None:
             node.get_logger().info(f'served {node.server.published} steps')
             node.server.close()
+            node._inputs.destroy_node()
             node.destroy_node()
         rclpy.try_shutdown()
 

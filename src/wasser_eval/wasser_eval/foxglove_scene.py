@@ -104,37 +104,43 @@ def on_detections(state: TeamState, msg) -> None:
     state.detections[int(msg.robot_id)] = [int(j) for j in msg.ids]
 
 
-def on_safety(state: TeamState, msg) -> None:
-    """A ``wasser_msgs/SafetyStatus``: the table row of its robot; counts recoveries."""
+def on_safety(state: TeamState, msg, count: bool = True) -> None:
+    """A ``wasser_msgs/SafetyStatus``: the table row of its robot; counts recoveries
+    (unless ``count`` is False: a caller that counted them from every message itself)."""
     state.safety[int(msg.robot_id)] = RobotSafety(
         str(msg.solver_status), bool(msg.recovery), bool(msg.fallback),
         float(msg.min_barrier), int(msg.n_neighbors), int(msg.rejected_messages))
-    state.recoveries_total += bool(msg.recovery)
+    if count:
+        state.recoveries_total += bool(msg.recovery)
 
 
 class StepGate:
     """Tell when every robot's ground truth of a step has arrived (the step is drawn then).
 
     Steps are told apart by stamp; a stamp older than the last complete one is late and
-    ignored, and at most ``keep`` incomplete steps are remembered.
+    ignored, and at most ``keep`` incomplete steps are remembered.  Each robot's
+    ``payload`` of the step (its message, or its bytes) is kept until the step is whole:
+    :attr:`payloads` then holds exactly that step's, robot by robot.
     """
 
     def __init__(self, n_robots: int, keep: int = 50):
         self.n, self.keep = int(n_robots), keep
-        self._seen: Dict[int, set] = {}
+        self._seen: Dict[int, dict] = {}
         self.last = -1
+        self.payloads: dict = {}
 
-    def truth(self, i: int, t_ns: int) -> bool:
+    def truth(self, i: int, t_ns: int, payload=None) -> bool:
         """Robot ``i``'s ground truth of stamp ``t_ns`` arrived; True when the step is whole."""
         if t_ns <= self.last or self.n <= 0:
             return False
-        robots = self._seen.setdefault(t_ns, set())
-        robots.add(i)
+        robots = self._seen.setdefault(t_ns, {})
+        robots[i] = payload
         if len(robots) < self.n:
             if len(self._seen) > self.keep:
                 del self._seen[min(self._seen)]
             return False
         self.last = t_ns
+        self.payloads = robots
         for k in [k for k in self._seen if k <= t_ns]:
             del self._seen[k]
         return True

@@ -67,11 +67,26 @@ class TeamServer:
                 frame: str = 'map', sensing_range: Optional[float] = None) -> bool:
         """Broadcast ``t_ns`` as the time and log the step; False when it is not drawn
         (nobody watches, or the last step was drawn less than ``1 / max_rate`` ago)."""
-        self.server.broadcast_time(int(t_ns))
-        now = time.monotonic()
-        if now - self._last_drawn < self.min_period or not self.watched():
+        if not self.due(t_ns):
             return False
-        self._last_drawn = now
+        self.draw(settings, state, t_ns, frame, sensing_range)
+        return True
+
+    def due(self, t_ns: int) -> bool:
+        """Broadcast ``t_ns`` as the time; whether that step is to be drawn (someone
+        watches, and the last step was drawn at least ``1 / max_rate`` ago).
+
+        A caller that builds the state only for drawn steps asks this first, then
+        :meth:`draw`.
+        """
+        self.server.broadcast_time(int(t_ns))
+        return (time.monotonic() - self._last_drawn >= self.min_period
+                and self.watched())
+
+    def draw(self, settings: MarkerSettings, state: TeamState, t_ns: int,
+             frame: str = 'map', sensing_range: Optional[float] = None):
+        """Log the step on every channel that a client subscribes to."""
+        self._last_drawn = time.monotonic()
         payloads = {
             TOPIC_SCENE: lambda: scene_update(settings, state, t_ns, frame),
             TOPIC_TRANSFORMS: lambda: frame_transforms(state, t_ns, frame),
@@ -83,7 +98,6 @@ class TeamServer:
             if channel.has_sinks():
                 channel.log(make(), log_time=int(t_ns))
         self.published += 1
-        return True
 
     def close(self):
         """Stop the server (clients see it close)."""

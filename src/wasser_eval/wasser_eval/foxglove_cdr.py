@@ -1,0 +1,217 @@
+"""Read some fields of a serialized ROS 2 message (its CDR bytes) without deserializing it.
+
+The Foxglove node subscribes raw: it keeps the bytes it receives and decodes only the
+fields it shows, and only for the steps it draws; what it needs of every message (the
+stamp of a ground truth, the QP recovery flag of a safety status, so that the recovery
+total counts every step) is read the same way.  A read takes 1 to 5 us, where
+``rclpy.serialization.deserialize_message`` takes 10 to 40 us (building every nested
+message object).
+
+The layout is that of CDR (XCDR1, what ``rmw_fastrtps_cpp`` writes): a 4-byte
+encapsulation header (``00 01`` little endian, ``00 00`` big endian), then the fields in
+order, nested messages inline, each primitive aligned to its own size counted from the
+end of that header, a string or a sequence as a ``uint32`` length then its elements (a
+string's length counts its terminating NUL; an empty sequence has no padding).  The walk
+is compiled once per message type from the type's own ``SLOT_TYPES``, so a field added
+to a message moves the reader with it; bytes in any other encapsulation go to the
+reader's ``fallback`` (the node passes ``rclpy.serialization.deserialize_message``; no
+rclpy here: pure core).
+"""
+import importlib
+import struct
+from types import SimpleNamespace
+from typing import Iterator, List, Sequence, Tuple
+
+from rosidl_parser import definition as idl
+
+#: Size [bytes] and struct code of each primitive (``BasicType.typename``).
+_PRIMITIVES = {
+    'boolean': (1, '?'), 'octet': (1, 'B'), 'char': (1, 'B'), 'uint8': (1, 'B'),
+    'int8': (1, 'b'), 'uint16': (2, 'H'), 'int16': (2, 'h'), 'uint32': (4, 'I'),
+    'int32': (4, 'i'), 'float': (4, 'f'), 'uint64': (8, 'Q'), 'int64': (8, 'q'),
+    'double': (8, 'd'),
+}
+_ENDIAN = {b'\x00\x01': '<', b'\x00\x00': '>'}
+# Kinds of a step of the walk (kind, alignment, size [bytes], struct code or count).
+_SKIP, _SKIP_STRING, _SKIP_SEQ, _READ, _READ_ARRAY, _READ_STRING, _READ_SEQ = range(7)
+
+
+def _message_class(t: idl.NamespacedType):
+    return getattr(importlib.import_module('.'.join(t.namespaces)), t.name)
+
+
+def _primitive(t):
+    if isinstance(t, idl.BasicType) and t.typename in _PRIMITIVES:
+        return _PRIMITIVES[t.typename]
+    return None
+
+
+def _leaves(cls, prefix: str = '') -> Iterator[Tuple[str, object]]:
+    """(dotted path, IDL type) of each value of ``cls`` in serialized order; nested
+    messages are walked into, an array or sequence of primitives is one value."""
+    for name, t in zip(cls.get_fields_and_field_types(), cls.SLOT_TYPES):
+        path = prefix + name
+        if isinstance(t, idl.NamespacedType):
+            yield from _leaves(_message_class(t), path + '.')
+        elif isinstance(t, idl.Array) and _primitive(t.value_type) is None:
+            for k in range(t.size):
+                if isinstance(t.value_type, idl.NamespacedType):
+                    yield from _leaves(_message_class(t.value_type), f'{path}[{k}].')
+                else:
+                    yield f'{path}[{k}]', t.value_type
+        else:
+            yield path, t
+
+
+def _step(t, read: bool):
+    """The walk's step over (or reading) one value of IDL type ``t``."""
+    prim = _primitive(t)
+    if prim is not None:
+        size, code = prim
+        return (_READ, size, size, code) if read else (_SKIP, size, size, '')
+    if isinstance(t, idl.AbstractString) and not isinstance(t, idl.AbstractWString):
+        return (_READ_STRING if read else _SKIP_STRING, 4, 0, '')
+    if isinstance(t, idl.Array) and _primitive(t.value_type) is not None:
+        size, code = _primitive(t.value_type)
+        return (_READ_ARRAY, size, size * t.size, f'{t.size}{code}') if read \
+            else (_SKIP, size, size * t.size, '')
+    if isinstance(t, idl.AbstractSequence) and _primitive(t.value_type) is not None:
+        size, code = _primitive(t.value_type)
+        return (_READ_SEQ if read else _SKIP_SEQ, size, size, code)
+    raise ValueError(f'no CDR walk over a {type(t).__name__}')
+
+
+def _merge(steps: List[tuple]) -> List[tuple]:
+    """Fold runs of fixed-size skips into one step each.
+
+    A run that starts aligned to ``a`` keeps every later value of alignment ``<= a`` at a
+    constant offset from its start (alignments are powers of two), so it is one skip.
+    """
+    out: List[tuple] = []
+    for step in steps:
+        kind, align, size, _ = step
+        if kind == _SKIP and out and out[-1][0] == _SKIP and out[-1][1] >= align:
+            _, run_align, run, _ = out[-1]
+            out[-1] = (_SKIP, run_align, -(-run // align) * align + size, '')
+        else:
+            out.append(step)
+    return out
+
+
+class CdrReader:
+    """Read the fields ``paths`` (dotted: ``'header.stamp.sec'``) of ``msg_type``'s CDR.
+
+    Parameters
+    ----------
+    msg_type : type
+        A generated ROS 2 message class (``wasser_msgs.msg.SafetyStatus``).
+    paths : sequence of str
+        Fields through nested messages, each a primitive, a string, or an array or
+        sequence of primitives (read as a tuple).
+    fallback : callable, optional
+        ``fallback(raw, msg_type)`` deserializes bytes that are not plain CDR; without
+        it they raise ValueError.
+
+    Raises
+    ------
+    ValueError
+        When a field does not exist or is not of those kinds, or a field before the last
+        one read is of a kind the walk cannot step over (a sequence of strings or of
+        messages).
+    """
+
+    def __init__(self, msg_type, paths: Sequence[str], fallback=None):
+        self.msg_type, self.paths, self.fallback = msg_type, tuple(paths), fallback
+        leaves = list(_leaves(msg_type))
+        order = [name for name, _ in leaves]
+        for path in self.paths:
+            if path not in order:
+                raise ValueError(f'{msg_type.__name__} has no primitive field {path!r}')
+        wanted = sorted(self.paths, key=order.index)
+        last = order.index(wanted[-1])
+        steps = [_step(t, name in self.paths) for name, t in leaves[:last + 1]]
+        self._steps = _merge(steps)
+        self._slot = [wanted.index(p) for p in self.paths]     # read order -> given order
+        self._structs = {e: {code: struct.Struct(e + code) for *_, code in self._steps
+                             if code} for e in _ENDIAN.values()}
+        self._u32 = {e: struct.Struct(e + 'I') for e in _ENDIAN.values()}
+        self._tree = _tree(self.paths)
+
+    def values(self, raw: bytes) -> tuple:
+        """The fields' values in ``raw`` (the serialized message, encapsulation included),
+        in the order of ``paths``."""
+        endian = _ENDIAN.get(bytes(raw[:2]))
+        if endian is None:          # not plain CDR: deserialize the whole message
+            if self.fallback is None:
+                raise ValueError(f'not plain CDR (encapsulation {bytes(raw[:2]).hex()})')
+            msg = self.fallback(bytes(raw), self.msg_type)
+            return tuple(_get(msg, p) for p in self.paths)
+        structs, u32 = self._structs[endian], self._u32[endian]
+        out, pos = [], 0
+        for kind, align, size, code in self._steps:
+            if kind == _SKIP:
+                pos = -(-pos // align) * align + size
+            elif kind == _READ:
+                pos = -(-pos // align) * align
+                out.append(structs[code].unpack_from(raw, 4 + pos)[0])
+                pos += size
+            elif kind == _READ_ARRAY:
+                pos = -(-pos // align) * align
+                out.append(structs[code].unpack_from(raw, 4 + pos))
+                pos += size
+            else:                   # a uint32 length first
+                pos = -(-pos // 4) * 4
+                n = u32.unpack_from(raw, 4 + pos)[0]
+                pos += 4
+                if kind == _READ_STRING:
+                    out.append(bytes(raw[4 + pos:4 + pos + max(n - 1, 0)]).decode())
+                    pos += n
+                elif kind == _SKIP_STRING:
+                    pos += n
+                elif n:
+                    pos = -(-pos // align) * align
+                    if kind == _READ_SEQ:
+                        out.append(struct.unpack_from(f'{endian}{n}{code}', raw, 4 + pos))
+                    pos += n * size
+                elif kind == _READ_SEQ:
+                    out.append(())
+        return tuple(out[k] for k in self._slot)
+
+    def message(self, raw: bytes) -> SimpleNamespace:
+        """The fields read as attributes of nested namespaces, as a deserialized message
+        would hold them (``m.header.stamp.sec``); other fields are absent."""
+        return _build(self._tree, dict(zip(self.paths, self.values(raw))))
+
+
+def _get(msg, path: str):
+    for name in path.split('.'):
+        msg = getattr(msg, name)
+    return tuple(msg) if not isinstance(msg, (str, bytes, bool, int, float)) else msg
+
+
+def _tree(paths) -> dict:
+    tree: dict = {}
+    for path in paths:
+        *parents, leaf = path.split('.')
+        node = tree
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = path
+    return tree
+
+
+def _build(tree: dict, values: dict) -> SimpleNamespace:
+    return SimpleNamespace(**{name: values[sub] if isinstance(sub, str) else
+                              _build(sub, values) for name, sub in tree.items()})
+
+
+class StampReader:
+    """``header.stamp`` [ns] of a ``msg_type``'s CDR bytes."""
+
+    def __init__(self, msg_type, fallback=None):
+        self._reader = CdrReader(msg_type, ['header.stamp.sec', 'header.stamp.nanosec'],
+                                 fallback)
+
+    def __call__(self, raw: bytes) -> int:
+        sec, nanosec = self._reader.values(raw)
+        return int(sec) * 1_000_000_000 + int(nanosec)
