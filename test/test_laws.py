@@ -13,6 +13,9 @@ from wasser_agent.laws import (CONTROLLERS, TASKS, LawGains, assign_circle_slots
 
 #: The paper's laws as written (the default 'spacing' law is tested below).
 PAPER = LawGains(law='paper')
+#: The controllers the loop references below implement ('uncertainty' has its own
+#: tests, test_uncertainty_law.py).
+PAPER_CONTROLLERS = ('wasserstein', 'distance', 'gps')
 
 
 def random_cov(rng, n, scale=0.05):
@@ -208,7 +211,7 @@ def test_target_term_points_at_target():
     np.testing.assert_allclose(target_attraction([0, 0], [0.01, 0], 2.0, 0.1), [0.02, 0])
 
 
-@pytest.mark.parametrize('controller', CONTROLLERS)
+@pytest.mark.parametrize('controller', PAPER_CONTROLLERS)
 def test_euler_rendezvous_converges(controller):
     rng = np.random.default_rng(5)
     N = 5
@@ -297,7 +300,7 @@ def loop_spacing(controller, task, mi, Ci, mj, Cj, spacing, slots, target, g):
     return u if n <= g.v_max else u * g.v_max / n
 
 
-@pytest.mark.parametrize('controller', CONTROLLERS)
+@pytest.mark.parametrize('controller', PAPER_CONTROLLERS)
 @pytest.mark.parametrize('task', TASKS)
 def test_spacing_law_against_loop(controller, task):
     rng = np.random.default_rng(100 + 10 * CONTROLLERS.index(controller) + TASKS.index(task))
