@@ -23,6 +23,8 @@ for pkg in ('wasser_agent', 'wasser_sim', 'wasser_eval'):
 from wasser_eval import sweep as S  # noqa: E402
 
 CONTROLLERS = ('wasserstein', 'distance', 'gps')
+#: docs/reproduction.md from this marker on is written by other scripts and kept.
+KEEP = '<!-- sections below are kept by scripts/reproduce.py -->'
 OBSTACLES = [[0.0, 0.3, 0.15], [0.6, -0.2, 0.12]]
 # Cheap experiments first: the team-size sweep (N = 50) dominates the cost.
 EXPERIMENTS = {
@@ -150,7 +152,12 @@ def write_report(rows, seeds, steps, made):
     parts += ['', '## Where our numbers agree with the paper, and where they do not', '',
               verdict(rows, noise_summary, size_summary), '']
     (ROOT / 'docs').mkdir(exist_ok=True)
-    (ROOT / 'docs' / 'reproduction.md').write_text('\n'.join(parts))
+    doc = ROOT / 'docs' / 'reproduction.md'
+    # Sections other scripts write (e.g. scripts/uncertainty_eval.py) follow KEEP and
+    # are carried over as they are.
+    if doc.exists() and KEEP in doc.read_text():
+        parts += ['', KEEP + doc.read_text().split(KEEP, 1)[1].rstrip('\n'), '']
+    doc.write_text('\n'.join(parts))
 
 
 def verdict(rows, noise_summary, size_summary):
