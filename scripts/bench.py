@@ -552,7 +552,7 @@ def bench_foxglove(table: Table, quick: bool):
     n, steps = 10, (200 if quick else 600)
     pairs = 1 if quick else 4
     rates = {False: [], True: []}
-    served, node_cpu = 0, []
+    served, node_cpu, pair_ratios = 0, [], []
     for k in range(pairs):
         for with_server in ((False, True) if k % 2 == 0 else (True, False)):
             tmp = tempfile.mkdtemp(prefix='wasser-bench-')
@@ -570,6 +570,8 @@ def bench_foxglove(table: Table, quick: bool):
                 with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
                     done = _DONE_RATE_RE.findall(handle.read())
                 rates[with_server].append(float(done[-1][2]))
+                if len(rates[True]) == len(rates[False]) == k + 1:
+                    pair_ratios.append(rates[True][-1] / rates[False][-1])
                 print(f'foxglove pair {k}: {"with" if with_server else "without"} '
                       f'{float(done[-1][2]) * DT:.3f} x', file=sys.stderr)
             except Exception as exc:  # a failed run is reported, the benchmark goes on
@@ -592,6 +594,9 @@ def bench_foxglove(table: Table, quick: bool):
     table.row(f'ROS lockstep N = {n}: real-time factor with --foxglove, one client on '
               f'every channel ({served} messages, median of {len(rates[True])})', fox * DT,
               'x', f'{fox / base:.2f} of without')
+    table.row(f'ROS lockstep N = {n}: with / without, pair by pair (median of '
+              f'{len(pair_ratios)})', float(np.median(pair_ratios)) if pair_ratios else math.nan,
+              'ratio', '')
     table.row(f'ROS lockstep N = {n}: CPU of the Foxglove node while stepping (median)',
               float(np.nanmedian(node_cpu)) if node_cpu else math.nan, '% of core', '')
 
