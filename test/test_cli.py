@@ -7,6 +7,7 @@ import importlib.util
 import io
 import pathlib
 
+from wasser_agent.laws import CONTROLLERS
 from wasser_eval.bag import resolve_bag_path
 from wasser_eval.score import HEADLINE_KEYS, SCORE_KEYS, headline_keys
 from wasser_sim.bridge import bridge_config_from_dict, bridge_scenario
@@ -59,7 +60,7 @@ def test_every_help_lists_choices_and_defaults():
         text = help_text(cli, command)
         assert text.startswith(f'usage: wasser {command}'), text[:80]
     run = help_text(cli, 'run')
-    assert '--controller {wasserstein,distance,gps}' in run
+    assert '--controller {' + ','.join(CONTROLLERS) + '}' in run
     assert '--task {rendezvous,formation,target}' in run
     for flag, default in (('--seed', '0'), ('--steps', '600'), ('--robots', '10'),
                           ('--mode', 'lockstep'), ('--noise', '0.05'), ('--duration', '60.0')):

@@ -225,7 +225,7 @@ def test_a_short_run_ends_with_a_passing_verdict(tmp_path):
     run = json.loads((out / 'run.json').read_text())
     assert run['state'] == 'finished' and str(run['domain_id']) in lines[0]
     assert {p['name'] for p in run['processes']} == {
-        'recorder', 'viz', 'robot_0', 'robot_1', 'robot_2', 'simulator'}
+        'recorder', 'robot_0', 'robot_1', 'robot_2', 'simulator'}   # markers: after the run
 
 
 def test_a_run_without_a_bag_that_collides_exits_4_and_scores_as_the_reference(tmp_path):
