@@ -219,12 +219,8 @@ def draw_steps(bag) -> List[Tuple[int, int, Dict[str, dict]]]:
                     fs.TOPIC_TEAM: fs.team_series(state, t_ns, sensing_range),
                     fs.TOPIC_SAFETY: fs.team_safety(state, t_ns),
                     '/wasser/markers': _marker_array(settings, state, t_ns, frame)}))
-        elif kind == 'belief':
-            fs.on_belief(state, msg)
-        elif kind == 'detections':
-            fs.on_detections(state, msg)
         else:
-            fs.on_safety(state, msg)
+            fs.ON_INPUT[kind](state, msg)
     return steps
 
 

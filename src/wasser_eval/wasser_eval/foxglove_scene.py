@@ -114,6 +114,10 @@ def on_safety(state: TeamState, msg, count: bool = True) -> None:
         state.recoveries_total += bool(msg.recovery)
 
 
+#: What each robot input topic (its last name) updates in a :class:`TeamState`.
+ON_INPUT = {'belief': on_belief, 'detections': on_detections, 'safety_status': on_safety}
+
+
 class StepGate:
     """Tell when every robot's ground truth of a step has arrived (the step is drawn then).
 

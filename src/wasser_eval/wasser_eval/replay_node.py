@@ -276,12 +276,8 @@ class Replayer(Node):
             if gate.truth(i, t_ns):
                 self.fox.publish(self.fox_settings, state, t_ns, self.fox_frame,
                                  self.fox_range)
-        elif kind == 'belief':
-            fs.on_belief(state, msg)
-        elif kind == 'detections':
-            fs.on_detections(state, msg)
-        else:
-            fs.on_safety(state, msg)
+        elif kind in fs.ON_INPUT:
+            fs.ON_INPUT[kind](state, msg)
 
     # ------------------------------------------------------------------ phases
 
