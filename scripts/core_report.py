@@ -60,12 +60,18 @@ def sweeps(seeds_50: str, seeds_100: str) -> tuple:
                 '--steps 900'),
         ('n10_target', f'--tasks target --noise 0.05,0.15 --robots 10 --seeds 0-19 '
                        f'--steps 900 --set "obstacles={OBSTACLES}"'),
-        ('n50', f'--tasks rendezvous,target --noise 0.05,0.15 --robots 50 --seeds {seeds_50} '
-                f'--steps 1200 --set "{BIG}"'),
+        # A large rendezvous settles late (its outliers roll round the team): at N = 50,
+        # 1200 steps left seed 1 at 1.35 packing radii, 1800 at 1.17.
+        ('n50', f'--tasks rendezvous --noise 0.05,0.15 --robots 50 --seeds {seeds_50} '
+                f'--steps 1800 --set "{BIG}"'),
+        ('n50_target', f'--tasks target --noise 0.05,0.15 --robots 50 --seeds {seeds_50} '
+                       f'--steps 1200 --set "{BIG}"'),
         ('n50_formation', f'--tasks formation --noise 0.05,0.15 --robots 50 '
                           f'--seeds {seeds_50} --steps 1500 {formation_settings(50)}'),
-        ('n100', f'--tasks rendezvous,target --noise 0.05,0.1 --robots 100 '
-                 f'--seeds {seeds_100} --steps 1500 --set "{BIG}"'),
+        ('n100', f'--tasks rendezvous --noise 0.05,0.1 --robots 100 '
+                 f'--seeds {seeds_100} --steps 1800 --set "{BIG}"'),
+        ('n100_target', f'--tasks target --noise 0.05,0.1 --robots 100 '
+                        f'--seeds {seeds_100} --steps 1200 --set "{BIG}"'),
         ('n100_formation', f'--tasks formation --noise 0.05,0.1 --robots 100 '
                            f'--seeds {seeds_100} --steps 2400 {formation_settings(100)}'),
     )
