@@ -5,8 +5,14 @@ participant shutdown, so every process is ended the hard way when it must be:
 SIGTERM, then SIGKILL after a grace period.  Each run reserves its own
 ``ROS_DOMAIN_ID`` through a lock file, so runs and tests on one machine never
 cross-talk, and discovery is kept on the loopback unless told otherwise.
+
+Large teams find each other through a Fast DDS discovery server
+(:func:`start_discovery_server`): loopback simple discovery was seen to find no more
+than 32 participants on a host, while a server, one per run on a port of the run's own
+domain, connected 100 agent processes.
 """
 import fcntl
+import glob
 import os
 import signal
 import subprocess
@@ -14,7 +20,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 #: Fast DDS maps a domain id to UDP ports; ids above 232 overflow the port range.
 MAX_DOMAIN_ID = 232
@@ -76,6 +82,167 @@ def ros_env(domain_id: int, localhost_only: bool = True,
     env.setdefault('RCUTILS_LOGGING_BUFFERED_STREAM', '1')
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+#: Fast DDS's port mapping: PB + DG * domain + offset; offsets 0, 1 (multicast) and
+#: 10 + 2 k, 11 + 2 k (participant k's unicast) are taken, 2..9 are free.
+_PORT_BASE, _DOMAIN_GAIN, _SERVER_OFFSET = 7400, 250, 2
+#: The server's log line once it listens.
+SERVER_READY = b'Server is running'
+
+
+def discovery_port(domain_id: int) -> int:
+    """UDP port of a run's discovery server: a free slot of the domain's own port range.
+
+    Every run holds its domain (:class:`DomainReservation`), so its server port is its
+    own too, and runs on one machine keep apart with no further bookkeeping.
+    """
+    if not 0 <= domain_id <= MAX_DOMAIN_ID:
+        raise ValueError(f'ROS_DOMAIN_ID must be in [0, {MAX_DOMAIN_ID}], not {domain_id}')
+    return _PORT_BASE + _DOMAIN_GAIN * domain_id + _SERVER_OFFSET
+
+
+#: Fast DDS transports for many participants on one host: every socket on the loopback;
+#: shared-memory segments and port queues far above the defaults (512 KiB, 512), which
+#: ~100 participants overflow (eProsima/Fast-DDS#6383); a port health check that waits
+#: 10 s, not 1 s, so that a starved peer's port is not taken for dead and remade.
+_TRANSPORTS_XML = """    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>wasser_shm</transport_id>
+        <type>SHM</type>
+        <segment_size>4194304</segment_size>
+        <port_queue_capacity>2048</port_queue_capacity>
+        <healthy_check_timeout_ms>10000</healthy_check_timeout_ms>
+      </transport_descriptor>
+      <transport_descriptor>
+        <transport_id>wasser_udp</transport_id>
+        <type>UDPv4</type>
+        <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
+        <sendBufferSize>4194304</sendBufferSize>
+        <receiveBufferSize>4194304</receiveBufferSize>
+      </transport_descriptor>
+    </transport_descriptors>
+"""
+_PARTICIPANT_XML = """    <participant profile_name="{name}" is_default_profile="true">
+      <rtps>
+{extra}        <userTransports>
+          <transport_id>wasser_shm</transport_id>
+          <transport_id>wasser_udp</transport_id>
+        </userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+        <builtin>
+{builtin}          <mutation_tries>{tries}</mutation_tries>
+        </builtin>
+      </rtps>
+    </participant>
+"""
+#: Ports a participant tries before it gives up listening: each process's participant
+#: starts at the domain's first slot and moves on while a port is taken, and Fast DDS's
+#: default of 100 leaves the 101st participant of a domain on a host deaf.
+MUTATION_TRIES = 1000
+#: The GUID prefix of server 0 that ROS_DISCOVERY_SERVER's first entry names.
+SERVER_PREFIX = '44.53.00.5f.45.50.52.4f.53.49.4d.41'
+
+
+def write_discovery_profiles(folder: str, port: int) -> Tuple[str, str]:
+    """Write the Fast DDS XML profiles of a loopback discovery server and its clients.
+
+    The clients' profile (``FASTRTPS_DEFAULT_PROFILES_FILE``) only sets the transports;
+    ROS_DISCOVERY_SERVER makes them clients. The server's profile makes it server 0 on
+    ``127.0.0.1:port`` with the same transports (``fast-discovery-server -x``: the
+    file's settings are the server's). Returns ``(clients_xml, server_xml)``.
+    """
+    os.makedirs(folder, exist_ok=True)
+    head = ('<?xml version="1.0" encoding="UTF-8" ?>\n'
+            '<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
+            '  <profiles>\n')
+    tail = '  </profiles>\n</dds>\n'
+    clients = head + _TRANSPORTS_XML + _PARTICIPANT_XML.format(
+        name='wasser_client', extra='', builtin='', tries=MUTATION_TRIES) + tail
+    server = head + _TRANSPORTS_XML + _PARTICIPANT_XML.format(
+        name='wasser_server', extra=f'        <prefix>{SERVER_PREFIX}</prefix>\n',
+        tries=MUTATION_TRIES,
+        builtin=('          <discovery_config>\n'
+                 '            <discoveryProtocol>SERVER</discoveryProtocol>\n'
+                 '          </discovery_config>\n'
+                 '          <metatrafficUnicastLocatorList>\n'
+                 '            <locator><udpv4><address>127.0.0.1</address>'
+                 f'<port>{int(port)}</port></udpv4></locator>\n'
+                 '          </metatrafficUnicastLocatorList>\n')) + tail
+    paths = (os.path.join(folder, 'fastdds-clients.xml'),
+             os.path.join(folder, 'fastdds-server.xml'))
+    for path, text in zip(paths, (clients, server)):
+        with open(path, 'w') as handle:
+            handle.write(text)
+    return paths
+
+
+def with_discovery_server(env: Dict[str, str], address: str,
+                          super_client: bool = True,
+                          profile: Optional[str] = None) -> Dict[str, str]:
+    """``env`` made a client of the discovery server(s) at ``address`` (``HOST:PORT``).
+
+    A plain client learns only the endpoints that match its own, which is all an agent
+    needs; a node that reads the ROS graph (the simulator's and recorder's checks that
+    every agent is on every topic, ``wasser echo``) must be a *super client*, which
+    learns everything: ``ROS_SUPER_CLIENT=TRUE``, which Fast DDS 2.14 reads itself.
+    ``profile``: the clients' XML profile (:func:`write_discovery_profiles`); with it
+    discovery is left at SUBNET, since LOCALHOST would make rmw_fastrtps replace the
+    profile's transports with its own (the profile keeps every socket on 127.0.0.1).
+    """
+    env = dict(env)
+    if profile is not None:
+        env['FASTRTPS_DEFAULT_PROFILES_FILE'] = profile
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+    env['ROS_DISCOVERY_SERVER'] = address
+    if super_client:
+        env['ROS_SUPER_CLIENT'] = 'TRUE'
+    else:
+        env.pop('ROS_SUPER_CLIENT', None)
+    return env
+
+
+def discovery_server_argv(server_xml: str):
+    """The command and environment that start a Fast DDS discovery server from its profile.
+
+    The server is the ``fast-discovery-server`` of the Fast DDS wheel next to this
+    interpreter; its shared libraries lie in the wheels' folders, which the binary does
+    not search by itself. Returns ``(argv, env)``.
+
+    Raises
+    ------
+    FileNotFoundError
+        When the interpreter's prefix has no ``fast-discovery-server``.
+    """
+    prefix = sys.prefix
+    binary = os.path.join(prefix, 'bin', 'fast-discovery-server')
+    if not os.path.exists(binary):
+        raise FileNotFoundError(f'no Fast DDS discovery server at {binary}; run scripts/setup')
+    libs = [os.path.join(prefix, 'lib')] + sorted(glob.glob(os.path.join(
+        prefix, 'lib', 'python3*', 'site-packages', 'ros_fastrtps.libs')))
+    env = {k: v for k, v in os.environ.items() if k not in (
+        'ROS_DISCOVERY_SERVER', 'ROS_SUPER_CLIENT', 'FASTRTPS_DEFAULT_PROFILES_FILE')}
+    env['LD_LIBRARY_PATH'] = os.pathsep.join(
+        libs + [p for p in env.get('LD_LIBRARY_PATH', '').split(os.pathsep) if p])
+    return [binary, '-x', server_xml], env
+
+
+def process_start_time(pid: Optional[int] = None) -> float:
+    """Wall time [s since the epoch] at which process ``pid`` (default: this one) began.
+
+    From ``/proc``: the process's start in clock ticks after boot against the uptime,
+    to 10 ms; where ``/proc`` is not readable, now.
+    """
+    try:
+        with open(f'/proc/{pid or os.getpid()}/stat', 'rb') as handle:
+            # The command name may hold spaces: the fields after its ')' are plain.
+            fields = handle.read().rsplit(b')', 1)[1].split()
+        with open('/proc/uptime', 'rb') as handle:
+            uptime = float(handle.read().split()[0])
+        age = uptime - int(fields[19]) / os.sysconf('SC_CLK_TCK')
+        return time.time() - max(age, 0.0)
+    except (OSError, IndexError, ValueError):
+        return time.time()
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:
@@ -192,8 +359,12 @@ class ProcessGroup:
         with open(self._pid_file, 'a') as handle:
             handle.write(f'{pid}\n')
 
-    def start(self, name: str, argv: List[str], expected_exit: bool = False) -> Managed:
-        """Start ``argv`` as ``name``, its output to ``log_dir/name.log`` when set."""
+    def start(self, name: str, argv: List[str], expected_exit: bool = False,
+              env: Optional[Dict[str, str]] = None) -> Managed:
+        """Start ``argv`` as ``name``, its output to ``log_dir/name.log`` when set.
+
+        ``env`` replaces the group's environment for this process.
+        """
         log_path = None
         if self.log_dir is not None:
             os.makedirs(self.log_dir, exist_ok=True)
@@ -202,9 +373,9 @@ class ProcessGroup:
         else:
             out = subprocess.DEVNULL
         try:
-            popen = subprocess.Popen(argv, env=self.env, stdout=out, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, start_new_session=True,
-                                     preexec_fn=die_with_parent)
+            popen = subprocess.Popen(argv, env=self.env if env is None else env, stdout=out,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     start_new_session=True, preexec_fn=die_with_parent)
         finally:
             if out is not subprocess.DEVNULL:
                 out.close()
@@ -221,6 +392,38 @@ class ProcessGroup:
         if ros_args:
             argv += ['--ros-args', *ros_args]
         return self.start(name, argv, **kw)
+
+    def discovery_server(self, server_xml: str, timeout_s: float = 10.0) -> Managed:
+        """Start a Fast DDS discovery server from its profile; return once it listens.
+
+        Started before the nodes, it is stopped after them (``stop()`` goes in reverse
+        start order), by PID like every process of the group, reaper included.
+
+        Raises
+        ------
+        RuntimeError
+            When the server exits (a port in use) or does not listen within
+            ``timeout_s``; the message holds its log.
+        """
+        argv, env = discovery_server_argv(server_xml)
+        managed = self.start('discovery', argv, env=env)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            log = b''
+            if managed.log_path and os.path.exists(managed.log_path):
+                with open(managed.log_path, 'rb') as handle:
+                    log = handle.read()
+            unlogged = managed.log_path is None and time.monotonic() > deadline - timeout_s + 0.5
+            if (SERVER_READY in log or unlogged) and managed.popen.poll() is None:
+                return managed   # without a log: alive after 0.5 s
+            if managed.popen.poll() is not None or time.monotonic() > deadline:
+                why = (f'exited with {managed.popen.returncode}'
+                       if managed.popen.poll() is not None
+                       else f'did not listen within {timeout_s:g} s')
+                self.stop(managed)
+                raise RuntimeError(f'discovery server ({server_xml}) {why}\n'
+                                   f'{self.log_tail(managed)}')
+            time.sleep(0.05)
 
     def dead(self) -> List[Managed]:
         """Processes that exited although they were meant to keep running."""

@@ -10,12 +10,14 @@ import re
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import yaml
 
 from wasser_agent.agent_core import AgentConfig
-from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_yaml, ros_env
+from wasser_sim.launch import (DomainReservation, ProcessGroup, agent_parameters_yaml,
+                               discovery_port, ros_env, with_discovery_server,
+                               write_discovery_profiles)
 from wasser_sim.run_registry import RunRecord
 from wasser_sim.scenario import Scenario, agent_config, with_formation_slots
 from wasser_sim.world import World
@@ -23,6 +25,11 @@ from wasser_sim.world import World
 _STEP_RE = re.compile(rb'step (\d+)/(\d+)')
 #: Most agent processes a run starts by default (see run_team's agents_per_process).
 MAX_AGENT_PROCESSES = 24
+#: Most processes a run leaves to loopback simple discovery (``discovery='auto'``):
+#: Fast DDS found at most 32 participants on one host that way; above, a server.
+LOOPBACK_MAX_PROCESSES = 28
+#: ``discovery`` values besides ``HOST:PORT`` (an outside server, several hosts).
+DISCOVERY_MODES = ('auto', 'server', 'simple')
 _DONE_RE = re.compile(rb'done: (\d+) steps in ([0-9.]+) s')
 #: A simulator or bridge log line that times a step: ``[INFO] [<wall s>] [node]: ...``
 #: with ``team connected ...; step 0``, ``step k/N (...)`` or ``done: k steps ...``.
@@ -52,6 +59,11 @@ class RunResult:
     #: (step, wall time [s]) from the simulator's or bridge's log: step 0, every 100th, last.
     step_times: List[Tuple[int, float]] = field(default_factory=list)
     monitor: Optional[str] = None      # the monitor's summary file (runs without a bag)
+    #: From the command (``t_command``) to step 0 [s]; NaN when step 0 was not logged.
+    ready_s: float = float('nan')
+    discovery: str = 'simple'          # 'simple', or the discovery server's HOST:PORT
+    agent_processes: int = 0
+    processes: int = 0                 # every process of the run, a local server included
 
     @property
     def steps_per_s(self) -> float:
@@ -136,7 +148,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
              grace_s: float = 5.0, tolerate_agent_faults: bool = False,
              agent_params: Optional[dict] = None,
              agents_per_process: Optional[int] = None, monitor: bool = False,
-             viz: bool = True, foxglove_port: Optional[int] = None) -> RunResult:
+             viz: bool = True, foxglove_port: Optional[int] = None,
+             discovery: str = 'auto', t_command: Optional[float] = None) -> RunResult:
     """Run ``scenario`` through the ROS system and return where the bag is.
 
     With ``tolerate_agent_faults`` an agent that dies is reported in
@@ -159,14 +172,33 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     into the bag after the run instead, from step 0); ``foxglove_port`` starts
     :mod:`wasser_eval.foxglove_node`, which serves the run to the Foxglove app there.
 
+    ``discovery`` says how the processes find each other: ``'simple'``, Fast DDS's
+    loopback discovery (no process more, but it was seen to find at most 32
+    participants); ``'server'``, a Fast DDS discovery server of this run on
+    127.0.0.1 and a port of the run's domain (:func:`wasser_sim.launch.discovery_port`),
+    started before every node and stopped after them; ``'HOST:PORT'``, a server
+    someone else runs (several hosts; nothing is kept on the loopback then); ``'auto'``
+    (default), a server when the run has more than LOOPBACK_MAX_PROCESSES processes.
+    The run prints ``team ready in X s`` at step 0 (with ``progress``), counted from
+    ``t_command`` (wall time [s since the epoch]; default: the call), and returns it in
+    ``RunResult.ready_s``.
+
     Raises
     ------
     RunError
-        When a process dies, the team does not connect, or the run overruns
-        ``timeout_s`` (default: generous, 60 s plus 1 s per step).
+        When a process dies, the team does not connect, the discovery server does not
+        start, or the run overruns ``timeout_s`` (default: generous, the simulator's
+        start-up allowance plus 60 s plus 1 s per step, more for teams over 25).
     """
+    t_command = time.time() if t_command is None else t_command
     if mode not in ('lockstep', 'realtime'):
         raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
+    if agents_per_process is None:
+        agents_per_process = -(-scenario.n_robots // MAX_AGENT_PROCESSES)
+    n_agent_procs = -(-scenario.n_robots // max(1, int(agents_per_process)))
+    others = 1 + (2 if record and viz else 1 if record else 0) + bool(monitor) \
+        + (foxglove_port is not None)
+    discovery = resolve_discovery(discovery, n_agent_procs + others)
     # The formation slots from the initial poses the simulator will draw (as the
     # reference runner does), so every process and the bag share them.
     scenario = with_formation_slots(scenario, World(scenario).poses)
@@ -175,18 +207,52 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     monitor_file = _monitor_file(out_dir) if monitor else None
 
     reservation = DomainReservation(domain_id)
-    group = ProcessGroup(env=ros_env(reservation.domain_id), log_dir=os.path.join(
-        out_dir, 'logs'), grace_s=grace_s)
+    server = server_xml = clients_xml = None
+    if discovery == 'simple':
+        env = agent_env = ros_env(reservation.domain_id)
+    else:
+        local = discovery == 'server'
+        server = (f'127.0.0.1:{discovery_port(reservation.domain_id)}' if local
+                  else discovery)
+        if local:
+            clients_xml, server_xml = write_discovery_profiles(
+                out_dir, discovery_port(reservation.domain_id))
+        # An outside server may be on another host: discovery leaves the loopback then
+        # (the local server's profile keeps every socket on 127.0.0.1).
+        base = ros_env(reservation.domain_id, local)
+        env = with_discovery_server(base, server, profile=clients_xml)
+        agent_env = with_discovery_server(base, server, super_client=False,
+                                          profile=clients_xml)
+    group = ProcessGroup(env=env, log_dir=os.path.join(out_dir, 'logs'), grace_s=grace_s)
     # The simulator holds every robot at zero while /wasser/estop is true.
     registry = RunRecord(out_dir, group.env, backend='sim', mode=mode,
                          n_robots=scenario.n_robots, steps=scenario.steps,
                          estop_topic='/wasser/estop')
     group.on_start = lambda m: registry.add_process(m.name, m.pid)
-    limit = timeout_s if timeout_s is not None else 60.0 + 1.0 * scenario.steps
+    # Many agent processes take long to start on a small machine: the simulator waits
+    # for them 2 s more per process beyond the default packing.
+    start_timeout = 60.0 + 2.0 * max(0, n_agent_procs - MAX_AGENT_PROCESSES)
+    limit = timeout_s if timeout_s is not None else (
+        start_timeout + 60.0 + scenario.steps * max(1.0, scenario.n_robots / 25))
+    sim_extra = {'start_timeout': start_timeout} if n_agent_procs > MAX_AGENT_PROCESSES else {}
+    ready = {}
+
+    def on_ready(t_step0: float):
+        ready['s'] = t_step0 - t_command
+        if progress:
+            sys.stderr.write(f'\rrun: team ready in {ready["s"]:.1f} s ({n_agent_procs} agent '
+                             f'processes, {len(group.procs)} in all; discovery '
+                             f'{"server " + server if server else "simple (loopback)"})\n')
+            sys.stderr.flush()
     t0 = time.monotonic()
     state = 'failed'
     try:
         with group:
+            if server_xml is not None:
+                try:
+                    group.discovery_server(server_xml)
+                except (OSError, RuntimeError) as exc:
+                    raise RunError(str(exc)) from exc
             if record:
                 group.python('recorder', 'wasser_eval.recorder_node', '--params-file',
                              _params_file(out_dir, 'recorder', output=bag_dir,
@@ -201,21 +267,27 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
             if monitor_file:
                 start_monitor(group, out_dir, scenario_yaml, monitor_file)
-            if agents_per_process is None:
-                agents_per_process = -(-scenario.n_robots // MAX_AGENT_PROCESSES)
-            start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
-                         agents_per_process)
             # Step 0 waits for the recorder, else for the monitor, on every topic.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
-            sim = group.python('simulator', 'wasser_sim.sim_node', '--params-file',
-                               _params_file(out_dir, 'simulator', scenario_yaml=scenario_yaml,
-                                            mode=mode, command_timeout=command_timeout,
-                                            record_node=waits_for),
-                               expected_exit=True)
+            sim_argv = ['--params-file', _params_file(
+                out_dir, 'simulator', scenario_yaml=scenario_yaml, mode=mode,
+                command_timeout=command_timeout, record_node=waits_for, **sim_extra)]
+            # Past the default packing, the agents take long to start on a small machine:
+            # the simulator starts (imports, then waits for the team) in the meantime.
+            sim_first = n_agent_procs > MAX_AGENT_PROCESSES
+            if sim_first:
+                sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
+                                   expected_exit=True)
+            start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
+                         agents_per_process, env=agent_env)
+            if not sim_first:
+                sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
+                                   expected_exit=True)
             log = StepLog(sim.log_path)
             faults = _watch(group, sim, scenario.steps, t0, limit, progress,
                             tolerate_agent_faults, log=log,
-                            realtime_dt=scenario.dt if mode == 'realtime' else None)
+                            realtime_dt=scenario.dt if mode == 'realtime' else None,
+                            on_ready=on_ready)
             wall = time.monotonic() - t0
             with open(sim.log_path, 'rb') as handle:
                 done = _DONE_RE.findall(handle.read())
@@ -234,7 +306,27 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
         registry.close(state)
         reservation.release()
     return RunResult(out_dir, bag_dir if record else None, scenario.steps, wall,
-                     reservation.domain_id, stepping, faults, log.step_times, monitor_file)
+                     reservation.domain_id, stepping, faults, log.step_times, monitor_file,
+                     ready.get('s', float('nan')), server or 'simple', n_agent_procs,
+                     len(group.procs))
+
+
+def resolve_discovery(discovery: str, n_processes: int) -> str:
+    """``'simple'``, ``'server'`` or an outside server's ``HOST:PORT`` for a run.
+
+    ``'auto'`` takes a server when the run has more than LOOPBACK_MAX_PROCESSES
+    processes; smaller runs keep loopback simple discovery, which needs no process
+    more and which ``wasser echo`` reads without being told to be a super client.
+    """
+    if discovery == 'auto':
+        return 'server' if n_processes > LOOPBACK_MAX_PROCESSES else 'simple'
+    if discovery in DISCOVERY_MODES:
+        return discovery
+    host, sep, port = str(discovery).rpartition(':')
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"discovery must be one of {', '.join(DISCOVERY_MODES)} or "
+                         f"HOST:PORT, not {discovery!r}")
+    return discovery
 
 
 def _monitor_file(out_dir: str) -> str:
@@ -275,8 +367,11 @@ def prepare_run_dir(scenario: Scenario, out_dir: str, record: bool,
 
 
 def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep: bool,
-                 agents_per_process: int = 1) -> dict:
-    """Start the agents of robots 0..n-1 (``agents_per_process`` per process); by name."""
+                 agents_per_process: int = 1, env: Optional[Dict[str, str]] = None) -> dict:
+    """Start the agents of robots 0..n-1 (``agents_per_process`` per process); by name.
+
+    ``env`` replaces the group's environment for the agents (a plain discovery client).
+    """
     common = ['--params-file', agents_file, '-p', f'lockstep:={str(lockstep).lower()}',
               '-p', 'use_sim_time:=true']
     k = max(1, int(agents_per_process))
@@ -287,11 +382,11 @@ def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep:
             name = f'robot_{first}'
             started[name] = group.python(name, 'wasser_agent.agent_node',
                                          '-r', f'__ns:=/robot_{first}',
-                                         '-p', f'robot_id:={first}', *common)
+                                         '-p', f'robot_id:={first}', *common, env=env)
         else:
             name = f'robots_{ids[0]}-{ids[-1]}'
             started[name] = group.python(name, 'wasser_agent.team_node',
-                                         '-p', f'robot_ids:={ids}', *common)
+                                         '-p', f'robot_ids:={ids}', *common, env=env)
     return started
 
 
@@ -305,12 +400,14 @@ def _params_file(out_dir: str, node: str, **params) -> str:
 
 def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progress: bool,
            tolerate_agent_faults: bool = False, log: Optional[StepLog] = None,
-           realtime_dt: Optional[float] = None) -> List[str]:
+           realtime_dt: Optional[float] = None,
+           on_ready: Optional[Callable[[float], None]] = None) -> List[str]:
     """Wait for the simulator to finish; raise RunError if anything dies or it overruns.
 
     ``log`` follows the simulator's (or bridge's) log for the progress bar and the
     step times; with ``realtime_dt`` every window of steps slower than
-    REALTIME_FRACTION / realtime_dt is warned about as it is logged.
+    REALTIME_FRACTION / realtime_dt is warned about as it is logged; ``on_ready`` is
+    told the wall time of step 0 once it is logged.
     Returns the tolerated agent faults, one line each.
     """
     last = -1
@@ -333,6 +430,9 @@ def _watch(group: ProcessGroup, sim, steps: int, t0: float, limit: float, progre
             raise RunError(f'process died during the run: {names}\n{detail}')
         before = len(log.step_times)
         log.poll()
+        if on_ready is not None and log.step_times:
+            on_ready(log.step_times[0][1])
+            on_ready = None
         if realtime_dt:
             _warn_lag(log.step_times, before, realtime_dt)
         if rc is not None:
