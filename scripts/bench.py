@@ -601,6 +601,42 @@ def bench_foxglove(table: Table, quick: bool):
               float(np.nanmedian(node_cpu)) if node_cpu else math.nan, '% of core', '')
 
 
+# -- 3c. discovery at scale ------------------------------------------------------------
+
+
+def bench_discovery(table: Table, quick: bool, full: bool):
+    """Start-up and stepping with Fast DDS loopback discovery and with a discovery server.
+
+    Each row is one run: ``team ready`` is from the run_team call to step 0 (the
+    command's own interpreter start, ~1 s, is not in it), with the packing used
+    (robots per agent process) and the discovery. N = 100 runs only with ``--full``.
+    """
+    from wasser_sim import team
+    steps = 50 if quick else 200
+    plan = [(10, 1, 'simple'), (10, 1, 'server'), (40, 1, 'server')]
+    if full:
+        plan += [(100, 4, 'server'), (100, 1, 'server')]
+    for n, per, discovery in plan:
+        tmp = tempfile.mkdtemp(prefix='wasser-bench-')
+        procs = -(-n // per)
+        what = (f'N = {n}, {per} robot{"s" if per > 1 else ""}/process ({procs} agent '
+                f'processes), {discovery}')
+        try:
+            res = team.run_team(scenario_for(n, steps), tmp, record=False, progress=False,
+                                agents_per_process=per, discovery=discovery,
+                                timeout_s=300.0 + 3.0 * procs + 2.0 * steps * max(1, n / 25))
+        except Exception as exc:  # a failed run is reported, the benchmark goes on
+            table.row(f'{what}: failed ({type(exc).__name__})', math.nan, '')
+            print(exc, file=sys.stderr)
+            continue
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        table.row(f'{what}: team ready (call to step 0)', res.ready_s, 's',
+                  f'{res.processes} processes')
+        table.row(f'{what}: stepping ({res.steps} steps)', res.steps_per_s, 'steps/s',
+                  f'{res.wall_s:.0f} s in all')
+
+
 # -- 4. real-time latency -----------------------------------------------------------------
 
 
@@ -820,7 +856,8 @@ def main():
     parser.add_argument('--profile', action='store_true',
                         help='also print cProfile of run_reference at N = 50, 20 steps')
     parser.add_argument('--only', default='safety,reference,ros,foxglove,latency',
-                        help='comma-separated sections to run')
+                        help='comma-separated sections to run (also: discovery, not run '
+                             'by default; N = 100 with --full)')
     parser.add_argument('--latency-harness', type=int, help=argparse.SUPPRESS)
     parser.add_argument('--duration', type=float, default=5.0, help=argparse.SUPPRESS)
     parser.add_argument('--result', help=argparse.SUPPRESS)
@@ -855,6 +892,10 @@ def main():
         table.section('ROS system, lockstep, with the Foxglove server (wasser run --foxglove)',
                       'ratio')
         bench_foxglove(table, args.quick)
+    if 'discovery' in only:
+        table.section('Discovery: start-up and stepping, loopback vs. a discovery server '
+                      '(no recording)', 'note')
+        bench_discovery(table, args.quick, args.full)
     if 'latency' in only:
         from wasser_agent.agent_core import AgentCore, NeighborBelief
         from wasser_sim.scenario import agent_config

@@ -22,7 +22,8 @@ from wasser_sim.launch import (MAX_DOMAIN_ID, SERVER_PREFIX, discovery_port,
                                write_discovery_profiles)
 from wasser_sim.reference import run_reference
 from wasser_sim.scenario import load_scenario
-from wasser_sim.team import LOOPBACK_MAX_PROCESSES, resolve_discovery, run_team
+from wasser_sim.team import (LOOPBACK_MAX_PROCESSES, MAX_AGENT_PROCESSES, resolve_discovery,
+                             run_team)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 WASSER = str(ROOT / 'scripts' / 'wasser')
@@ -82,6 +83,9 @@ def test_agents_are_plain_clients_and_graph_readers_super_clients(tmp_path):
 def test_auto_takes_a_server_only_for_many_processes_and_bad_values_are_refused():
     assert resolve_discovery('auto', LOOPBACK_MAX_PROCESSES) == 'simple'
     assert resolve_discovery('auto', LOOPBACK_MAX_PROCESSES + 1) == 'server'
+    # A packed team of more robots than MAX_AGENT_PROCESSES starts faster with a server.
+    assert resolve_discovery('auto', 22, MAX_AGENT_PROCESSES) == 'simple'
+    assert resolve_discovery('auto', 22, MAX_AGENT_PROCESSES + 1) == 'server'
     assert resolve_discovery('simple', 200) == 'simple'
     assert resolve_discovery('10.0.0.5:11811', 3) == '10.0.0.5:11811'
     for bad in ('sever', '10.0.0.5', ':11811', '10.0.0.5:0', 'host:port'):

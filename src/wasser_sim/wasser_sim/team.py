@@ -178,7 +178,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     127.0.0.1 and a port of the run's domain (:func:`wasser_sim.launch.discovery_port`),
     started before every node and stopped after them; ``'HOST:PORT'``, a server
     someone else runs (several hosts; nothing is kept on the loopback then); ``'auto'``
-    (default), a server when the run has more than LOOPBACK_MAX_PROCESSES processes.
+    (default), a server when the run has more than LOOPBACK_MAX_PROCESSES processes
+    or more than MAX_AGENT_PROCESSES robots (:func:`resolve_discovery`).
     The run prints ``team ready in X s`` at step 0 (with ``progress``), counted from
     ``t_command`` (wall time [s since the epoch]; default: the call), and returns it in
     ``RunResult.ready_s``.
@@ -198,7 +199,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     n_agent_procs = -(-scenario.n_robots // max(1, int(agents_per_process)))
     others = 1 + (2 if record and viz else 1 if record else 0) + bool(monitor) \
         + (foxglove_port is not None)
-    discovery = resolve_discovery(discovery, n_agent_procs + others)
+    discovery = resolve_discovery(discovery, n_agent_procs + others, scenario.n_robots)
     # The formation slots from the initial poses the simulator will draw (as the
     # reference runner does), so every process and the bag share them.
     scenario = with_formation_slots(scenario, World(scenario).poses)
@@ -311,15 +312,19 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                      len(group.procs))
 
 
-def resolve_discovery(discovery: str, n_processes: int) -> str:
+def resolve_discovery(discovery: str, n_processes: int, n_robots: int = 0) -> str:
     """``'simple'``, ``'server'`` or an outside server's ``HOST:PORT`` for a run.
 
     ``'auto'`` takes a server when the run has more than LOOPBACK_MAX_PROCESSES
-    processes; smaller runs keep loopback simple discovery, which needs no process
-    more and which ``wasser echo`` reads without being told to be a super client.
+    processes (simple discovery does not connect them) or more than
+    MAX_AGENT_PROCESSES robots (a packed team: N = 100 in 20 processes was ready in
+    29 s with a server, 68 s without); smaller runs keep loopback simple discovery,
+    which needs no process more and which ``wasser echo`` reads without being told to
+    be a super client.
     """
     if discovery == 'auto':
-        return 'server' if n_processes > LOOPBACK_MAX_PROCESSES else 'simple'
+        return ('server' if n_processes > LOOPBACK_MAX_PROCESSES
+                or n_robots > MAX_AGENT_PROCESSES else 'simple')
     if discovery in DISCOVERY_MODES:
         return discovery
     host, sep, port = str(discovery).rpartition(':')
