@@ -187,8 +187,9 @@ def with_discovery_server(env: Dict[str, str], address: str,
     every agent is on every topic, ``wasser echo``) must be a *super client*, which
     learns everything: ``ROS_SUPER_CLIENT=TRUE``, which Fast DDS 2.14 reads itself.
     ``profile``: the clients' XML profile (:func:`write_discovery_profiles`); with it
-    discovery is left at SUBNET, since LOCALHOST would make rmw_fastrtps replace the
-    profile's transports with its own (the profile keeps every socket on 127.0.0.1).
+    the discovery range is SUBNET, so that rmw_fastrtps's LOCALHOST settings cannot
+    stand in for the profile's transports (not checked: whether they would); the
+    profile itself keeps every socket on 127.0.0.1 (checked with ``ss``).
     """
     env = dict(env)
     if profile is not None:
