@@ -118,7 +118,13 @@ def test_agents_command_zero_when_the_simulator_dies(tmp_path):
         assert msgs, f'robot {i} never commanded'
         last = msgs[-1]
         assert last.msg.linear.x == 0.0 and last.msg.angular.z == 0.0
-        assert last.log_time_ns - kill_ns <= 1.5e9, 'zero command came too late'
+        # The robot is stopped from the first of the trailing zero commands on: that one
+        # must come soon after the kill (a zero repeated later, e.g. by a step that ended
+        # on its neighbour timeout, is not a late stop).
+        k = len(msgs)
+        while k and msgs[k - 1].msg.linear.x == 0.0 and msgs[k - 1].msg.angular.z == 0.0:
+            k -= 1
+        assert msgs[k].log_time_ns - kill_ns <= 1.5e9, 'zero command came too late'
         # Commands already in flight at the kill may still land just after it.
         moving = [m for m in msgs if m.log_time_ns > kill_ns + 0.3e9 and m.msg.linear.x != 0.0]
         assert not moving

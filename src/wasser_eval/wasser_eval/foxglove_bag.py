@@ -208,9 +208,10 @@ def draw_steps(bag) -> List[Tuple[int, int, Dict[str, dict]]]:
     steps = []
     for t_ns, _, log_time, kind, robot, msg in events:
         if kind == 'ground_truth':
-            fs.on_truth(state, robot, msg)
             log_times[t_ns] = max(log_times.get(t_ns, 0), log_time)
-            if gate.truth(robot, t_ns):
+            if gate.truth(robot, t_ns, msg):
+                for j, truth in gate.payloads.items():   # exactly that step's poses
+                    fs.on_truth(state, j, truth)
                 transforms = fs.frame_transforms(state, t_ns, frame)
                 steps.append((log_times.pop(t_ns), t_ns, {
                     fs.TOPIC_SCENE: fs.scene_update(settings, state, t_ns, frame),

@@ -271,9 +271,12 @@ class Replayer(Node):
         kind = found.group(2)
         if kind == 'ground_truth':
             i = int(found.group(1))
-            fs.on_truth(state, i, msg)
             t_ns = fs.stamp_of(msg)
-            if gate.truth(i, t_ns):
+            if gate.truth(i, t_ns, msg):
+                # Exactly that step's poses: a bag recorded under load may hold a
+                # robot's next truth before another robot's truth of this step.
+                for j, truth in gate.payloads.items():
+                    fs.on_truth(state, j, truth)
                 self.fox.publish(self.fox_settings, state, t_ns, self.fox_frame,
                                  self.fox_range)
         elif kind in fs.ON_INPUT:
