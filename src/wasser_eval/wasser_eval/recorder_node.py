@@ -33,7 +33,7 @@ import rclpy
 from ament_index_python.packages import get_package_share_directory
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterUninitializedException
+from rclpy.exceptions import InvalidHandle, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
@@ -280,7 +280,12 @@ def main(args=None):
             executor.add_node(node)
             # spin_once in a loop: EventsExecutor.spin() was seen to hang (rclpy 7.1).
             while rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
+                try:
+                    executor.spin_once(timeout_sec=0.1)
+                except InvalidHandle:
+                    # A QoS event of a subscription that _weaken has just replaced
+                    # (destroyed) was still queued: nothing to take, keep recording.
+                    continue
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
