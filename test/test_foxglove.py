@@ -144,7 +144,9 @@ def test_live_scene_robots_stand_where_the_bag_says(live_run):
     out, client = live_run
     truth = truth_by_stamp(out / 'bag')
     scenes = client.messages.get('/wasser/scene', [])
-    assert len(scenes) >= 20, f'only {len(scenes)} scenes received'
+    # The node draws at most max_rate (20) steps per second of wall time, so how many
+    # scenes a client gets depends on the machine's speed; each one must be exact.
+    assert len(scenes) >= 3, f'only {len(scenes)} scenes received'
     dt_ns = round(0.033 * 1e9)
     for log_time, scene in scenes:
         robots = {e['id']: e for e in scene['entities'] if e['id'].startswith('robot_')}
