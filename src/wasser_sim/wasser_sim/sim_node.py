@@ -212,9 +212,9 @@ class SimulatorNode(Node):
             det.header.stamp, det.header.frame_id = stamp, self.frame_id
             det.robot_id, det.step = i, self.step
             det.sensing_range = float(self.scenario.sensing_range)
-            ids = [int(j) for j in range(self.n) if sens.adjacency[i, j]]
-            det.ids = ids
-            det.ranges = [float(sens.ranges[i, j]) for j in ids]
+            ids, ranges = sens.detected(i)
+            det.ids = ids.tolist()
+            det.ranges = ranges.tolist()
             self.pub_gt[i].publish(self._odometry(i, stamp))
             self.pub_det[i].publish(det)
             self.pub_fix[i].publish(fix)

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from wasser_agent.neighbors import pairs_within
 from wasser_agent.unicycle import wrap_angle
 from wasser_sim.scenario import Scenario, initial_separation, noise_scales, obstacle_clearance
 
@@ -30,10 +31,27 @@ class Fixes(NamedTuple):
 
 
 class Sensing(NamedTuple):
-    """Range-sensor output on true positions: a_ij = 1 iff ||p_i - p_j|| <= R_s."""
+    """Range-sensor output on true positions: robot i detects j iff ||p_i - p_j|| <= R_s.
 
-    adjacency: np.ndarray     # (N, N) bool, zero diagonal
-    ranges: np.ndarray        # (N, N) true distances [m]
+    One entry per detection, sorted by ``i`` then ``j`` (both orders of a pair).
+    """
+
+    i: np.ndarray             # (P,) detecting robot
+    j: np.ndarray             # (P,) detected robot
+    ranges: np.ndarray        # (P,) true distances [m]
+    n: int                    # team size
+
+    @property
+    def adjacency(self) -> np.ndarray:
+        """(N, N) bool: a_ij = 1 iff robot i detects robot j (zero diagonal)."""
+        adj = np.zeros((self.n, self.n), bool)
+        adj[self.i, self.j] = True
+        return adj
+
+    def detected(self, robot: int):
+        """Ids (ascending) and true ranges [m] of the robots ``robot`` detects."""
+        lo, hi = np.searchsorted(self.i, (robot, robot + 1))
+        return self.j[lo:hi], self.ranges[lo:hi]
 
 
 def random_initial_poses(s: Scenario, rng: np.random.Generator) -> np.ndarray:
@@ -185,12 +203,9 @@ class World:
         return Fixes(z, R, heading, np.full(n, h_std ** 2))
 
     def sensing(self) -> Sensing:
-        """Range sensor on the true positions."""
-        p = self.poses[:, :2]
-        d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-        adj = d <= self.scenario.sensing_range
-        np.fill_diagonal(adj, False)
-        return Sensing(adj, d)
+        """Range sensor on the true positions (grid search: linear in N)."""
+        i, j, d = pairs_within(self.poses[:, :2], self.scenario.sensing_range)
+        return Sensing(i, j, d, self.n)
 
     def apply(self, v, omega):
         """Advance one step of eq. (1) with the commands (N,), saturated at the limits.
