@@ -41,19 +41,17 @@ Each controller comes in two forms (:data:`LAWS`):
     eqs. (3), (6), (21), saturated at ``w_max``; the target pull capped at
     ``target_speed_cap``.  Kept for the reproduction report.
 
-Every caller goes through :func:`nominal_control`; the output ``u`` (m/s) is
-the nominal input that the CBF-QP (11) then filters. Everything is vectorised
-over the ``K`` neighbours of one robot.
+Every caller goes through :func:`nominal_control` (one robot) or
+:func:`wasser_agent.team_laws.team_nominal` (any set of robots at once, of which
+:func:`nominal_control` is the case of one); the output ``u`` (m/s) is the nominal
+input that the CBF-QP (11) then filters.
 """
-import math
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
 import numpy as np
 
 from .gaussian import w2
-from .packing import hex_packing_radius
-from .qp2 import solve_qp2
 
 __all__ = [
     'CONTROLLERS', 'TASKS', 'LAWS', 'LawGains', 'spacing_weights', 'LawResult',
@@ -190,6 +188,12 @@ def guarded_weights(dist, d_th, floor=DEFAULT_WEIGHT_FLOOR, w_max=None):
     n_saturated : int
         Number of saturated weights.
     """
+    weights, saturated = _guarded(dist, d_th, floor, w_max)
+    return weights, int(np.count_nonzero(saturated))
+
+
+def _guarded(dist, d_th, floor, w_max):
+    """:func:`guarded_weights` with the saturated entries (bool, shape (K,)) for a count."""
     if not floor > 0.0:
         raise ValueError(f'floor must be > 0, got {floor!r}')
     if w_max is None:
@@ -199,7 +203,7 @@ def guarded_weights(dist, d_th, floor=DEFAULT_WEIGHT_FLOOR, w_max=None):
     denom = np.asarray(dist, dtype=float) - np.asarray(d_th, dtype=float)
     saturated = denom < max(floor, 1.0 / w_max)
     weights = np.where(saturated, w_max, 1.0 / np.where(saturated, 1.0, denom))
-    return weights, int(np.count_nonzero(saturated))
+    return weights, saturated
 
 
 def spacing_weights(dist, euclid, spacing, distance_floor=1e-6):
@@ -228,12 +232,6 @@ def spacing_weights(dist, euclid, spacing, distance_floor=1e-6):
     """
     stretch = np.maximum(np.asarray(dist, float) - np.asarray(spacing, float), 0.0)
     return stretch / np.maximum(np.asarray(euclid, float), distance_floor)
-
-
-def _cap(u, speed_cap):
-    """Scale ``u`` down to magnitude ``speed_cap`` (m/s) if it is longer, keeping its direction."""
-    speed = float(np.hypot(u[0], u[1]))
-    return u * (speed_cap / speed) if speed > speed_cap else u
 
 
 def pair_distances(controller, m_i, C_i, m_j, C_j):
@@ -285,8 +283,10 @@ def rendezvous_term(m_i, m_j, weights):
     numpy.ndarray, shape (2,)
         Velocity (m/s for unit gain); zero when ``K == 0``.
     """
+    from .team_laws import _rendezvous_sum
     diff = np.asarray(m_i, dtype=float) - np.asarray(m_j, dtype=float).reshape(-1, 2)
-    return -(np.asarray(weights, dtype=float) @ diff)
+    w = np.broadcast_to(np.asarray(weights, dtype=float), diff.shape[:1])
+    return _rendezvous_sum(np.zeros(len(diff), np.intp), 1, w, diff)[0]
 
 
 def formation_term(m_i, m_j, dist, d_des, weights, distance_floor=1e-6):
@@ -316,20 +316,23 @@ def formation_term(m_i, m_j, dist, d_des, weights, distance_floor=1e-6):
     numpy.ndarray, shape (2,)
         Velocity (m/s for unit gain); zero when ``K == 0``.
     """
+    from .team_laws import _formation_sum
     diff = np.asarray(m_i, dtype=float) - np.asarray(m_j, dtype=float).reshape(-1, 2)
-    dist = np.asarray(dist, dtype=float)
-    scale = np.asarray(weights, dtype=float) * (dist - np.asarray(d_des, dtype=float))
-    return -((scale / np.maximum(dist, distance_floor)) @ diff)
+    dist = np.broadcast_to(np.asarray(dist, dtype=float), diff.shape[:1])
+    return _formation_sum(np.zeros(len(diff), np.intp), 1, diff, dist, d_des, weights,
+                          distance_floor)[0]
 
 
 def target_attraction(m_i, target, k_target, speed_cap):
     """Attraction ``k_target (target - m_i)`` capped in magnitude (Sec. V-C).
 
+    Elementwise over leading axes: robots ``(n, 2)`` at once.
+
     Parameters
     ----------
-    m_i : array_like, shape (2,)
+    m_i : array_like, shape (2,) or (n, 2)
         Own mean, m.
-    target : array_like, shape (2,)
+    target : array_like, shape (2,) or (n, 2)
         Common target position, m.
     k_target : float
         Gain (1/s).
@@ -339,13 +342,15 @@ def target_attraction(m_i, target, k_target, speed_cap):
 
     Returns
     -------
-    numpy.ndarray, shape (2,)
+    numpy.ndarray, shape (2,) or (n, 2)
         Velocity (m/s) pointing at the target.
     """
     u = k_target * (np.asarray(target, dtype=float) - np.asarray(m_i, dtype=float))
-    speed = np.hypot(u[0], u[1])
-    if speed > speed_cap:
-        u = u * (speed_cap / speed)
+    speed = np.hypot(u[..., 0], u[..., 1])
+    over = speed > speed_cap
+    if np.any(over):
+        scale = np.where(over, speed_cap / np.where(over, speed, 1.0), 1.0)
+        u = np.where(over[..., None], u * scale[..., None], u)
     return u
 
 
@@ -448,6 +453,11 @@ def assign_circle_slots(positions, radius, centre=None):
     return tuple(int(k) for k in out)
 
 
+def _slots_required(slots, what):
+    if slots is None:
+        raise ValueError(f'{what} needs slots (own, neighbours)')
+
+
 def _check_name(kind, value, valid):
     if value not in valid:
         raise ValueError(f'unknown {kind} {value!r}; valid: {", ".join(valid)}')
@@ -473,6 +483,9 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
     the weights are :func:`spacing_weights` (formation: unit weights) and the
     target is a pinned leader, see :data:`LAWS`.  The consensus/formation sum
     is multiplied by ``gains.k_consensus``.
+
+    One robot of :func:`wasser_agent.team_laws.team_nominal`, which steps any set
+    of robots at once with the same numbers for each.
 
     Parameters
     ----------
@@ -517,202 +530,24 @@ def nominal_control(controller, task, m_i, C_i, m_j, C_j, *, gains=LawGains(), d
         ``u`` (m/s), per-neighbour ``weights`` and ``distances``, and the
         number of saturated weights.
     """
+    from .team_laws import team_nominal
     _check_name('controller', controller, CONTROLLERS)
     _check_name('task', task, TASKS)
-    m_i = np.asarray(m_i, dtype=float)
+    m_i = np.asarray(m_i, dtype=float).reshape(1, 2)
     m_j = np.asarray(m_j, dtype=float).reshape(-1, 2)
-    dist = pair_distances(controller, m_i, C_i, m_j, C_j)
-    if task == 'formation' and d_des is None and gains.law == 'paper':
-        raise ValueError("task 'formation' needs d_des")
-    if task == 'target' and target is None:
-        raise ValueError("task 'target' needs target")
-    if controller == 'uncertainty' and gains.law == 'spacing':
-        # Our own law (docs/uncertainty_law.md), in its own module.
-        from .uncertainty_law import uncertainty_control
-        return uncertainty_control(task, m_i, C_i, m_j, C_j, gains=gains, d_th=d_th,
-                                   target=target, spacing=spacing, slots=slots,
-                                   obstacles=obstacles, team_size=team_size)
-    if controller == 'uncertainty':
-        controller = 'distance'   # the paper's equations have no such law: its baseline
-    if gains.law == 'spacing':
-        return _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots,
-                            obstacles, team_size)
-
-    if task == 'formation':
-        weights, n_sat = guarded_weights(dist, d_th, gains.weight_floor, gains.w_max)
-        u = formation_term(m_i, m_j, dist, d_des, weights, gains.distance_floor)
-    else:
-        if controller == 'gps':
-            weights, n_sat = np.ones(len(m_j)), 0
-        else:
-            weights, n_sat = guarded_weights(dist, d_th, gains.weight_floor, gains.w_max)
-        u = rendezvous_term(m_i, m_j, weights)
-    u = gains.k_consensus * u
-
-    if task == 'target':
-        u = u + target_attraction(m_i, target, gains.k_target, gains.target_speed_cap)
-    return LawResult(u, weights, dist, n_sat)
-
-
-def _spacing_law(task, m_i, m_j, dist, gains, spacing, d_th, target, slots, obstacles,
-                 team_size=None):
-    """The ``'spacing'`` laws (see :data:`LAWS` and docs/safety.md), capped at ``gains.v_max``."""
-    if spacing is None:
-        spacing = d_th
-    if task == 'formation':
-        if slots is None:
-            raise ValueError("the 'spacing' formation needs slots (own, neighbours)")
-        # Eq. (S3): consensus on m_i - o_i, the centre each robot's slot o_i implies.
-        # Linear consensus in the world frame: it reaches the shape up to a common
-        # translation over any connected graph, where the distance law (20) needs a
-        # rigid one (and the circle of a large team is not rigid within R_s).
-        o_i, o_j = (np.asarray(o, float) for o in slots)
-        weights = np.full(len(m_j), 1.0 / max(len(m_j), 1))
-        u = gains.k_spacing * (weights @ ((m_j - o_j) - (m_i - o_i)).reshape(-1, 2))
-        if target is not None:
-            # A pinned formation (eq. S3'): the centre each robot's slot implies is
-            # also pulled to the given centre, so every robot converges to its slot
-            # there even while the graph is split; the consensus keeps the shape.
-            pin = gains.k_target * (np.asarray(target, float) - (m_i - o_i))
-            u = _cap(u, gains.target_cohesion * gains.v_max) + _cap(pin, gains.v_max)
-        return LawResult(_cap(u, gains.v_max), weights, dist, 0)
-    euclid = np.linalg.norm(m_i - m_j, axis=-1)
-    weights = spacing_weights(dist, euclid, spacing, gains.distance_floor)
-    u = gains.k_spacing * rendezvous_term(m_i, m_j, weights)
-    pack = float(np.mean(spacing)) if np.size(spacing) else float(d_th)
-    # The disc the team packs in: for a rendezvous of a known team, N robots about the
-    # meeting point; otherwise the robots this one sees, about their centroid.
-    disc = None
-    if task == 'rendezvous' and team_size is not None and target is not None:
-        disc = (np.asarray(target, float), int(team_size))
-    if target is not None:
-        # The team's drift to its goal (the target; for a rendezvous, the meeting
-        # point of eq. S5).  For a target every robot moves its local centroid
-        # there: the springs are internal forces, so the packed team travels as one.
-        # The drift stops within half a packing radius, so a goal near a wall does
-        # not press the team into it.
-        # A rendezvous pulls each robot to the meeting point itself, so the team
-        # packs round about it; a target moves the team's local centroid.
-        here = m_i if task == 'rendezvous' else (m_i + m_j.sum(axis=0)) / (len(m_j) + 1)
-        to_goal = np.asarray(target, float) - here
-        gap = math.hypot(*to_goal)
-        rest = 0.5 * hex_packing_radius(disc[1] if disc else len(m_j) + 1, pack)
-        drift = (gains.k_target * (gap - rest) / gap) * to_goal if gap > rest else 0.0 * u
-        # On the way to a target the springs are capped lower than the drift: a team
-        # split by an obstacle then goes round it in parts and packs at the target,
-        # where equal caps held it straddling the obstacle.
-        cohesion = gains.target_cohesion if task in ('target', 'rendezvous') else 1.0
-        u = _cap(u, cohesion * gains.v_max) + _cap(drift, gains.v_max)
-    if len(m_j):
-        u = _contacts(u, m_i, m_j, dist - np.asarray(spacing, float), pack, gains, disc)
-    if obstacles is not None and len(obstacles):
-        u = _skirt_obstacles(u, m_i, np.asarray(obstacles, float).reshape(-1, 3), gains)
-    return LawResult(_cap(u, gains.v_max), weights, dist, 0)
-
-
-#: Neighbours within this many spacings decide a jammed outlier's roll sense.
-ROLL_REACH = 2.5
-
-
-def _contacts(u, m_i, m_j, stretch, spacing, gains, disc=None):
-    """Eq. (S2): no pushing into touching neighbours, pressing on the robots it leans
-    on, and jammed outliers roll around the team.
-
-    Touching neighbours are those within ``contact_tolerance`` of their rest
-    length (``stretch``, the pair distance beyond it).  A robot inside the team
-    it sees (within ``outlier_factor`` hexagonal packing radii of the centroid
-    of itself and its neighbours) does not push them: ``u`` is projected on the
-    cone ``{v : v . (m_k - m_i) <= 0}``, so a packed team rests instead of
-    squeezing its robots into the filter's constraints.  The tolerance keeps
-    resting robots a little outside the filter's buffered margin, where belief
-    jitter would otherwise drive their barriers negative.  An outlier whose
-    pull that cone would cut by more than half is jammed: a sideways term of
-    the pull's size is added (counter-clockwise for ``roll_sign`` +1, even ids;
-    clockwise for odd ids) and it rolls around the team until it finds a gap.
-    The senses alternate because robots that all roll one way around a shared
-    neighbour chase each other for ever.
-
-    ``disc`` = (centre, n), when given, replaces the visible team in the outlier
-    test (a rendezvous of n robots), and touching neighbours farther from the
-    centre press on this robot with the part of their own pull to the centre
-    along the contact, as discs under gravity do: an arch of robots that stop
-    where they touch then opens instead of holding the team loose.
-    """
-    touching = np.asarray(stretch, float) <= gains.contact_tolerance
-    if not touching.any():
-        return u
-    blocked = m_j[touching] - m_i           # unit vectors to the touching neighbours
-    blocked = blocked / np.maximum(np.hypot(blocked[:, 0], blocked[:, 1]), 1e-12)[:, None]
-    centre, n = disc if disc else ((m_i + m_j.sum(axis=0)) / (len(m_j) + 1), len(m_j) + 1)
-    if disc is not None:
-        out = m_j[touching] - centre
-        gap_j = np.hypot(out[:, 0], out[:, 1])
-        rest = 0.5 * hex_packing_radius(n, spacing)
-        pull = np.minimum(gains.k_target * np.maximum(gap_j - rest, 0.0), gains.v_max)
-        inward = -out / np.maximum(gap_j, 1e-12)[:, None]
-        along = pull * np.einsum('ij,ij->i', inward, -blocked)
-        u = u + (np.maximum(along, 0.0)[:, None] * -blocked).sum(axis=0)
-    free = np.asarray(solve_qp2(-blocked, np.zeros(len(blocked)), u).u, float)
-    radius = hex_packing_radius(n, spacing)
-    reach = gains.outlier_factor * radius
-    if disc is not None and radius <= spacing:
-        # A team within one hexagonal shell (N <= 7): a robot resting against its edge
-        # is not an outlier, a quarter of a spacing beyond the disc at least (at N = 4
-        # the factor alone left three robots rolling for good round a fourth).
-        reach = max(reach, radius + 0.25 * spacing)
-    outlier = math.hypot(*(centre - m_i)) > reach
-    if not outlier:
-        return free
-    if math.hypot(*free) < 0.5 * math.hypot(*u):
-        side = np.array((-u[1], u[0]))
-        return u + _roll_sense(side, m_i, m_j, spacing, gains.roll_sign) * side
-    return u
-
-
-def _roll_sense(side, m_i, m_j, spacing, tie_sign):
-    """Sense (+1 along ``side``, -1 against it) in which a jammed outlier rolls.
-
-    Toward the emptier side: the neighbours within ``ROLL_REACH`` spacings, each
-    weighted by its lateral offset over its squared distance, say on which side of
-    the pull the team is crowded, and the robot rolls the other way.  Two outliers
-    next to each other then roll apart instead of head on, and a team that came
-    together long on one axis fills out the other (with senses fixed by id, a
-    50-robot rendezvous froze as an ellipse 1.5 times as long as wide).
-    ``tie_sign`` (by id) decides when the sides balance.
-    """
-    rel = m_j - m_i
-    d2 = np.einsum('ij,ij->i', rel, rel)
-    near = d2 <= (ROLL_REACH * spacing) ** 2
-    if not near.any():
-        return tie_sign
-    lateral = (rel[near] @ side) / np.maximum(d2[near], 1e-12)
-    crowd = float(lateral.sum())
-    if abs(crowd) <= 1e-9 * float(np.abs(lateral).sum()):
-        return tie_sign
-    return -1.0 if crowd > 0.0 else 1.0
-
-
-def _skirt_obstacles(u, m_i, obstacles, gains):
-    """Eq. (S4): a robot pulled into an obstacle it touches slides around it instead.
-
-    ``obstacles`` are circles ``(x, y, r)`` whose radius is the margin the safety
-    filter keeps.  Within ``contact_tolerance`` of one, the component of ``u``
-    into it is replaced by a tangential one of the same size (toward the side
-    ``u`` already leans to; counter-clockwise when head on): the filter alone
-    would stop a robot pulled straight at an obstacle for good.
-    """
-    for x, y, r in obstacles:
-        out = m_i - (x, y)
-        d = math.hypot(*out)
-        if d <= 0.0 or d - r > gains.contact_tolerance:
-            continue
-        n = out / d
-        inward = -float(u @ n)
-        if inward <= 0.0:
-            continue
-        t = np.array((-n[1], n[0]))
-        side = float(u @ t)
-        if abs(side) < 1e-9 * max(1.0, inward):
-            side = 1.0
-        u = u + inward * n + math.copysign(inward, side) * t
-    return u
+    k = len(m_j)
+    C_i = None if C_i is None else np.asarray(C_i, dtype=float).reshape(1, 2, 2)
+    C_j = None if C_j is None else np.asarray(C_j, dtype=float).reshape(-1, 2, 2)
+    if np.size(d_th) == 1:
+        d_th = float(np.reshape(d_th, ()))
+    if spacing is not None and np.size(spacing) == 1:
+        spacing = float(np.reshape(spacing, ()))   # one rest length for every neighbour
+    if slots is not None:
+        slots = (np.asarray(slots[0], float).reshape(1, 2),
+                 np.asarray(slots[1], float).reshape(-1, 2))
+    if obstacles is not None:
+        obstacles = np.asarray(obstacles, float).reshape(1, -1, 3)
+    res = team_nominal(controller, task, m_i, C_i, np.zeros(k, np.intp), m_j, C_j, gains=gains,
+                       d_th=d_th, d_des=d_des, target=target, spacing=spacing, slots=slots,
+                       obstacles=obstacles, team_size=team_size)
+    return LawResult(res.u[0], res.weights, res.distances, int(res.n_saturated[0]))

@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 __all__ = ['correction_covariance', 'jitter_variance', 'rest_lengths', 'precision',
-           'pair_weights', 'information_meeting', 'formation_control', 'uncertainty_control']
+           'pair_weights', 'information_meeting', 'uncertainty_control']
 
 
 def _lambda_max(C):
@@ -49,8 +49,17 @@ def correction_covariance(C, R, process_noise, belief='ekf'):
     R = np.asarray(R, float)
     if belief == 'raw':
         return 2.0 * R
-    P = C + process_noise ** 2 * np.eye(2)
-    return P @ np.linalg.solve(P + R, P)
+    # By components (no LAPACK, no stacked BLAS): a robot's value is the same in any
+    # batch.  P = C + q^2 I, S = P + R, X = S^-1 P by the adjugate, then P X.
+    q2 = process_noise ** 2
+    p00, p01, p10, p11 = C[..., 0, 0] + q2, C[..., 0, 1], C[..., 1, 0], C[..., 1, 1] + q2
+    s00, s01, s10, s11 = p00 + R[..., 0, 0], p01 + R[..., 0, 1], p10 + R[..., 1, 0], \
+        p11 + R[..., 1, 1]
+    det = s00 * s11 - s01 * s10
+    x00, x01 = (s11 * p00 - s01 * p10) / det, (s11 * p01 - s01 * p11) / det
+    x10, x11 = (s00 * p10 - s10 * p00) / det, (s00 * p11 - s10 * p01) / det
+    return np.stack((np.stack((p00 * x00 + p01 * x10, p00 * x01 + p01 * x11), -1),
+                     np.stack((p10 * x00 + p11 * x10, p10 * x01 + p11 * x11), -1)), -2)
 
 
 def jitter_variance(C, R, process_noise, belief='ekf'):
@@ -96,8 +105,12 @@ def pair_weights(C_i, C_j):
     p_j = precision(np.asarray(C_j, float).reshape(-1, 2, 2))
     if not len(p_j):
         return np.zeros(0)
-    p_i = float(precision(C_i))
-    return (2.0 / len(p_j)) * p_j / (p_i + p_j)
+    return _edge_pair_weights(float(precision(C_i)), p_j, len(p_j))
+
+
+def _edge_pair_weights(p_i, p_j, k):
+    """Eq. (U2) per edge from the precisions: own ``p_i``, neighbour ``p_j``, ``k`` = K_i."""
+    return (2.0 / k) * p_j / (p_i + p_j)
 
 
 def information_meeting(z_i, C_i, z_j, C_j):
@@ -109,29 +122,24 @@ def information_meeting(z_i, C_i, z_j, C_j):
     """
     z_i = np.asarray(z_i, float)
     z_j = np.asarray(z_j, float).reshape(-1, 2)
-    if not len(z_j):
-        return z_i.copy()
-    p_i = float(precision(C_i))
-    p_j = precision(np.asarray(C_j, float).reshape(-1, 2, 2))
-    return (p_i * z_i + p_j @ z_j) / (p_i + float(p_j.sum()))
+    p_j = precision(np.asarray(C_j, float).reshape(-1, 2, 2)).reshape(-1)
+    return _information_meeting(z_i.reshape(1, 2), precision(C_i).reshape(1),
+                                np.zeros(len(z_j), np.intp), z_j, p_j)[0]
 
 
-def _cap(u, speed):
-    norm = math.hypot(u[0], u[1])
-    return u * (speed / norm) if norm > speed else u
+def _information_meeting(z_i, p_i, owner, z_j, p_j):
+    """Eq. (U2) for ``n`` robots at once: z_i (n, 2), p_i (n,), edges owner, z_j, p_j (E,).
 
-
-def formation_control(m_i, C_i, m_j, C_j, slots, gains, centre=None):
-    """Eq. (S3) with the weights of eq. (U2) (and the pin of eq. S3' when ``centre``)."""
-    o_i, o_j = (np.asarray(o, float) for o in slots)
-    m_j = np.asarray(m_j, float).reshape(-1, 2)
-    a = pair_weights(C_i, C_j)
-    u = gains.k_spacing * (a @ ((m_j - o_j.reshape(-1, 2)) - (m_i - o_i)).reshape(-1, 2)) \
-        if len(m_j) else np.zeros(2)
-    if centre is not None:
-        pin = gains.k_target * (np.asarray(centre, float) - (m_i - o_i))
-        u = _cap(u, gains.target_cohesion * gains.v_max) + _cap(pin, gains.v_max)
-    return _cap(u, gains.v_max), a
+    Sums in edge order (:func:`numpy.bincount`); a robot without edges keeps ``z_i``.
+    """
+    n = len(z_i)
+    count = np.bincount(owner, minlength=n)
+    num = np.empty((n, 2))
+    num[:, 0] = np.bincount(owner, weights=p_j * z_j[:, 0], minlength=n)
+    num[:, 1] = np.bincount(owner, weights=p_j * z_j[:, 1], minlength=n)
+    num = p_i[:, None] * z_i + num
+    den = p_i + np.bincount(owner, weights=p_j, minlength=n)
+    return np.where((count > 0)[:, None], num / den[:, None], z_i)
 
 
 def uncertainty_control(task, m_i, C_i, m_j, C_j, *, gains, d_th, target=None, spacing=None,
@@ -140,17 +148,19 @@ def uncertainty_control(task, m_i, C_i, m_j, C_j, *, gains, d_th, target=None, s
 
     Rendezvous and target: the ``'spacing'`` law (S1, S2, S4, S5) on Euclidean
     distances with the rest lengths ``spacing`` of :func:`rest_lengths`.  Formation:
-    :func:`formation_control`.  Returns a :class:`wasser_agent.laws.LawResult`.
+    eq. (S3) with the weights of eq. (U2) (and the pin of eq. S3' when ``target``).
+    Returns a :class:`wasser_agent.laws.LawResult`; one robot of
+    :func:`wasser_agent.team_laws.team_nominal`.
     """
-    from wasser_agent.laws import LawResult, nominal_control
-    m_i = np.asarray(m_i, float)
-    m_j = np.asarray(m_j, float).reshape(-1, 2)
-    dist = np.linalg.norm(m_i - m_j, axis=-1)
+    import dataclasses
+
+    from wasser_agent.laws import nominal_control
     if task == 'formation':
         if slots is None:
             raise ValueError("the 'uncertainty' formation needs slots (own, neighbours)")
-        u, a = formation_control(m_i, C_i, m_j, C_j, slots, gains, target)
-        return LawResult(u, a, dist, 0)
+        return nominal_control('uncertainty', task, m_i, C_i, m_j, C_j,
+                               gains=dataclasses.replace(gains, law='spacing'), d_th=d_th,
+                               target=target, slots=slots)
     return nominal_control('distance', task, m_i, C_i, m_j, C_j, gains=gains, d_th=d_th,
                            target=target, spacing=spacing, obstacles=obstacles,
                            team_size=team_size)
