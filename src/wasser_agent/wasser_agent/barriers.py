@@ -344,6 +344,7 @@ def relative_neighborhood(p_i, p_j, candidate) -> np.ndarray:
     Euclidean minimum spanning tree of the candidate graph, so it is connected
     whenever that graph is; and robot ``j`` reaches the same verdict from its
     own neighbours, because a witness is within ``||p_j - p_i||`` of both ends.
+    :func:`relative_neighborhood_edges` with one robot.
 
     Parameters
     ----------
@@ -359,16 +360,74 @@ def relative_neighborhood(p_i, p_j, candidate) -> np.ndarray:
     numpy.ndarray of bool, shape (K,)
         ``True`` for the candidate edges in the RNG.
     """
-    p_i = np.asarray(p_i, float)
     p_j = np.asarray(p_j, float).reshape(-1, 2)
-    candidate = np.asarray(candidate, bool).reshape(-1)
-    idx = np.flatnonzero(candidate)
+    return relative_neighborhood_edges(np.asarray(p_i, float).reshape(1, 2),
+                                       np.zeros(len(p_j), np.intp), p_j, candidate)
+
+
+def relative_neighborhood_edges(p_i, owner, p_j, candidate) -> np.ndarray:
+    """:func:`relative_neighborhood` of every robot of a batch, over an edge list.
+
+    Comparisons of distances only (no sums), so a robot's verdicts do not
+    depend on the batch.  A witness ``k`` of edge ``j`` is nearer to robot
+    ``i`` (``d_ik < d_ij``), so with each robot's candidates sorted by ``d_ij``
+    only the pairs with ``k`` before ``j`` are enumerated (``M (M - 1) / 2`` for
+    ``M`` candidates).  ``||p_k - p_j|| < d_ij`` is decided on the squared
+    distance where that is unambiguous, and with :func:`numpy.hypot`, as
+    :func:`relative_neighborhood` computes it, within 1e-14 of a tie.
+
+    Parameters
+    ----------
+    p_i : array_like, shape (n, 2)
+        The robots' points [m].
+    owner : array_like of int, shape (E,)
+        Robot (batch index) of each edge.
+    p_j : array_like, shape (E, 2)
+        The neighbours' points [m].
+    candidate : array_like of bool, shape (E,)
+        Edges to choose from.
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (E,)
+        ``True`` for the candidate edges in their robot's RNG.
+    """
+    p_i = np.asarray(p_i, float).reshape(-1, 2)
+    owner = np.asarray(owner, np.intp).reshape(-1)
+    p_j = np.asarray(p_j, float).reshape(-1, 2)
+    idx = np.flatnonzero(np.asarray(candidate, bool).reshape(-1))
     keep = np.zeros(len(p_j), bool)
     if not len(idx):
         return keep
-    q = p_j[idx]
-    d_i = np.hypot(*(q - p_i).T)                                      # (M,)
-    d_jk = np.hypot(*(q[:, None, :] - q[None, :, :]).transpose(2, 0, 1))  # (M, M)
-    witness = (d_i[None, :] < d_i[:, None]) & (d_jk < d_i[:, None])  # [j, k]
-    keep[idx] = ~witness.any(axis=1)
+    o, q = owner[idx], p_j[idx]
+    p = p_i[o]
+    d_i = np.hypot(q[:, 0] - p[:, 0], q[:, 1] - p[:, 1])
+    # Each robot's candidates nearest first (stable: ties in edge order).
+    order = np.argsort(d_i, kind='stable')
+    order = order[np.argsort(o[order], kind='stable')]
+    o, d_i, idx = o[order], d_i[order], idx[order]
+    qx, qy = q[order, 0], q[order, 1]
+    start = np.concatenate(([0], np.cumsum(np.bincount(o, minlength=len(p_i)))))
+    rank = np.arange(len(idx)) - start[o]
+    n_pairs = int(rank.sum())
+    if not n_pairs:
+        keep[idx] = True
+        return keep
+    # Pairs (j, k), k before j in j's robot, grouped by j from offset first[j].
+    first = np.cumsum(rank) - rank
+    k = np.arange(n_pairs) - np.repeat(first - start[o], rank)
+    d_j = np.repeat(d_i, rank)
+    dx, dy = np.repeat(qx, rank) - qx[k], np.repeat(qy, rank) - qy[k]
+    s2, d2 = dx * dx + dy * dy, d_j * d_j
+    tiny = d2 < 1e-200        # squares lose their precision to underflow
+    closer = (s2 < d2 * (1.0 - 1e-14)) & ~tiny
+    tie = ~closer & ((s2 <= d2 * (1.0 + 1e-14)) | tiny)
+    if tie.any():
+        t = np.flatnonzero(tie)
+        closer[t] = np.hypot(dx[t], dy[t]) < d_j[t]
+    witness = closer & (d_i[k] < d_j)
+    has = rank > 0
+    seen = np.zeros(len(idx), bool)
+    seen[has] = np.logical_or.reduceat(witness, first[has])
+    keep[idx] = ~seen
     return keep

@@ -279,14 +279,14 @@ def _solve_batch(A, b, u0, tol):
 
 # ----------------------------------------------------------------------------- scalar path
 
-def _solve_one(A, b, u0, tol):
-    """(QP2) for one problem with Python floats: the steps of :func:`_solve_batch`.
+def _scalar_rows(A, b, u0, tol):
+    """The rows of one problem as Python floats, as :func:`_unit_rows` and :func:`_holds` see them.
 
-    Same operations in the same order (``math.sqrt`` and ``np.sqrt`` are both
-    correctly rounded), candidates visited in ``key`` order with a strict
-    ``>`` on the cost, so the result is bit-identical to the batched path.
+    Returns ``(ux, uy, tu, rows, r, bad, at_u0)``: ``rows`` lists ``(k, a0, a1,
+    c, slack, |A_k|)`` of the rows that constrain ``u`` and ``r`` their residuals
+    at ``u0``; ``bad`` marks a row no input satisfies; ``at_u0`` whether ``u0``
+    satisfies every row.
     """
-    m = b.shape[0]
     ux, uy = u0.tolist()
     tu = tol * math.sqrt(ux * ux + uy * uy)
     rows = []   # (k, a0, a1, c, slack, |A_k|) of the rows that constrain u
@@ -304,12 +304,16 @@ def _solve_one(A, b, u0, tol):
             at_u0 = at_u0 and rk >= -(sk + tu)
         elif not (bk == -math.inf or (nk < _ZERO_ROW and bk <= tol)):
             bad = True     # as in _unit_rows: 0 >= b > tol, or a NaN / inf entry
-    u = np.array((ux, uy))
-    active = np.zeros(m, bool)
-    lam = np.zeros(m)
-    if bad or at_u0:
-        return QP2Result(u, np.array(not bad), active, lam)
+    return ux, uy, tu, rows, r, bad, at_u0
 
+
+def _search(rows, r, ux, uy, tol, first=False):
+    """The feasible candidate of largest cost (ties to the lowest key), or None.
+
+    Candidates visited in ``key`` order with a strict ``>`` on the cost, as
+    :func:`_best` chooses.  ``first``: return the first feasible candidate met
+    instead (None exactly when there is none: a feasibility test).
+    """
     best = None
     best_cost = -math.inf
     for rv, (kv, av0, av1, _, _, nv) in zip(r, rows):
@@ -330,6 +334,8 @@ def _solve_one(A, b, u0, tol):
         cost = e * e
         if holds and cost > best_cost:
             best, best_cost = (px, py, kv, nv, e, kv, nv, 0.0), cost
+            if first:
+                return best
         for rj, (kj, a0, a1, _, _, nj) in partners:
             s = av0 * a1 - av1 * a0
             if not abs(s) > _PARALLEL:
@@ -343,6 +349,26 @@ def _solve_one(A, b, u0, tol):
                 tx = tol * math.sqrt(x * x + y * y)
                 if all(b0 * x + b1 * y - cb >= -(sb + tx) for _, b0, b1, cb, sb, _ in rows):
                     best, best_cost = (x, y, kv, nv, lam_v, kj, nj, lam_j), cost
+                    if first:
+                        return best
+    return best
+
+
+def _solve_one(A, b, u0, tol):
+    """(QP2) for one problem with Python floats: the steps of :func:`_solve_batch`.
+
+    Same operations in the same order (``math.sqrt`` and ``np.sqrt`` are both
+    correctly rounded), candidates visited in ``key`` order with a strict
+    ``>`` on the cost, so the result is bit-identical to the batched path.
+    """
+    m = b.shape[0]
+    ux, uy, _, rows, r, bad, at_u0 = _scalar_rows(A, b, u0, tol)
+    u = np.array((ux, uy))
+    active = np.zeros(m, bool)
+    lam = np.zeros(m)
+    if bad or at_u0:
+        return QP2Result(u, np.array(not bad), active, lam)
+    best = _search(rows, r, ux, uy, tol)
     if best is None:
         return QP2Result(u, np.array(False), active, lam)
     x, y, kv, nv, lam_v, kj, nj, lam_j = best
@@ -353,6 +379,64 @@ def _solve_one(A, b, u0, tol):
         lam[kj] = max(lam_j, 0.0) / nj
     active[kv] = active[kj] = True
     return QP2Result(np.array((x, y)), np.array(True), active, lam)
+
+
+def _bisect_one(A, b, scaled, u0, tol, steps):
+    """Bisection of the largest feasible scale ``t`` of the rows ``scaled`` (one problem).
+
+    The tests of: t = 0, then ``steps`` halvings of [0, 1], each keeping the
+    upper half where ``solve_qp2(A, where(scaled, t b, b), u0).feasible``;
+    the feasibility test reuses the rows that do not scale and stops at the
+    first feasible candidate (:func:`_search`), which decides the same.
+
+    Returns ``(t, u)``, ``u`` the optimum at ``t``; ``(0.0, None)`` when
+    infeasible at t = 0; ``None`` when a scaled row is one the solver does not
+    take as is (zero or non-finite: the caller solves each step instead).
+    """
+    ux, uy = u0.tolist()
+    tu = tol * math.sqrt(ux * ux + uy * uy)
+    fixed, r_fixed, var = [], [], []
+    at_fixed = True
+    for (x, y), bk, sk_ in zip(A.tolist(), b.tolist(), scaled.tolist()):
+        nk = math.sqrt(x * x + y * y)
+        if _ZERO_ROW <= nk < math.inf and -math.inf < bk < math.inf:
+            a0, a1 = x / nk, y / nk
+            if sk_:
+                var.append((a0, a1, bk, nk))
+                continue
+            ck = bk / nk
+            sk = tol * (1.0 + abs(ck))
+            rk = a0 * ux + a1 * uy - ck
+            fixed.append((0, a0, a1, ck, sk, nk))
+            r_fixed.append(rk)
+            at_fixed = at_fixed and rk >= -(sk + tu)
+        elif sk_:
+            return None
+        elif not (bk == -math.inf or (nk < _ZERO_ROW and bk <= tol)):
+            return 0.0, None        # a row no input satisfies, at every t
+
+    def feasible(t):
+        rows, r, at_u0 = fixed[:], r_fixed[:], at_fixed
+        for a0, a1, bk, nk in var:
+            ck = (t * bk) / nk
+            sk = tol * (1.0 + abs(ck))
+            rk = a0 * ux + a1 * uy - ck
+            rows.append((0, a0, a1, ck, sk, nk))
+            r.append(rk)
+            at_u0 = at_u0 and rk >= -(sk + tu)
+        return at_u0 or _search(rows, r, ux, uy, tol, first=True) is not None
+
+    if not feasible(0.0):
+        return 0.0, None
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if feasible(mid):
+            lo = mid
+        else:
+            hi = mid
+    sol = _solve_one(A, np.where(scaled, lo * b, b), u0, tol)
+    return lo, sol.u
 
 
 # ----------------------------------------------------------------------------- pre-filter

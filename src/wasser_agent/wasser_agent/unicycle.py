@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 __all__ = ['GRITSBOT_V_MAX', 'GRITSBOT_OMEGA_MAX', 'MAPPINGS', 'wrap_angle', 'to_unicycle',
-           'lookahead_to_unicycle', 'unicycle_step']
+           'lookahead_to_unicycle', 'lookahead_to_unicycle_array', 'unicycle_step']
 
 #: Planar-velocity-to-unicycle mappings: ``'lookahead'`` (default) and the paper's ``'remark2'``.
 MAPPINGS = ('lookahead', 'remark2')
@@ -102,6 +102,38 @@ def lookahead_to_unicycle(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
     omega = min(max((uy * c - ux * s) / lookahead, -omega_max), omega_max)
     lw = lookahead * omega
     return v, omega, np.array((v * c - lw * s, v * s + lw * c))
+
+
+def lookahead_to_unicycle_array(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
+                                omega_max=GRITSBOT_OMEGA_MAX):
+    """:func:`lookahead_to_unicycle` of a batch, elementwise (the same operations in order).
+
+    Parameters
+    ----------
+    u : array_like, shape (n, 2)
+        Desired velocities of the look-ahead points (m/s).
+    theta : array_like, shape (n,)
+        Headings (rad).
+    lookahead : float
+        ``l`` (m), > 0.
+    v_max, omega_max : float, optional
+        Limits (m/s, rad/s).
+
+    Returns
+    -------
+    v, omega : numpy.ndarray, shape (n,)
+        Linear (m/s) and angular (rad/s) velocities.
+    realized : numpy.ndarray, shape (n, 2)
+        The points' velocities these commands give (m/s).
+    """
+    u = np.asarray(u, dtype=float).reshape(-1, 2)
+    theta = np.asarray(theta, dtype=float).reshape(-1)
+    c, s = np.cos(theta), np.sin(theta)
+    ux, uy = u[:, 0], u[:, 1]
+    v = np.minimum(np.maximum(ux * c + uy * s, -v_max), v_max)
+    omega = np.minimum(np.maximum((uy * c - ux * s) / lookahead, -omega_max), omega_max)
+    lw = lookahead * omega
+    return v, omega, np.stack((v * c - lw * s, v * s + lw * c), axis=1)
 
 
 def unicycle_step(pose, v, omega, dt):
