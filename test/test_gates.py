@@ -311,17 +311,18 @@ def test_the_default_ten_robot_run_never_trips_a_gate(noise, monkeypatch):
     The filter is consistent (mean NIS ~ 2, the chi-square(2) mean), so alpha = 1e-6 is
     the real false-alarm rate: 0.006 expected refused fixes per run.
     """
+    from wasser_agent.team_belief import TeamBelief
     from wasser_sim.reference import run_reference
     nis, refused = [], []
-    on_fix = AgentCore.on_fix
+    fuse = TeamBelief.fuse
 
-    def recording(self, z, R, heading, heading_var):
-        if self.estimator is not None:
-            nis.append(self.estimator.nis(z, R))
-        out = on_fix(self, z, R, heading, heading_var)
-        refused.append(self.fix_rejection)
+    def recording(self, z, R, heading, heading_var, rows=None):
+        if self.ready.all():
+            nis.extend(self.nis(z, R, rows))
+        out = fuse(self, z, R, heading, heading_var, rows)
+        refused.extend(self.rejection)
         return out
-    monkeypatch.setattr(AgentCore, 'on_fix', recording)
+    monkeypatch.setattr(TeamBelief, 'fuse', recording)
     scenario = load_scenario(n_robots=10, steps=600, seed=0, noise=noise)
     tr = run_reference(scenario)
     assert len(refused) == 6000 and not any(refused)

@@ -113,10 +113,12 @@ def test_agent_gives_a_jittery_neighbour_room():
     calm = NeighborBelief(1, np.array([0.4, 0.0]), np.eye(2) * 1e-5, np.array([0.4, 0.0]),
                           np.eye(2) * 4e-4)
     jumpy = calm._replace(cov=np.eye(2) * 0.02, fix_cov=np.eye(2) * 0.04)
-    s_calm = agent._spacing(agent.belief().cov, np.array([calm.cov]), agent.belief().fix_cov,
-                            [calm.fix_cov])
-    s_jumpy = agent._spacing(agent.belief().cov, np.array([jumpy.cov]), agent.belief().fix_cov,
-                             [jumpy.fix_cov])
+    own = agent.belief()
+
+    def spacing(nb):
+        return agent.kernel.spacing(own.cov[None], np.zeros(1, int), nb.cov[None],
+                                    own.fix_cov[None], nb.fix_cov[None])
+    s_calm, s_jumpy = spacing(calm), spacing(jumpy)
     assert s_jumpy[0] > s_calm[0] + 0.1
     d = agent.decide([calm])
     assert np.all(np.isfinite(d.u_nom)) and np.isfinite(d.v)

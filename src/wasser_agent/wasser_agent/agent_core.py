@@ -1,8 +1,10 @@
 """One robot's decision step, free of ROS: belief, nominal law, safety filter, mapping.
 
-The agent node and the in-process reference runner both drive exactly this
-class, in this order, so that a lockstep ROS run and a reference run produce
-the same numbers:
+:class:`AgentCore` is the robot as a set of one of the team kernel
+(:class:`wasser_agent.team_kernel.TeamKernel`), which the reference runner steps
+for the whole team at once: one implementation of the decision, so a lockstep
+ROS run and a reference run produce the same numbers.  The agent node drives it
+in this order:
 
 1. :meth:`AgentCore.on_fix` with the robot's fix of step k: the plausibility
    gates, then the EKF update (the first fix initialises the filter); returns the
@@ -11,28 +13,19 @@ the same numbers:
    (sorted by id): nominal law, CBF-QP, Remark 2 mapping, then the EKF predict
    with the command it returns.
 """
-import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from typing import List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from wasser_agent.belief import BeliefEstimator
-from wasser_agent.inputs import (FIX_COVARIANCE, INNOVATION, OUTSIDE_ARENA, chi2_quantile,
-                                 check_range, covariance_in_gate, outside_arena)
-from wasser_agent.laws import (CONTROLLERS, LAWS, TASKS, LawGains, circle_distances,
-                               circle_positions, nominal_control)
-from wasser_agent.barriers import (kappa_eps, lambda_max_2x2, lookahead_step_error,
-                                   relative_neighborhood, resolve_buffer)
-from wasser_agent.safety import LocalSafetyFilter, SafetyParams, SafetyResult
-from wasser_agent.uncertainty_law import information_meeting, rest_lengths
-from wasser_agent.unicycle import MAPPINGS, lookahead_to_unicycle, to_unicycle
+from wasser_agent.inputs import chi2_quantile, check_range
+from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, LawGains
+from wasser_agent.barriers import lookahead_step_error, resolve_buffer
+from wasser_agent.safety import SafetyParams, SafetyResult
+from wasser_agent.unicycle import MAPPINGS
 
 BELIEF_MODES = ('ekf', 'raw')
-#: The paper's law's nominal is capped at this multiple of v_max before the filter
-#: (its saturated weights give ~10 m/s; the 'spacing' law is capped at v_max itself).
-NOMINAL_CAP_FACTOR = 10.0
 
 
 class FixRejected(ValueError):
@@ -204,14 +197,22 @@ class Decision(NamedTuple):
     n_neighbors: int
 
 
-def _heading_vectors(headings) -> np.ndarray:
-    """Unit vectors (K, 2) along headings [rad]."""
-    th = np.asarray(headings, float)
-    return np.column_stack((np.cos(th), np.sin(th))).reshape(-1, 2)
+class EstimatorState(NamedTuple):
+    """A snapshot of one robot's EKF (what the node reports and tests inspect)."""
+
+    state: np.ndarray         # (3,) (x [m], y [m], theta [rad])
+    state_cov: np.ndarray     # (3, 3) the filter's unclamped covariance
+    n_clamped: int            # exposed covariances outside [c_min, c_max] so far
+    n_above_c_max: int        # ... above c_max (reported, not cut)
+
+    @property
+    def mean(self) -> np.ndarray:
+        """(2,) mean position [m]."""
+        return self.state[:2].copy()
 
 
 class AgentCore:
-    """The robot: estimator, law and filter, stepped by :meth:`on_fix` and :meth:`decide`.
+    """One robot: the team kernel stepped as a set of one, by :meth:`on_fix` and :meth:`decide`.
 
     Parameters
     ----------
@@ -222,35 +223,41 @@ class AgentCore:
     """
 
     def __init__(self, robot_id: int, config: AgentConfig):
+        # Imported here: the kernel's modules import this one's neighbours, not it.
+        from wasser_agent.team_kernel import TeamKernel
         self.robot_id = int(robot_id)
         self.config = config
-        self.gains = dataclasses.replace(config.gains(),
-                                         roll_sign=1.0 if self.robot_id % 2 == 0 else -1.0)
-        self.estimator: Optional[BeliefEstimator] = None
-        self.last_fix = None
-        self.meeting: Optional[np.ndarray] = None
-        self.obstacles = np.asarray(config.obstacles, float).reshape(-1, 3)
-        self.filter = LocalSafetyFilter(config.max_neighbors, len(self.obstacles),
-                                        config.safety_params())
-        formation = config.task == 'formation'
-        slots = config.formation_slots or None
-        self._d_des = (circle_distances(config.n_robots, config.formation_radius, slots)
-                       if formation else None)
-        self._target = np.asarray(config.target, float)
-        self._slots = (circle_positions(config.n_robots, config.formation_radius,
-                                        slots=slots) if formation else None)
-        if formation:
-            # A formation is pinned to its centre when one is given, else free (eq. S3).
-            self._target = (np.asarray(config.formation_centre, float)
-                            if len(config.formation_centre) else None)
-        self._kappa = kappa_eps(config.eps)
-        # Plausibility gates (docs/safety.md, "Input plausibility gates").
-        self.nis_gate = chi2_quantile(config.gate_false_alarm, 2)
+        self.kernel = TeamKernel(config, [self.robot_id])
         self.range_gate_q3 = chi2_quantile(config.gate_false_alarm, 3)
-        self.fix_rejection: Optional[str] = None   # why the last fix was refused, or None
-        self.innovation_streak = 0                 # consecutive innovation rejections
-        self.estimator_resets = 0
         self._consistent = {}                      # robot id -> last range-consistent mean
+
+    # -- the estimator's state, for the node's status report ---------------------------
+
+    @property
+    def fix_rejection(self) -> Optional[str]:
+        """Why the last fix was refused (a gate's reason), or None."""
+        return self.kernel.belief.rejection[0]
+
+    @property
+    def estimator_resets(self) -> int:
+        """Re-initialisations after ``gate_reset_after`` consecutive innovation rejections."""
+        return int(self.kernel.belief.resets[0])
+
+    @property
+    def nis_gate(self) -> float:
+        """Chi-square(2) quantile of the innovation gate."""
+        return self.kernel.belief.nis_gate
+
+    @property
+    def estimator(self) -> Optional['EstimatorState']:
+        """The estimator's state (None before the first fix)."""
+        b = self.kernel.belief
+        if not b.ready[0]:
+            return None
+        return EstimatorState(b.x[0].copy(), b.P[0].copy(), int(b.n_clamped[0]),
+                              int(b.n_above_c_max[0]))
+
+    # -- steps ---------------------------------------------------------------------------
 
     def on_fix(self, z, R, heading: float, heading_var: float) -> OwnBelief:
         """Fuse this step's fix (position z [m], covariance R [m^2], heading [rad]).
@@ -258,12 +265,12 @@ class AgentCore:
         The fix first passes the plausibility gates, in this order: its covariance
         within ``covariance_gate_factor`` of [c_min, c_max], its position within
         ``arena_gate_margin`` of the arena, and its normalized innovation squared
-        (:meth:`BeliefEstimator.nis`) within the chi-square(2) quantile of
-        1 - ``gate_false_alarm``. A refused fix is a missed measurement: the belief
-        stays the EKF prediction and :attr:`fix_rejection` names the gate. After
-        ``gate_reset_after`` consecutive innovation rejections the estimator is
-        re-initialised from the last of them, as from a first fix (a kidnapped
-        robot recovers); :attr:`estimator_resets` counts that.
+        within the chi-square(2) quantile of 1 - ``gate_false_alarm``. A refused
+        fix is a missed measurement: the belief stays the EKF prediction and
+        :attr:`fix_rejection` names the gate. After ``gate_reset_after``
+        consecutive innovation rejections the estimator is re-initialised from
+        the last of them, as from a first fix (a kidnapped robot recovers);
+        :attr:`estimator_resets` counts that.  (:meth:`TeamBelief.fuse`.)
 
         Raises
         ------
@@ -272,64 +279,19 @@ class AgentCore:
         ValueError
             For a non-finite or non-SPD fix (the filter is unchanged).
         """
-        z = np.asarray(z, float).reshape(2)
-        R = np.asarray(R, float).reshape(2, 2)
-        c = self.config
-        self.fix_rejection = None
-        if np.all(np.isfinite(z)) and np.all(np.isfinite(R)):
-            if not covariance_in_gate(R, c.c_min, c.c_max, c.covariance_gate_factor):
-                return self.refuse_fix(FIX_COVARIANCE)
-            if outside_arena(z[0], z[1], c.arena, c.arena_gate_margin):
-                return self.refuse_fix(OUTSIDE_ARENA)
-            if self.estimator is not None and self.estimator.nis(z, R) > self.nis_gate:
-                self.innovation_streak += 1
-                if self.innovation_streak < c.gate_reset_after:
-                    return self.refuse_fix(INNOVATION)
-                self._initialise(z, R, heading, heading_var)
-                self.estimator_resets += 1
-                self.fix_rejection = INNOVATION
-                self.innovation_streak = 0
-                self.last_fix = (z.copy(), 0.5 * (R + R.T))
-                return self.belief()
-        first = self.estimator is None
-        if self.estimator is None:
-            self._initialise(z, R, heading, heading_var)
-        else:
-            self.estimator.update(z, R)
-            self.estimator.update_heading(heading, heading_var)
-        self.last_fix = (z.copy(), 0.5 * (R + R.T))
-        self.innovation_streak = 0
-        if first:
-            # Eq. (S5) starts from this robot's first mean.
-            self.meeting = self.estimator.mean.copy()
+        z = np.asarray(z, float).reshape(1, 2)
+        R = np.asarray(R, float).reshape(1, 2, 2)
+        status = self.kernel.fuse(z, R, np.array([float(heading)]),
+                                  np.array([float(heading_var)]))
+        self.kernel.belief.raise_for(status)
         return self.belief()
-
-    def _initialise(self, z, R, heading, heading_var):
-        """(Re-)start the EKF from a fix: mean (z, heading), covariance diag(R, heading_var)."""
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))
-                and math.isfinite(heading) and heading_var > 0):
-            raise ValueError('first fix must be finite with a positive heading variance')
-        c = self.config
-        P0 = np.zeros((3, 3))
-        P0[:2, :2] = 0.5 * (R + R.T)
-        P0[2, 2] = heading_var
-        old = self.estimator
-        self.estimator = BeliefEstimator(
-            [z[0], z[1], heading], P0, pos_noise_std=c.process_noise,
-            heading_noise_std=c.process_heading_noise, c_min=c.c_min, c_max=c.c_max)
-        if old is not None:
-            # The counters the node reports run on across a re-initialisation.
-            self.estimator.n_clamped += old.n_clamped
-            self.estimator.n_above_c_max += old.n_above_c_max
 
     def refuse_fix(self, reason: str) -> OwnBelief:
         """No usable fix this step (a gate named ``reason`` refused it): keep the prediction.
 
         Raises FixRejected before the first fix, when there is no prediction to keep.
         """
-        self.fix_rejection = reason
-        if self.estimator is None:
-            raise FixRejected(reason)
+        self.kernel.belief.raise_for(self.kernel.belief.refuse(None, reason))
         return self.belief()
 
     def screen_neighbor(self, nb: 'NeighborBelief', measured_range: Optional[float],
@@ -351,7 +313,7 @@ class AgentCore:
             ``(nb, None)`` when consistent or no range was measured, else
             ``(obstacle, RANGE_MISMATCH)``.
         """
-        if measured_range is None or self.estimator is None:
+        if measured_range is None or not self.kernel.belief.ready[0]:
             return nb, None
         own = self.belief()
         reason = check_range(own.mean, own.cov, nb.mean, nb.cov, measured_range,
@@ -368,12 +330,9 @@ class AgentCore:
 
     def belief(self) -> OwnBelief:
         """The belief N(m_i, C_i) to publish ('raw' mode: the last fix itself)."""
-        b = self.estimator.belief()
-        z, R = self.last_fix
-        meeting = self.meeting.copy()
-        if self.config.belief == 'raw':
-            return OwnBelief(z.copy(), R.copy(), b.heading, b.heading_var, False, z, R, meeting)
-        return OwnBelief(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R, meeting)
+        p = self.kernel.published()
+        return OwnBelief(p.mean[0], p.cov[0], float(p.heading[0]), float(p.heading_var[0]),
+                         bool(p.clamped[0]), p.fix[0], p.fix_cov[0], p.meeting[0])
 
     def decide(self, neighbors: Sequence[NeighborBelief],
                keep_clear: Sequence[NeighborBelief] = ()) -> Decision:
@@ -384,155 +343,28 @@ class AgentCore:
         ``keep_clear`` are detected robots without a current belief (silent,
         stale): left out of the law, kept in the safety filter's collision rows.
         """
-        c = self.config
-        own = self.belief()
-        k = len(neighbors)
-        la = c.control_lookahead
-        if k:
-            m_j = np.array([nb.mean for nb in neighbors], float)
-            C_j = np.array([nb.cov for nb in neighbors], float)
-            ahead_j = la * _heading_vectors([nb.heading for nb in neighbors])
-        else:
-            m_j, C_j, ahead_j = np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2))
-        # Everything is decided for the controlled points, l ahead of the robots.
-        ahead_i = la * np.array((math.cos(own.heading), math.sin(own.heading)))
-        q_i, q_j = own.mean + ahead_i, m_j + ahead_j
-        if c.controller == 'gps':
-            # [24]: consensus on the raw fixes, taken as exact.
-            p_i = own.fix + ahead_i
-            p_j = (np.array([nb.fix for nb in neighbors], float) + ahead_j if k
-                   else np.zeros((0, 2)))
-        else:
-            p_i, p_j = q_i, q_j
-        d_des = (self._d_des[self.robot_id, [nb.robot_id for nb in neighbors]]
-                 if self._d_des is not None else None)
-        meeting = self._meet([nb.meeting for nb in neighbors],
-                             own.cov, [nb.cov for nb in neighbors])
-        target = self._target
-        if c.task == 'rendezvous' and c.law == 'spacing':
-            target = meeting + ahead_i   # the meeting point, for the controlled point
-        slots = None
-        if self._slots is not None:
-            slots = (self._slots[self.robot_id], self._slots[[nb.robot_id for nb in neighbors]])
-        law = nominal_control(c.controller, c.task, p_i, own.cov, p_j, C_j, gains=self.gains,
-                              d_th=c.d_th, d_des=d_des, target=target,
-                              spacing=self._spacing(own.cov, C_j, own.fix_cov,
-                                                    [nb.fix_cov for nb in neighbors]),
-                              slots=slots,
-                              obstacles=self._obstacle_margins(own.cov),
-                              team_size=c.n_robots)
-        if c.safety:
-            # Preserve the edges that are inside the connectivity safe set; an edge
-            # detected beyond R_s - margin cannot be pulled in without fighting the
-            # collision constraints, so it is left free (it may be lost).
-            reach = c.sensing_range - c.connectivity_margin - 2.0 * la
-            keep = np.linalg.norm(q_j - q_i, axis=1) <= reach if c.connectivity else None
-            if keep is not None and d_des is not None and c.law == 'spacing':
-                # A formation keeps only the edges its shape has: holding on to every
-                # edge of the start would forbid a large circle (slots metres apart).
-                keep = keep & (d_des <= reach)
-            elif keep is not None and c.law == 'spacing':
-                # The rest keep only the relative neighbourhood graph of those edges:
-                # still connected, and a robot is no longer held back by every
-                # teammate it sees (a packing cluster gridlocked on its long edges).
-                keep = relative_neighborhood(q_i, q_j, keep)
-            q_s, C_s = q_j, C_j
-            if keep_clear:
-                q_s = np.vstack([q_j, [nb.mean for nb in keep_clear]
-                                 + la * _heading_vectors([nb.heading for nb in keep_clear])])
-                C_s = np.concatenate([C_j, [nb.cov for nb in keep_clear]])
-                if keep is not None:
-                    keep = np.concatenate([keep, np.zeros(len(keep_clear), bool)])
-            # The paper's saturated 1/(W2 - d_th) weights give nominals of ~10 m/s;
-            # capping at 10 v_max keeps the direction that lets a blocked robot slide
-            # along a constraint. The 'spacing' law is already capped at v_max.
-            speed = float(np.hypot(*law.u))
-            cap = NOMINAL_CAP_FACTOR * c.v_max
-            u_in = law.u * (cap / speed) if speed > cap else law.u
-            res = self.filter.solve(q_i, own.cov, u_in, q_s, C_s, keep,
-                                    self.obstacles if len(self.obstacles) else None)
-        else:
-            u = law.u
-            speed = float(np.hypot(*u))
-            if speed > c.v_max:
-                u = u * (c.v_max / speed)
-            res = SafetyResult(np.asarray(u, float), law.u, 'disabled', False)
-        v, omega = self._to_unicycle(res.u, own.heading)
-        self.estimator.predict(v, omega, c.dt)
-        return Decision(float(v), float(omega), law.u, res, int(law.n_saturated), k)
+        d = self.kernel.decide(neighbor_edges(neighbors, keep_clear))
+        return Decision(float(d.v[0]), float(d.omega[0]), d.u_nom[0], d.safety.robot(0),
+                        int(d.n_saturated[0]), int(d.n_neighbors[0]))
 
-    def _to_unicycle(self, u, heading):
-        """Wheel commands whose realized motion satisfies the filter's rows (docs/safety.md).
 
-        Look-ahead: the point moves at ``u`` exactly unless the turn rate clips;
-        then the robot keeps turning at the limit and its forward speed is
-        clipped into the rows' interval (0 where none is admissible: the point
-        then only moves by ``l omega dt`` per step while the robot lines up).
-        Remark 2: the centre moves along the heading only,
-        so ``v`` is clipped into the rows' interval along the heading, and set to
-        0 (turning toward ``u``) where no speed along it is admissible.
-        """
-        c = self.config
-        e = np.array((math.cos(heading), math.sin(heading)))
-        if c.unicycle_mapping == 'lookahead':
-            v, omega, realized = lookahead_to_unicycle(u, heading, c.lookahead, c.v_max,
-                                                       c.omega_max)
-            if c.safety and c.clip_speed and not np.allclose(realized, u, rtol=0, atol=1e-12):
-                # The turn rate clipped: keep turning, and pick the forward speed
-                # that keeps the point's velocity v e + l omega e_perp within the rows.
-                turn = c.lookahead * omega * np.array((-e[1], e[0]))
-                lo, hi = self.filter.speed_interval(e, turn)
-                v = min(max(v, lo), hi) if lo <= hi else 0.0
-            return v, omega
-        v, omega = to_unicycle(u, heading, c.k_omega, c.v_max, c.omega_max)
-        if c.safety and c.clip_speed:
-            lo, hi = self.filter.speed_interval(e)
-            v = min(max(v, lo), hi) if lo <= hi else 0.0
-        return v, omega
-
-    def _meet(self, estimates, C_i=None, C_j=()):
-        """Eq. (S5): replace this robot's meeting-point estimate by the mean of its own
-        and its neighbours' (equal-neighbour averaging); returns it.
-
-        Over a graph kept connected every estimate converges to one point in the
-        convex hull of the robots' first means (Jadbabaie, Lin and Morse 2003), at
-        the rate of the graph's normalized Laplacian: tens of steps where a step of
-        1/N took hundreds, long enough for clusters to form round their own estimates.
-        """
-        known = [np.asarray(z, float) for z in estimates if z is not None]
-        if known and self.config.controller == 'uncertainty':
-            # Eq. (U2): well-localized robots anchor the meeting point.
-            C_k = [c for z, c in zip(estimates, C_j) if z is not None]
-            self.meeting = information_meeting(self.meeting, C_i, known, C_k)
-        elif known:
-            self.meeting = (self.meeting + np.sum(known, axis=0)) / (len(known) + 1)
-        return self.meeting
-
-    def _obstacle_margins(self, C_i):
-        """Obstacles as circles of the radius the filter keeps the controlled point out of."""
-        if not len(self.obstacles):
-            return None
-        c = self.config
-        sig = math.sqrt(max(float(lambda_max_2x2(C_i)), 0.0))
-        out = self.obstacles.copy()
-        out[:, 2] += c.obstacle_d_th + c.control_lookahead + self._kappa * sig
-        return out
-
-    def _spacing(self, C_i, C_j, R_i=None, R_j=()):
-        """Rest lengths s_ij of the 'spacing' law [m]: the CBF's margin plus a slack.
-
-        The Wasserstein law knows the covariances, so its robots stop at the
-        margin d_eff (8) the filter enforces; the baselines stop at d_th.  Both
-        act on the controlled points, 2 l apart more than the robots need.
-        """
-        c = self.config
-        base = c.d_th + c.buffer + 2.0 * c.control_lookahead + c.spacing_slack
-        if c.controller == 'uncertainty' and len(C_j):
-            # Eq. (U1): the margin with the buffer of the pair's own belief jitter.
-            return rest_lengths(C_i, R_i, C_j, R_j, base=base, buffer=c.buffer,
-                                kappa=self._kappa, process_noise=c.process_noise,
-                                sigmas=c.barrier_sigmas, gamma=c.cbf_gain, dt=c.dt,
-                                belief=c.belief)
-        if c.controller != 'wasserstein' or not len(C_j):
-            return base
-        return base + self._kappa * np.sqrt(np.maximum(lambda_max_2x2(C_i + C_j), 0.0))
+def neighbor_edges(neighbors: Sequence[NeighborBelief],
+                   keep_clear: Sequence[NeighborBelief] = ()):
+    """One robot's :class:`wasser_agent.team_kernel.Neighbors`: its neighbours, then the
+    robots it keeps clear of."""
+    from wasser_agent.team_kernel import Neighbors
+    every = list(neighbors) + list(keep_clear)
+    if not every:
+        return Neighbors.empty()
+    e = len(every)
+    has = np.array([nb.meeting is not None for nb in every], bool)
+    meeting = np.array([nb.meeting if nb.meeting is not None else (np.nan, np.nan)
+                        for nb in every], float).reshape(e, 2)
+    return Neighbors(
+        np.zeros(e, np.intp), np.array([nb.robot_id for nb in every], np.intp),
+        np.array([nb.mean for nb in every], float).reshape(e, 2),
+        np.array([nb.cov for nb in every], float).reshape(e, 2, 2),
+        np.array([nb.fix for nb in every], float).reshape(e, 2),
+        np.array([nb.fix_cov for nb in every], float).reshape(e, 2, 2),
+        np.array([nb.heading for nb in every], float), meeting, has,
+        np.arange(e) >= len(neighbors))

@@ -3,12 +3,15 @@
 For every step k:
 
 1. the world draws the fixes and the range sensor reads the true positions;
-2. every agent fuses its fix (:meth:`AgentCore.on_fix`) and "publishes" its belief;
-3. every agent decides from the beliefs of the robots it detects, in id order
-   (:meth:`AgentCore.decide`), exactly as the agent node does in lockstep mode;
+2. every robot fuses its fix and "publishes" its belief (:meth:`TeamKernel.fuse`);
+3. every robot decides from the beliefs of the robots it detects, in id order
+   (:meth:`TeamKernel.decide`), exactly as the agent node does in lockstep mode;
 4. the world integrates the commands (eq. (1) with process noise).
 
-It is the oracle for the ROS system: a lockstep run must reproduce its poses.
+The whole team is one batch of :class:`wasser_agent.team_kernel.TeamKernel`, the
+kernel the agent node steps as a set of one, so a robot's numbers are the same
+here and in its own process: the reference runner is the oracle for the ROS
+system, a lockstep run must reproduce its poses.
 """
 import time
 from dataclasses import dataclass
@@ -16,7 +19,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from wasser_agent.agent_core import AgentCore, NeighborBelief
+from wasser_agent.team_kernel import TeamKernel, team_neighbors
 from wasser_sim.scenario import Scenario, agent_config, with_formation_slots
 from wasser_sim.world import World
 
@@ -69,8 +72,7 @@ def run_reference(scenario: Scenario,
     world = World(scenario)
     s = with_formation_slots(scenario, world.poses)
     n, T = s.n_robots, s.steps
-    config = agent_config(s)
-    agents = [AgentCore(i, config) for i in range(n)]
+    kernel = TeamKernel(agent_config(s), range(n))
     out = {name: np.zeros(shape) for name, shape in (
         ('fixes', (T, n, 2)), ('fix_covs', (T, n, 2, 2)), ('means', (T, n, 2)),
         ('covs', (T, n, 2, 2)), ('headings', (T, n)), ('u_nom', (T, n, 2)), ('u', (T, n, 2)),
@@ -83,32 +85,27 @@ def run_reference(scenario: Scenario,
     t0 = time.perf_counter()
     for k in range(T):
         fx = world.fixes()
-        adj = world.sensing().adjacency
-        beliefs = [agent.on_fix(fx.z[i], fx.R[i], fx.heading[i], fx.heading_var[i])
-                   for i, agent in enumerate(agents)]
-        cmd = np.zeros((n, 2))
-        for i, agent in enumerate(agents):
-            nbrs = [NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
-                                   beliefs[j].fix_cov, beliefs[j].heading, beliefs[j].meeting)
-                    for j in np.flatnonzero(adj[i])]
-            d = agent.decide(nbrs)
-            cmd[i] = d.v, d.omega
-            r = d.safety
-            out['u_nom'][k, i] = d.u_nom
-            out['u'][k, i] = r.u
-            out['min_barrier'][k, i] = r.min_barrier
-            out['active'][k, i] = (r.n_collision, r.n_connectivity, r.n_obstacle,
-                                   r.n_boundary, r.n_speed)
-            out['saturated'][k, i] = d.n_saturated
-            out['solve_time_us'][k, i] = r.solve_time_us
-            fallback[k, i] = r.fallback
+        sens = world.sensing()
+        # A gate refusing a first fix, or an invalid fix, stops the run as it stops
+        # the agent (FixRejected, ValueError).
+        kernel.belief.raise_for(kernel.fuse(fx.z, fx.R, fx.heading, fx.heading_var))
+        beliefs = kernel.published()
+        d = kernel.decide(team_neighbors(beliefs, (sens.i, sens.j)))
+        r = d.safety
+        out['u_nom'][k] = d.u_nom
+        out['u'][k] = r.u
+        out['min_barrier'][k] = r.min_barrier
+        out['active'][k] = r.active
+        out['saturated'][k] = d.n_saturated
+        out['solve_time_us'][k] = r.solve_time_us
+        fallback[k] = r.fallback
         out['fixes'][k], out['fix_covs'][k] = fx.z, fx.R
-        out['means'][k] = [b.mean for b in beliefs]
-        out['covs'][k] = [b.cov for b in beliefs]
-        out['headings'][k] = [b.heading for b in beliefs]
-        out['cmd'][k] = cmd
-        adjacency[k] = adj
-        world.apply(cmd[:, 0], cmd[:, 1])
+        out['means'][k] = beliefs.mean
+        out['covs'][k] = beliefs.cov
+        out['headings'][k] = beliefs.heading
+        out['cmd'][k, :, 0], out['cmd'][k, :, 1] = d.v, d.omega
+        adjacency[k, sens.i, sens.j] = True
+        world.apply(d.v, d.omega)
         poses[k + 1] = world.poses
         if progress is not None:
             progress(k + 1, T)
