@@ -365,6 +365,37 @@ def relative_neighborhood(p_i, p_j, candidate) -> np.ndarray:
                                        np.zeros(len(p_j), np.intp), p_j, candidate)
 
 
+#: Candidates nearest the robot that :func:`relative_neighborhood_edges` tests first.
+_RNG_NEAR = 3
+
+
+def _witnessed(j, k_lo, k_hi, base, d_i, qx, qy) -> np.ndarray:
+    """Whether edge ``j`` has a witness among its robot's candidates of rank
+    ``k_lo[j] <= r < k_hi[j]`` (candidates sorted nearest first, ``base`` the
+    robot's first): a candidate nearer the robot and nearer ``j`` than ``d_i[j]``."""
+    count = k_hi - k_lo
+    total = int(count.sum())
+    out = np.zeros(len(j), bool)
+    if not total:
+        return out
+    first = np.cumsum(count) - count
+    k = np.repeat(base + k_lo - first, count) + np.arange(total)
+    jj = np.repeat(j, count)
+    d_j = d_i[jj]
+    dx, dy = qx[jj] - qx[k], qy[jj] - qy[k]
+    s2, d2 = dx * dx + dy * dy, d_j * d_j
+    tiny = d2 < 1e-200        # squares lose their precision to underflow
+    closer = (s2 < d2 * (1.0 - 1e-14)) & ~tiny
+    tie = ~closer & ((s2 <= d2 * (1.0 + 1e-14)) | tiny)
+    if tie.any():
+        t = np.flatnonzero(tie)
+        closer[t] = np.hypot(dx[t], dy[t]) < d_j[t]
+    witness = closer & (d_i[k] < d_j)
+    has = count > 0
+    out[has] = np.logical_or.reduceat(witness, first[has])
+    return out
+
+
 def relative_neighborhood_edges(p_i, owner, p_j, candidate) -> np.ndarray:
     """:func:`relative_neighborhood` of every robot of a batch, over an edge list.
 
@@ -403,31 +434,19 @@ def relative_neighborhood_edges(p_i, owner, p_j, candidate) -> np.ndarray:
     p = p_i[o]
     d_i = np.hypot(q[:, 0] - p[:, 0], q[:, 1] - p[:, 1])
     # Each robot's candidates nearest first (stable: ties in edge order).
-    order = np.argsort(d_i, kind='stable')
-    order = order[np.argsort(o[order], kind='stable')]
+    order = np.lexsort((d_i, o))
     o, d_i, idx = o[order], d_i[order], idx[order]
     qx, qy = q[order, 0], q[order, 1]
     start = np.concatenate(([0], np.cumsum(np.bincount(o, minlength=len(p_i)))))
     rank = np.arange(len(idx)) - start[o]
-    n_pairs = int(rank.sum())
-    if not n_pairs:
-        keep[idx] = True
-        return keep
-    # Pairs (j, k), k before j in j's robot, grouped by j from offset first[j].
-    first = np.cumsum(rank) - rank
-    k = np.arange(n_pairs) - np.repeat(first - start[o], rank)
-    d_j = np.repeat(d_i, rank)
-    dx, dy = np.repeat(qx, rank) - qx[k], np.repeat(qy, rank) - qy[k]
-    s2, d2 = dx * dx + dy * dy, d_j * d_j
-    tiny = d2 < 1e-200        # squares lose their precision to underflow
-    closer = (s2 < d2 * (1.0 - 1e-14)) & ~tiny
-    tie = ~closer & ((s2 <= d2 * (1.0 + 1e-14)) | tiny)
-    if tie.any():
-        t = np.flatnonzero(tie)
-        closer[t] = np.hypot(dx[t], dy[t]) < d_j[t]
-    witness = closer & (d_i[k] < d_j)
-    has = rank > 0
-    seen = np.zeros(len(idx), bool)
-    seen[has] = np.logical_or.reduceat(witness, first[has])
+    # A long edge of a packed team almost always has a witness among the robot's few
+    # nearest candidates: test those first, and the rest only for the edges left.
+    near = np.minimum(rank, _RNG_NEAR)
+    seen = _witnessed(np.arange(len(idx)), np.zeros(len(idx), np.intp), near, start[o],
+                      d_i, qx, qy)
+    rest = np.flatnonzero(~seen & (rank > _RNG_NEAR))
+    if len(rest):
+        seen[rest] = _witnessed(rest, np.full(len(rest), _RNG_NEAR), rank[rest],
+                                start[o[rest]], d_i, qx, qy)
     keep[idx] = ~seen
     return keep

@@ -11,6 +11,9 @@ Pure numpy, no ROS.
 """
 import numpy as np
 
+#: Up to this many points every pair is compared (the grid's fixed cost is larger).
+_DENSE_UP_TO = 128
+
 
 def pairs_within(points, radius: float):
     """Ordered pairs ``(i, j)``, ``i != j``, with ``||p_i - p_j|| <= radius``.
@@ -38,6 +41,14 @@ def pairs_within(points, radius: float):
         if n >= 2:
             raise ValueError('points must be finite')
         return empty, empty, np.zeros(0)
+    if n <= _DENSE_UP_TO:
+        # A small team: comparing every pair is fewer numpy calls than the grid.
+        diff = p[:, None, :] - p[None, :, :]
+        dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
+        near = dist <= radius
+        np.fill_diagonal(near, False)
+        i, j = np.nonzero(near)
+        return i, j, dist[i, j]
     cell = np.floor((p - p.min(axis=0)) / radius).astype(np.int64)
     width = int(cell[:, 1].max()) + 3            # keys of row-neighbours never collide
     key = (cell[:, 0] + 1) * width + (cell[:, 1] + 1)
