@@ -5,10 +5,13 @@ Sections, each with a baseline measured in the same run so that figures from a
 noisy, shared machine compare as ratios:
 
 1. safety filter: one local QP with 10 neighbours (us), then, on the same random
-   dense team configurations at N = 10, 20, 50, 100, ms per step of (a) our N
-   local QPs, (b) our centralized OSQP QP (11) and (c) the Robotarium's
-   centralized barrier certificate (``wasser_agent.robotarium_barrier``, CVXOPT),
-   with the speed-ups (c)/(a) and (c)/(b);
+   dense team configurations at N = 10, 20, 50, 100, 200, 500, 1000 (arena grown
+   with N), ms per team step of (a) our N local QPs, (b) the batched team filter
+   (``TeamSafetyFilter``, all robots at once), (e) our centralized OSQP QP (11),
+   and the Robotarium's centralized barrier certificates (``baselines/``, CVXOPT):
+   (c) legacy ``create_single_integrator_barrier_certificate`` and (d) V2
+   ``create_si_barrier_certificate``, with the speed-ups (c)/(b) and (d)/(b);
+   a baseline predicted to take over 20 s per call is not run (said in its row);
 2. the reference runner (whole loop in one process): ms per step;
 3. the ROS system in lockstep: steps/s, real-time factor, CPU and memory per
    agent process, sampled from /proc; and (section ``foxglove``) the real-time
@@ -18,7 +21,7 @@ noisy, shared machine compare as ratios:
    from it arriving, measured by a harness node against real agent processes.
 
 Not a test: nothing here asserts a time.  See docs/performance.md.
-Usage: scripts/bench.py [--quick] [--full] [--profile] [--only SECTIONS]
+Usage: scripts/bench.py [--quick] [--full] [--profile] [--only SECTIONS] [--safety-sizes N,...]
 """
 import argparse
 import cProfile
@@ -132,8 +135,61 @@ def random_team(n: int, rng: np.random.Generator):
     return X, C, U, arena
 
 
-def bench_safety(table: Table, quick: bool, base_us: float):
-    from wasser_agent.robotarium_barrier import RobotariumBarrier, RobotariumParams
+#: Team sizes of the safety-filter comparison (the arena grows with N: ``random_team``).
+SAFETY_SIZES = (10, 20, 50, 100, 200, 500, 1000)
+#: A CVXOPT baseline predicted to take longer than this per call is not run [s].
+BASELINE_MAX_S = 20.0
+#: Our centralized OSQP QP (11), not the subject here, runs up to this N (1.8 s per call
+#: at N = 500 and 15 s at N = 1000 when measured on the machine of docs/performance.md).
+CENTRAL_MAX_N = 200
+
+
+def _safety_plan(n: int, quick: bool):
+    """(configurations, rounds of ours, CVXOPT calls per baseline) at team size ``n``.
+
+    Up to N = 100 every configuration goes to every filter in every round, as
+    before; from N = 200 a CVXOPT call costs seconds, so each baseline gets one
+    call per configuration on the first 1 (``--quick``) or 3 configurations.
+    """
+    if n <= 100:
+        configs = 5 if quick else 20
+        rounds = 2 if n >= 50 else 4
+        return configs, rounds, configs * rounds
+    return (2 if quick else 5), (1 if quick else 2), (1 if quick else 3)
+
+
+def _team_u(out) -> np.ndarray:
+    """The (n, 2) filtered inputs of a ``TeamSafetyFilter.solve`` result."""
+    return np.asarray(out.u if hasattr(out, 'u') else out[0], dtype=float)
+
+
+def _predicted_s(history, n: int) -> tuple:
+    """Seconds per call at ``n`` extrapolated from the last two sizes, and the exponent.
+
+    The dense interior point costs between N^3 (the 2N x 2N KKT solve) and N^4
+    (forming G^T W G with N^2 / 2 rows); the measured exponent is used, never
+    below 3.
+    """
+    (n1, s1), (n2, s2) = history[-2:] if len(history) > 1 else (history[-1], history[-1])
+    k = 3.0 if n1 == n2 else max(3.0, math.log(s2 / s1) / math.log(n2 / n1))
+    return s2 * (n / n2) ** k, k
+
+
+def bench_safety(table: Table, quick: bool, base_us: float, sizes=SAFETY_SIZES):
+    """Safety filters on the same random dense teams: ms per team step and ratios.
+
+    (a) our N local QPs summed, (b) the batched team filter
+    (``TeamSafetyFilter``; (b+) with the neighbour search), (e) our centralized
+    OSQP QP (11), (c) the Robotarium's legacy barrier certificate and (d) its
+    V2 (``baselines.robotarium_barrier``, CVXOPT), with (c)/(b) and (d)/(b).
+    """
+    from baselines.robotarium_barrier import (
+        RobotariumBarrier, RobotariumParams, RobotariumSIBarrier)
+    from wasser_agent.team_safety import TeamSafetyFilter
+    try:
+        from wasser_agent.neighbors import pairs_within
+    except ImportError:     # the grid search is not there: (b+) is left out
+        pairs_within = None
 
     repeat = 300 if quick else 3000
     config = AgentConfig(n_robots=11, max_neighbors=10)
@@ -154,74 +210,162 @@ def bench_safety(table: Table, quick: bool, base_us: float):
               f'{us / base_us:.0f}')
 
     rparams = RobotariumParams()
-    n_configs = 5 if quick else 20
+    history = {'c': [], 'd': []}            # (n, s per call) of each CVXOPT baseline
     summary = {}
-    for n in (10, 20, 50, 100):
+    for n in sizes:
+        n_configs, rounds, n_calls = _safety_plan(n, quick)
         rng = np.random.default_rng(n)
         teams = [random_team(n, rng) for _ in range(n_configs)]
         cfg = AgentConfig(n_robots=n, max_neighbors=min(n - 1, 24), arena=teams[0][3])
         sp = cfg.safety_params()
         local = [LocalSafetyFilter(cfg.max_neighbors, 0, sp) for _ in range(n)]
-        central = CentralizedSafetyFilter(n, sp)
-        robo = RobotariumBarrier(n, rparams)
-        robo_loop = RobotariumBarrier(n, rparams, python_loop=True)
-        t = {key: [] for key in ('a', 'b', 'c', 'c_loop')}
+        team = TeamSafetyFilter(cfg.max_neighbors, 0, sp)
+        central = CentralizedSafetyFilter(n, sp) if n <= CENTRAL_MAX_N else None
+        edges = []
+        for X, _, _, _ in teams:
+            if pairs_within is not None:
+                owner, nbr, _ = pairs_within(X, sp.sensing_range)
+            else:
+                d = np.linalg.norm(X[:, None] - X[None], axis=-1)
+                owner, nbr = np.nonzero((d <= sp.sensing_range) & ~np.eye(n, dtype=bool))
+            edges.append((owner, nbr))
+        Xw, Cw, Uw, _ = teams[0]       # warm-up: the first call sets up the filter's buffers
+        team.solve(Xw, Cw, Uw, edges[0][0], Xw[edges[0][1]], Cw[edges[0][1]], None, None)
+        t = {key: [] for key in ('a', 'b', 'b_search', 'e', 'c', 'c_loop', 'd')}
         each = []
-        solved = fallbacks = active_a = active_c = 0
-        statuses_b, statuses_c = [], []
-        for r in range(2 if n >= 50 else 4):
-            for X, C, U, _ in teams:
-                dist = np.linalg.norm(X[:, None] - X[None], axis=-1)
-                adj = (dist <= sp.sensing_range) & ~np.eye(n, dtype=bool)
-                nbrs = [np.flatnonzero(adj[i]) for i in range(n)]
+        solved = fallbacks = active_a = 0
+        worst_ab, statuses_e = 0.0, []
+        for r in range(rounds):
+            for (X, C, U, _), (owner, nbr) in zip(teams, edges):
+                first = np.searchsorted(owner, np.arange(n + 1))
                 out = []
                 for i in range(n):
+                    js = nbr[first[i]:first[i + 1]]
                     t0 = time.perf_counter()
-                    out.append(local[i].solve(X[i], C[i], U[i], X[nbrs[i]], C[nbrs[i]]))
+                    out.append(local[i].solve(X[i], C[i], U[i], X[js], C[js]))
                     each.append(time.perf_counter() - t0)
                 t['a'].append(sum(each[-n:]))
+                q_j, C_j = X[nbr], C[nbr]
                 t0 = time.perf_counter()
-                rb = central.solve(X, C, U, adj)
+                rb = team.solve(X, C, U, owner, q_j, C_j, None, None)
                 t['b'].append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                rc = robo.solve(X, U)
-                t['c'].append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                robo_loop.solve(X, U)
-                t['c_loop'].append(time.perf_counter() - t0)
+                if pairs_within is not None:
+                    t0 = time.perf_counter()
+                    o2, n2, _ = pairs_within(X, sp.sensing_range)
+                    team.solve(X, C, U, o2, X[n2], C[n2], None, None)
+                    t['b_search'].append(time.perf_counter() - t0)
+                if central is not None:
+                    adj = np.zeros((n, n), bool)
+                    adj[owner, nbr] = True
+                    t0 = time.perf_counter()
+                    statuses_e.append(central.solve(X, C, U, adj).status)
+                    t['e'].append(time.perf_counter() - t0)
                 if r == 0:
                     solved += sum(o.status != 'skipped' for o in out)
                     fallbacks += sum(o.fallback for o in out)
                     active_a += sum(o.n_collision for o in out)
-                    slack = rc.h - rc.G @ rc.U.reshape(-1)
-                    active_c += int((slack <= 1e-3 * (1.0 + np.abs(rc.h))).sum())
-                    statuses_b.append(rb.status)
-                    statuses_c.append(rc.status)
-        ms = {key: statistics.median(v) * 1e3 for key, v in t.items()}
+                    u_a = np.array([o.u for o in out])
+                    worst_ab = max(worst_ab, float(np.abs(u_a - _team_u(rb)).max()))
+        base = {}
+        for key, cls in (('c', RobotariumBarrier), ('d', RobotariumSIBarrier)):
+            base[key] = {'skip': None, 'status': [], 'active': 0, 'calls': 0}
+            if history[key]:
+                pred, k = _predicted_s(history[key], n)
+                if pred > BASELINE_MAX_S:
+                    base[key]['skip'] = (pred * 1e3, k, history[key][-1][0])
+                    continue
+            robo = cls(n, rparams)
+            robo_loop = RobotariumBarrier(n, rparams, python_loop=True) if (
+                key == 'c' and n <= 100) else None
+            calls = [(teams[c % n_configs][0], teams[c % n_configs][2]) for c in range(n_calls)]
+            for X, U in calls:
+                t0 = time.perf_counter()
+                res = robo.solve(X, U)
+                t[key].append(time.perf_counter() - t0)
+                if robo_loop is not None:
+                    t0 = time.perf_counter()
+                    robo_loop.solve(X, U)
+                    t['c_loop'].append(time.perf_counter() - t0)
+                if base[key]['calls'] < n_configs:      # one count per configuration
+                    n_pairs = n * (n - 1) // 2
+                    slack = res.h[:n_pairs] - res.G[:n_pairs] @ res.U.reshape(-1)
+                    base[key]['active'] += int(
+                        (slack <= 1e-3 * (1.0 + np.abs(res.h[:n_pairs]))).sum())
+                base[key]['calls'] += 1
+                base[key]['status'].append(res.status)
+            history[key].append((n, statistics.median(t[key])))
+        ms = {key: (statistics.median(v) * 1e3 if v else math.nan) for key, v in t.items()}
         ms['a_p50'] = float(np.percentile(each, 50)) * 1e3
         ms['a_p99'] = float(np.percentile(each, 99)) * 1e3
+        ms['max_du_ab'] = worst_ab
         summary[n] = ms
-        a, b, c = ms['a'], ms['b'], ms['c']
+        a, b, c, d = ms['a'], ms['b'], ms['c'], ms['d']
 
         def x_base(value):
             return f'{value * 1e3 / base_us:.0f}'
-        table.row(f'N = {n:3d}: (a) our {n} local QPs, sum ({solved / (n * n_configs):.0%} '
+
+        def ratio(num, den):
+            value = num / den
+            if not math.isfinite(value):
+                return 'n/a'
+            return f'{value:.0f}x' if value >= 100 else f'{value:.1f}x'
+        table.row(f'N = {n:4d}: (a) {n} local QPs, sum ({solved / (n * n_configs):.0%} '
                   f'solved, {fallbacks} fallb.)', a, 'ms/step', x_base(a))
-        table.row(f'N = {n:3d}: (a) one robot\'s local QP, median / p99', ms['a_p50'],
+        table.row(f'N = {n:4d}: (a) one robot\'s local QP, median / p99', ms['a_p50'],
                   'ms', f'p99 {ms["a_p99"]:.2f} ms')
-        table.row(f'N = {n:3d}: (b) our centralized OSQP QP (11) [{_mode(statuses_b)}]', b,
-                  'ms/step', x_base(b))
-        table.row(f'N = {n:3d}: (c) Robotarium barrier, CVXOPT [{_mode(statuses_c)}]', c,
-                  'ms/step', x_base(c))
-        table.row(f'N = {n:3d}: (c) same, upstream Python-loop build', ms['c_loop'], 'ms/step',
-                  x_base(ms['c_loop']))
-        table.row(f'N = {n:3d}: active collision rows per config, ours / Robotarium',
-                  f'{active_a / n_configs / 2:.0f} pairs', '', f'{active_c / n_configs:.0f} pairs')
-        table.row(f'N = {n:3d}: speed-up (c)/(a) sum; (c)/(b) ->', f'{c / a:.1f}x', '',
-                  f'{c / b:.1f}x')
-        table.row(f'N = {n:3d}: speed-up (c)/(a) one robot, median; p99 ->',
-                  f'{c / ms["a_p50"]:.0f}x', '', f'{c / ms["a_p99"]:.0f}x')
+        table.row(f'N = {n:4d}: (b) batched team filter (TeamSafetyFilter)', b, 'ms/step',
+                  x_base(b))
+        if pairs_within is not None:
+            table.row(f'N = {n:4d}: (b+) same, with the grid neighbour search', ms['b_search'],
+                      'ms/step', x_base(ms['b_search']))
+        table.row(f'N = {n:4d}: (b) vs (a): largest |u difference| (m/s)', f'{worst_ab:.1e}',
+                  '', f'{n * n_configs} robots')
+        if central is not None:
+            table.row(f'N = {n:4d}: (e) our centralized OSQP QP (11) [{_mode(statuses_e)}]',
+                      ms['e'], 'ms/step', x_base(ms['e']))
+        else:
+            table.row(f'N = {n:4d}: (e) our centralized OSQP QP (11): not run', math.nan, '',
+                      f'N > {CENTRAL_MAX_N}: s/call')
+        for key, name in (('c', 'legacy'), ('d', 'V2')):
+            info = base[key]
+            if info['skip']:
+                pred_ms, k, n_prev = info['skip']
+                table.row(f'N = {n:4d}: ({key}) Robotarium {name}, CVXOPT: not run', pred_ms,
+                          'ms pred.', f'N^{k:.1f} from N = {n_prev}')
+                continue
+            table.row(f'N = {n:4d}: ({key}) Robotarium {name}, CVXOPT '
+                      f'[{info["status"].count("optimal")}/{info["calls"]} optimal]', ms[key],
+                      'ms/step', x_base(ms[key]))
+            if key == 'c' and t['c_loop']:
+                table.row(f'N = {n:4d}: (c) same, upstream Python-loop build', ms['c_loop'],
+                          'ms/step', x_base(ms['c_loop']))
+
+        def active(key):
+            calls = min(n_configs, base[key]['calls'])
+            return f'{base[key]["active"] / calls:.0f}' if calls else 'n/a'
+        table.row(f'N = {n:4d}: active pair rows/config, ours / legacy; V2 ->',
+                  f'{active_a / n_configs / 2:.0f} / {active("c")}', 'pairs',
+                  f'{active("d")} pairs')
+        if not (base['c']['calls'] or base['d']['calls']):
+            continue
+        table.row(f'N = {n:4d}: speed-up (c)/(b) legacy; (d)/(b) V2 ->', ratio(c, b), '',
+                  ratio(d, b))
+        if pairs_within is not None:
+            table.row(f'N = {n:4d}: speed-up (c)/(b+); (d)/(b+) ->', ratio(c, ms['b_search']),
+                      '', ratio(d, ms['b_search']))
+        table.row(f'N = {n:4d}: speed-up (c)/(a) sum; (d)/(a) sum ->', ratio(c, a), '',
+                  ratio(d, a))
+        table.row(f'N = {n:4d}: speed-up (c)/(a) one robot, median; (d) ->',
+                  ratio(c, ms['a_p50']), '', ratio(d, ms['a_p50']))
     return summary
+
+
+def _sizes(text: str):
+    """``--safety-sizes``: comma-separated team sizes >= 2."""
+    sizes = tuple(int(v) for v in text.split(','))
+    if not sizes or min(sizes) < 2:
+        raise argparse.ArgumentTypeError(f'team sizes must be >= 2, got {text!r}')
+    return sizes
 
 
 def _mode(values) -> str:
@@ -858,6 +1002,9 @@ def main():
     parser.add_argument('--only', default='safety,reference,ros,foxglove,latency',
                         help='comma-separated sections to run (also: discovery, not run '
                              'by default; N = 100 with --full)')
+    parser.add_argument('--safety-sizes', type=_sizes, default=SAFETY_SIZES,
+                        help='comma-separated team sizes of the safety section '
+                             f'(default {",".join(map(str, SAFETY_SIZES))})')
     parser.add_argument('--latency-harness', type=int, help=argparse.SUPPRESS)
     parser.add_argument('--duration', type=float, default=5.0, help=argparse.SUPPRESS)
     parser.add_argument('--result', help=argparse.SUPPRESS)
@@ -874,10 +1021,11 @@ def main():
     table.section('Baseline', 'x baseline')
     table.row('baseline: 2x2 numpy matmul', base_us, 'us', '1')
     if 'safety' in only:
-        table.section('Safety filter (same random dense teams for a, b, c)', 'x baseline / note')
+        table.section('Safety filter (same random dense teams for a, b, c, d, e)',
+                      'x baseline / note')
         try:
-            bench_safety(table, args.quick, base_us)
-        except ModuleNotFoundError as exc:     # cvxopt: the Robotarium baseline's solver
+            bench_safety(table, args.quick, base_us, args.safety_sizes)
+        except ModuleNotFoundError as exc:     # cvxopt: the Robotarium baselines' solver
             table.row(f'skipped: {exc} (.venv/bin/pip install -r requirements.txt)', math.nan,
                       '')
     ref_ms = {}

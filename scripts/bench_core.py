@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark the pure core: microseconds per call and reference-runner ms per step.
+"""Benchmark the pure core: us per call, reference-runner ms per step, team filter vs Robotarium.
 
 Prints a table; figures are medians over repeated calls on this machine, with a
 baseline measured in the same run (a plain 2x2 numpy matrix product through the
@@ -81,6 +81,48 @@ def exact_vs_osqp(filt, rng, n_instances):
             ('OSQP update + solve, same instances', statistics.median(t_osqp))]
 
 
+def team_filter_vs_robotarium(quick: bool, sizes=(50, 100)):
+    """Print ms per team step: batched team filter vs both Robotarium certificates.
+
+    The same random dense teams as ``scripts/bench.py``'s safety section (its
+    generator and seeds; that section has the full comparison, N = 10 to 1000):
+    (b) ``TeamSafetyFilter.solve`` on the neighbour pairs within R_s, (c) the
+    legacy ``create_single_integrator_barrier_certificate`` and (d) V2
+    ``create_si_barrier_certificate`` (``baselines/robotarium_barrier.py``,
+    CVXOPT), medians over the configurations.
+    """
+    from bench import random_team      # bench.py's generator: the same configurations
+    from baselines.robotarium_barrier import RobotariumBarrier, RobotariumSIBarrier
+    from wasser_agent.agent_core import AgentConfig
+    from wasser_agent.neighbors import pairs_within
+    from wasser_agent.team_safety import TeamSafetyFilter
+
+    n_configs = 2 if quick else 5
+    print()
+    print(f'{"team-wide safety filter, N":28s} {"(b) team ms":>12s} {"(c) legacy ms":>14s} '
+          f'{"(d) V2 ms":>10s} {"(c)/(b)":>8s} {"(d)/(b)":>8s}')
+    for n in sizes:
+        rng = np.random.default_rng(n)
+        teams = [random_team(n, rng) for _ in range(n_configs)]
+        sp = AgentConfig(n_robots=n, max_neighbors=min(n - 1, 24),
+                         arena=teams[0][3]).safety_params()
+        team = TeamSafetyFilter(min(n - 1, 24), 0, sp)
+        legacy, v2 = RobotariumBarrier(n), RobotariumSIBarrier(n)
+        t = {'b': [], 'c': [], 'd': []}
+        for k, (X, C, U, _) in enumerate(teams):
+            owner, nbr, _ = pairs_within(X, sp.sensing_range)
+            q_j, C_j = X[nbr], C[nbr]
+            if k == 0:      # warm-up: the first call sets up the filter's buffers
+                team.solve(X, C, U, owner, q_j, C_j, None, None)
+            for key, fn in (('b', lambda: team.solve(X, C, U, owner, q_j, C_j, None, None)),
+                            ('c', lambda: legacy.solve(X, U)), ('d', lambda: v2.solve(X, U))):
+                t0 = time.perf_counter()
+                fn()
+                t[key].append((time.perf_counter() - t0) * 1e3)
+        b, c, d = (statistics.median(t[k]) for k in 'bcd')
+        print(f'{"N = " + str(n):28s} {b:12.2f} {c:14.1f} {d:10.1f} {c / b:7.0f}x {d / b:7.0f}x')
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--quick', action='store_true', help='fewer repeats and steps')
@@ -147,6 +189,10 @@ def main():
         traj = run_reference(s)
         ms = traj.wall_s / steps * 1e3
         print(f'{"N = " + str(n):48s} {ms:10.2f} {ms * 1e3 / base:10.0f}')
+    try:
+        team_filter_vs_robotarium(args.quick)
+    except ModuleNotFoundError as exc:     # cvxopt: the Robotarium baselines' solver
+        print(f'team-wide safety filter vs Robotarium: skipped ({exc})')
 
 
 if __name__ == '__main__':
