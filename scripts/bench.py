@@ -62,9 +62,14 @@ CONFIG_NOISE = 0.01         # largest belief std of the random configurations [m
 
 
 def scenario_for(n: int, steps: int):
-    """The benchmark scenario at team size ``n``: bigger arena, less noise from N = 50."""
+    """The benchmark scenario at team size ``n``: bigger arena, less noise from N = 50.
+
+    Beyond N = 100 the (-3.2, 3.2, -2, 2) arena is scaled to keep its area per robot.
+    """
     if n >= 50:
-        return load_scenario(n_robots=n, steps=steps, noise=0.01, arena=BIG_ARENA)
+        scale = math.sqrt(n / 100) if n > 100 else 1.0
+        return load_scenario(n_robots=n, steps=steps, noise=0.01,
+                             arena=tuple(scale * a for a in BIG_ARENA))
     return load_scenario(n_robots=n, steps=steps)
 
 
@@ -375,16 +380,47 @@ def _mode(values) -> str:
 # -- 2. reference runner ----------------------------------------------------------------
 
 
-def bench_reference(table: Table, quick: bool, base_us: float, sizes):
+#: Team sizes of the reference runner's scaling rows.
+REFERENCE_SIZES = (10, 20, 50, 100, 200, 500, 1000)
+
+
+def bench_reference(table: Table, quick: bool, base_us: float, sizes, figure=None):
+    """ms/step of the reference runner against N, the log-log slope, and a plot."""
     steps = 20 if quick else 100
     out = {}
     for n in sizes:
         s = scenario_for(n, steps)
         ms = run_reference(s).wall_s / steps * 1e3
         out[n] = ms
-        if n in (10, 50, 100):
-            table.row(f'reference runner, N = {n}', ms, 'ms/step', f'{ms * 1e3 / base_us:.0f}')
+        table.row(f'reference runner, N = {n}', ms, 'ms/step', f'{ms * 1e3 / base_us:.0f}')
+    big = sorted(n for n in out if n >= 10)
+    if len(big) >= 2:
+        slope = float(np.polyfit(np.log(big), np.log([out[n] for n in big]), 1)[0])
+        table.row(f'log-log slope of ms/step against N, N = {big[0]} to {big[-1]}', slope, '')
+        if figure:
+            _plot_scaling(out, slope, figure)
     return out
+
+
+def _plot_scaling(ms: dict, slope: float, path: str):
+    """Log-log plot of the reference runner's ms/step against N, with the goals."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    sizes = sorted(ms)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.loglog(sizes, [ms[n] for n in sizes], 'o-', label=f'reference runner (slope {slope:.2f})')
+    goals = {10: 1.0, 100: 5.0, 1000: 50.0}
+    ax.loglog(list(goals), list(goals.values()), 'k_', markersize=14, mew=2,
+              label='issue 12 goals')
+    ax.set_xlabel('robots N')
+    ax.set_ylabel('ms per step')
+    ax.grid(True, which='both', alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f'bench: wrote {path}', file=sys.stderr)
 
 
 def profile_reference(n: int = 50, steps: int = 20, top: int = 25):
@@ -1005,6 +1041,9 @@ def main():
     parser.add_argument('--safety-sizes', type=_sizes, default=SAFETY_SIZES,
                         help='comma-separated team sizes of the safety section '
                              f'(default {",".join(map(str, SAFETY_SIZES))})')
+    parser.add_argument('--figure', metavar='PNG',
+                        help='write the log-log plot of the reference runner against N here '
+                             '(docs/figures/reference_scaling.png)')
     parser.add_argument('--latency-harness', type=int, help=argparse.SUPPRESS)
     parser.add_argument('--duration', type=float, default=5.0, help=argparse.SUPPRESS)
     parser.add_argument('--result', help=argparse.SUPPRESS)
@@ -1031,8 +1070,8 @@ def main():
     ref_ms = {}
     if 'reference' in only or 'ros' in only:
         table.section('Reference runner, whole loop in one process', 'x baseline')
-        sizes = sorted({10, 50, 100} | ({5, 10, 20, 50} if 'ros' in only else set()))
-        ref_ms = bench_reference(table, args.quick, base_us, sizes)
+        sizes = sorted(set(REFERENCE_SIZES) | ({5} if 'ros' in only else set()))
+        ref_ms = bench_reference(table, args.quick, base_us, sizes, args.figure)
     if 'ros' in only:
         table.section('ROS system, lockstep (no recording)', 'ratio')
         bench_ros(table, args.quick, args.full, ref_ms)

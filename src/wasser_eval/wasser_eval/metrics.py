@@ -41,9 +41,21 @@ def pairwise_distances(P):
     ndarray, shape (..., N, N)
         ``D[..., i, j] = ||p_i - p_j||`` [m]; zero diagonal.
     """
-    P = _positions(P)
-    diff = P[..., :, None, :] - P[..., None, :, :]
-    return np.sqrt(np.sum(diff ** 2, axis=-1))
+    P = np.ascontiguousarray(_positions(P), dtype=float)
+    key = (P.shape, hash(P.tobytes()))
+    if _DISTANCES[0] == key:
+        # Scoring a run asks for the same (T, N, N) distances a dozen times.
+        return _DISTANCES[1].copy()
+    x, y = P[..., 0], P[..., 1]
+    dx = x[..., :, None] - x[..., None, :]
+    dy = y[..., :, None] - y[..., None, :]
+    D = np.sqrt(dx * dx + dy * dy)
+    _DISTANCES[:] = [key, D]
+    return D.copy()
+
+
+#: The last call's (key, distances) of :func:`pairwise_distances`.
+_DISTANCES = [None, None]
 
 
 def adjacency(P, R_s):
@@ -246,9 +258,9 @@ def relative_connectivity(P, R_s):
 def n_components(A):
     """Number of connected components of an undirected graph, per step.
 
-    Exact: the transitive closure of ``I + A`` is built by repeated boolean
-    squaring (``ceil(log2 N)`` products), and each component is counted once
-    at its smallest vertex.
+    Exact: a breadth-first labelling of each step's graph
+    (:func:`scipy.sparse.csgraph.connected_components`), linear in its edges; the
+    boolean matrix squaring it replaces cost N^3 log N per step.
 
     Parameters
     ----------
@@ -260,15 +272,15 @@ def n_components(A):
     ndarray of int, shape (...)
         Component count (1 means connected).
     """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
     A = np.asarray(A) != 0
     n = A.shape[-1]
-    R = A | np.eye(n, dtype=bool)
-    # Path lengths double with each squaring; n - 1 hops suffice.
-    for _ in range(max(1, int(np.ceil(np.log2(max(n, 2)))))):
-        R = (R.astype(np.int64) @ R.astype(np.int64)) > 0
-    # Vertex i is a component's representative iff it reaches no smaller vertex.
-    first = np.argmax(R, axis=-1)
-    return np.sum(first == np.arange(n), axis=-1)
+    flat = A.reshape(-1, n, n)
+    out = np.empty(len(flat), int)
+    for k, a in enumerate(flat):
+        out[k] = connected_components(csr_matrix(a), directed=False, return_labels=False)
+    return out.reshape(A.shape[:-2])
 
 
 def ever_disconnected(A):

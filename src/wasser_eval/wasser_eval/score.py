@@ -210,8 +210,10 @@ def bures_to_distance_ratio(means: np.ndarray, covs: np.ndarray, R_s: float) -> 
     near = (d <= R_s) & (d > 0)
     if not near.any():
         return float('nan')
-    w = np.sqrt(d ** 2 + bures_sq(C[:, iu], C[:, ju]))
-    return float(np.mean((w[near] - d[near]) / d[near]))
+    t, k = np.nonzero(near)     # only the neighbouring pairs need their Bures term
+    dn = d[t, k]
+    w = np.sqrt(dn ** 2 + bures_sq(C[t, iu[k]], C[t, ju[k]]))
+    return float(np.mean((w - dn) / dn))
 
 
 def score_run(run: RunData) -> Dict[str, object]:

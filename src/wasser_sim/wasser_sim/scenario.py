@@ -27,6 +27,9 @@ from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, assign_circle_slots
 from wasser_agent.safety import kappa_eps
 from wasser_agent.unicycle import MAPPINGS
 
+#: Largest team a scenario describes (the reference runner is benchmarked to N = 1000).
+MAX_ROBOTS = 2000
+
 
 class ScenarioError(ValueError):
     """A scenario field is missing, of the wrong type or out of range."""
@@ -154,7 +157,8 @@ def _validate(s: Scenario):
                  f'must be an integer, not {value!r}')
         elif f.type in (bool, 'bool'):
             need(f.name, isinstance(value, bool), f'must be true or false, not {value!r}')
-    need('n_robots', 1 <= s.n_robots <= 500, f'must be in [1, 500], not {s.n_robots}')
+    need('n_robots', 1 <= s.n_robots <= MAX_ROBOTS,
+         f'must be in [1, {MAX_ROBOTS}], not {s.n_robots}')
     need('seed', s.seed >= 0, 'must be >= 0')
     need('steps', s.steps >= 1, 'must be >= 1')
     need('controller', s.controller in CONTROLLERS,
