@@ -1,5 +1,6 @@
 """Pytest configuration: make the pure-Python packages importable from the source tree."""
 import pathlib
+import signal
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -7,3 +8,9 @@ for pkg in ('wasser_agent', 'wasser_sim', 'wasser_eval'):
     path = str(ROOT / 'src' / pkg)
     if path not in sys.path:
         sys.path.insert(0, path)
+
+# A suite started in the background of a non-interactive shell (`.ci/run &`) inherits
+# SIGINT ignored, and every process it starts would too (an ignored signal survives
+# exec): the tests that stop a run with SIGINT need its default disposition.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
