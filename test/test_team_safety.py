@@ -125,6 +125,10 @@ def test_team_equals_each_robot_alone(mapping):
     assert dropped > 0
 
 
+#: The solver paths' switches: (QP of the padded rows, QP of the scaled rows, recovery).
+_PATHS = ('_SCALAR_BATCH', '_SCALAR_ROBOTS', '_SCALAR_RECOVERY')
+
+
 def test_sub_batches_and_solver_paths_agree():
     """Any sub-batch (other padding widths), and the scalar and batched QP paths, agree."""
     rng = np.random.default_rng(12)
@@ -132,11 +136,14 @@ def test_sub_batches_and_solver_paths_agree():
     team = random_team(rng, 60, bad=0.05)
     q_i, C_i, u_nom, owner, q_j, C_j, keep = team
     ref = filt.solve(q_i, C_i, u_nom, owner, q_j, C_j, keep, OBSTACLES)
-    assert (ref.status == 'recovery').sum() > team_safety._SCALAR_BATCH
+    assert (ref.status == 'recovery').sum() > max(team_safety._SCALAR_BATCH,
+                                                  team_safety._SCALAR_ROBOTS)
     ref_rows = [filt.rows(i) for i in range(60)]
-    for scalar_batch in (0, team_safety._SCALAR_BATCH, 10 ** 6):
-        old = team_safety._SCALAR_BATCH
-        team_safety._SCALAR_BATCH = scalar_batch
+    defaults = [getattr(team_safety, name) for name in _PATHS]
+    for switches in ([0] * len(_PATHS), defaults, [10 ** 6] * len(_PATHS),
+                     (0, 10 ** 6, 0), (10 ** 6, 0, 10 ** 6)):
+        for name, value in zip(_PATHS, switches):
+            setattr(team_safety, name, value)
         try:
             for _ in range(3):
                 sub = np.sort(rng.choice(60, int(rng.integers(1, 60)), replace=False))
@@ -150,7 +157,8 @@ def test_sub_batches_and_solver_paths_agree():
                     for got, want in zip(filt.rows(k), ref_rows[i]):
                         assert np.array_equal(got, want)
         finally:
-            team_safety._SCALAR_BATCH = old
+            for name, value in zip(_PATHS, defaults):
+                setattr(team_safety, name, value)
 
 
 def test_applied_rows_hold_and_recovery_scales_only_violated_rows():

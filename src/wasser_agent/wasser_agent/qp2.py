@@ -253,15 +253,28 @@ def _best(cand):
 
 def _solve_batch(A, b, u0, tol):
     """(QP2) for a flat batch: A (n, m, 2), b (n, m), u0 (n, 2)."""
-    n, m = b.shape
     a, c, norm, bad = _unit_rows(A, b, tol)
+    return _solve_unit(a, c, u0, tol, bad, norm)
+
+
+def _solve_unit(a, c, u0, tol, bad=None, norm=None):
+    """:func:`_solve_batch` of rows already scaled as :func:`_unit_rows` scales them.
+
+    ``a`` (n, m, 2) unit normals and ``c`` (n, m) offsets, ignored rows ``a = 0,
+    c = -inf``; ``bad`` (n,) marks problems with a row no input satisfies
+    (default none) and ``norm`` (n, m) the caller's row norms, which scale the
+    multipliers (default 1).  Returns ``u, feasible, active, lam``.
+    """
+    n, m = c.shape
     slack = tol * (1.0 + np.abs(c))
     r = _residual(a, c, u0)
-    at_u0 = ~bad & _holds(r, slack, u0, tol)
+    at_u0 = _holds(r, slack, u0, tol)
+    if bad is not None:
+        at_u0 &= ~bad
     u = u0.copy()
     active = np.zeros((n, m), bool)
     lam = np.zeros((n, m))
-    todo = ~at_u0 & ~bad
+    todo = ~at_u0 if bad is None else ~at_u0 & ~bad
     if not todo.any():
         return u, at_u0, active, lam
     with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
@@ -274,10 +287,54 @@ def _solve_batch(A, b, u0, tol):
     active[prob, v] = active[prob, j] = True
     feasible = at_u0.copy()
     feasible[prob] = True
-    return u, feasible, active, np.maximum(lam, 0.0) / norm
+    lam = np.maximum(lam, 0.0)
+    return u, feasible, active, lam if norm is None else lam / norm
 
 
 # ----------------------------------------------------------------------------- scalar path
+
+def unit_rows(A0, A1, b, tol):
+    """Rows given by components, scaled as the solver scales the rows it keeps.
+
+    The operations of :func:`_unit_rows` and :func:`_scalar_rows`, for callers
+    that hand the solver its rows' view themselves (:func:`_search`,
+    :func:`_solve_unit`); every row must be one the solver keeps
+    (``1e-12 <= |a| < inf``, ``b`` finite).
+
+    Parameters
+    ----------
+    A0, A1 : numpy.ndarray, shape (...)
+        Components of the row normals.
+    b : numpy.ndarray, shape (...)
+        Lower bounds.
+    tol : float
+        Feasibility tolerance (:func:`solve_qp2`).
+
+    Returns
+    -------
+    a0, a1, c, slack, norm : numpy.ndarray, shape (...)
+        Unit normals, offsets ``b / |a|``, the rows' feasibility slack
+        ``tol (1 + |c|)`` and the norms ``|a|``.
+    """
+    norm = np.sqrt(A0 * A0 + A1 * A1)
+    c = b / norm
+    return A0 / norm, A1 / norm, c, tol * (1.0 + np.abs(c)), norm
+
+
+def inner_radius2(rows):
+    """Squared radius of a disc about the origin where every row of ``rows`` holds strictly.
+
+    ``rows`` are :func:`_search` rows ``(k, a0, a1, c, slack, |A|)`` of a polygon
+    around the origin (``c < 0``, e.g. the speed polygon).  Inside the disc
+    each residual ``a^T p - c >= -c - |a| |p|`` exceeds ``1e-9 |c|``, far above
+    its rounding error, so :func:`_search` may skip the rows there.  ``-1``
+    (no disc) if some ``c >= 0``.
+    """
+    if not rows or any(not row[3] < 0.0 for row in rows):
+        return -1.0
+    radius = min(-row[3] / math.hypot(row[1], row[2]) for row in rows) * (1.0 - 1e-9)
+    return radius * radius
+
 
 def _scalar_rows(A, b, u0, tol):
     """The rows of one problem as Python floats, as :func:`_unit_rows` and :func:`_holds` see them.
@@ -307,26 +364,37 @@ def _scalar_rows(A, b, u0, tol):
     return ux, uy, tu, rows, r, bad, at_u0
 
 
-def _search(rows, r, ux, uy, tol, first=False):
+def _search(rows, r, ux, uy, tol, first=False, spd=None, r_spd=None, inner2=-1.0):
     """The feasible candidate of largest cost (ties to the lowest key), or None.
 
     Candidates visited in ``key`` order with a strict ``>`` on the cost, as
     :func:`_best` chooses.  ``first``: return the first feasible candidate met
     instead (None exactly when there is none: a feasibility test).
+
+    ``spd``, ``r_spd``: further rows, after ``rows`` in row order, and their
+    residuals at ``u0``: a polygon whose rows all hold strictly at any point
+    ``p`` with ``|p|^2 <= inner2`` (:func:`inner_radius2`).  At such a point
+    they are neither violated nor partners, so the row passes skip them: the
+    same candidates, checks and answer as with ``rows + spd``, in fewer steps.
+
+    Returns ``(x, y, kv, nv, lam_v, kj, nj, lam_j)`` of the candidate (``kj =
+    kv``, ``lam_j = 0`` for a projection), the ``k`` and ``|A|`` its rows carry.
     """
+    every, r_all = (rows + spd, r + r_spd) if spd else (rows, r)
     best = None
     best_cost = -math.inf
-    for rv, (kv, av0, av1, _, _, nv) in zip(r, rows):
+    for rv, (kv, av0, av1, _, _, nv) in zip(r_all, every):
         if not rv < 0.0:
             continue
         e = -rv
         px, py = ux + e * av0, uy + e * av1
+        d2 = px * px + py * py
+        tp = tol * math.sqrt(d2)
         # One pass over the rows at p_v: its feasibility, and the rows it
         # violates (the only possible partners j, in row order).
-        tp = tol * math.sqrt(px * px + py * py)
         holds = True
         partners = []
-        for row in rows:
+        for row in (rows if d2 <= inner2 else every):
             rj = row[1] * px + row[2] * py - row[3]
             if rj < 0.0:
                 partners.append((rj, row))
@@ -346,12 +414,53 @@ def _search(rows, r, ux, uy, tol, first=False):
             cost = e * e + tau * tau
             if lam_v >= -tol and cost > best_cost:
                 x, y = px + tau * -av1, py + tau * av0
-                tx = tol * math.sqrt(x * x + y * y)
-                if all(b0 * x + b1 * y - cb >= -(sb + tx) for _, b0, b1, cb, sb, _ in rows):
+                x2 = x * x + y * y
+                tx = tol * math.sqrt(x2)
+                if all(b0 * x + b1 * y - cb >= -(sb + tx)
+                       for _, b0, b1, cb, sb, _ in (rows if x2 <= inner2 else every)):
                     best, best_cost = (x, y, kv, nv, lam_v, kj, nj, lam_j), cost
                     if first:
                         return best
     return best
+
+
+def _candidate_holds(every, r_all, v, j, ux, uy, tol, rows=None, inner2=-1.0):
+    """Whether :func:`_search` over ``every`` has candidate ``(v, j)`` and it is feasible.
+
+    ``v``, ``j`` index ``every`` (``j = v``: the projection ``p_v``).  The same
+    operations as :func:`_search`, for one candidate: True only if that
+    search (``first=True``) would find a feasible candidate.  ``rows``: the
+    rows of ``every`` before its polygon rows (:func:`_search`'s ``spd``),
+    skipped at points with ``|p|^2 <= inner2``.
+    """
+    rv = r_all[v]
+    if not rv < 0.0:
+        return False
+    _, av0, av1, _, _, _ = every[v]
+    e = -rv
+    px, py = ux + e * av0, uy + e * av1
+    if j == v:
+        d2 = px * px + py * py
+        tp = tol * math.sqrt(d2)
+        return all(b0 * px + b1 * py - cb >= -(sb + tp) for _, b0, b1, cb, sb, _ in
+                   (rows if d2 <= inner2 and rows is not None else every))
+    _, a0, a1, cj, _, _ = every[j]
+    rj = a0 * px + a1 * py - cj
+    if not rj < 0.0:
+        return False
+    s = av0 * a1 - av1 * a0
+    if not abs(s) > _PARALLEL:
+        return False
+    tau = -rj / s
+    lam_j = tau / s
+    lam_v = e - (av0 * a0 + av1 * a1) * lam_j
+    if not (lam_v >= -tol and e * e + tau * tau > -math.inf):
+        return False
+    x, y = px + tau * -av1, py + tau * av0
+    x2 = x * x + y * y
+    tx = tol * math.sqrt(x2)
+    return all(b0 * x + b1 * y - cb >= -(sb + tx) for _, b0, b1, cb, sb, _ in
+               (rows if x2 <= inner2 and rows is not None else every))
 
 
 def _solve_one(A, b, u0, tol):
@@ -381,13 +490,202 @@ def _solve_one(A, b, u0, tol):
     return QP2Result(np.array((x, y)), np.array(True), active, lam)
 
 
+def _relaxed(row, tol, radius):
+    """Offset ``c'`` of a row such that ``a^T u < c'`` fails its check at every ``|u| <= radius``.
+
+    :func:`_search` rejects a point ``u`` on row ``(k, a0, a1, c, slack, _)`` when
+    the computed ``a0 u_x + a1 u_y - c < -(slack + tol |u|)``; below ``c' = c -
+    (slack + tol radius)`` less a margin above the rounding of that residual
+    (``< 4e-16 (|a| |u| + |c|)``), it does.
+    """
+    c = row[3]
+    return c - (row[4] + tol * radius) - 1e-14 * (1.0 + radius + abs(c))
+
+
+def _excluded(rows, lam, radius):
+    """Whether ``sum_k lam_k (a_k^T u - c'_k) < 0`` at every ``|u| <= radius`` (Farkas).
+
+    ``rows`` are ``(a0, a1, c')``, ``lam >= 0``: then at every such ``u`` some
+    row has ``a_k^T u < c'_k``.  With ``w = sum lam_k a_k`` and ``F = sum lam_k
+    c'_k``, the sum is at most ``|w| radius - F``; the margin covers the
+    rounding of ``w`` and ``F``.
+    """
+    wx = wy = f = scale = 0.0
+    for (a0, a1, c), lk in zip(rows, lam):
+        wx += lk * a0
+        wy += lk * a1
+        f += lk * c
+        scale += lk * (1.0 + abs(c))
+    return f - math.hypot(wx, wy) * radius > 1e-12 * (1.0 + radius) * scale
+
+
+def _proof(rows, radius):
+    """``lam`` of :func:`_excluded` for one, two or three rows ``(a0, a1, c')``, or None.
+
+    One row: ``lam = 1`` (the row misses the disc).  Two rows: the combination
+    whose normal is smallest in the disc's sense (``lam`` on the two normals with
+    ``w`` along neither, i.e. ``a_i + lam a_j`` shortest), which excludes the
+    disc if the two half-planes cannot meet inside it along that direction.
+    Three rows: the combination with ``w = 0`` (Cramer), if non-negative.
+    """
+    if len(rows) == 1:
+        return (1.0,)
+    if len(rows) == 2:
+        (a0, a1, _), (b0, b1, _) = rows
+        g = a0 * b0 + a1 * b1
+        if not g < 0.0:
+            return None
+        # minimise |a + lam b|^2 = 1 + 2 lam g + lam^2 |b|^2: lam = -g / |b|^2.
+        return (1.0, -g / (b0 * b0 + b1 * b1))
+    (a0, a1, _), (b0, b1, _), (d0, d1, _) = rows
+    det = a0 * b1 - a1 * b0
+    if not abs(det) > _PARALLEL:
+        return None
+    la = (b0 * d1 - b1 * d0) / det
+    lb = (d0 * a1 - d1 * a0) / det
+    if not (la >= 0.0 and lb >= 0.0):
+        return None
+    return (la, lb, 1.0)
+
+
+def _certificate(every, r_all, ux, uy, tol, radius):
+    """Rows of ``every`` (one to three indices, with their ``lam``) that exclude the disc.
+
+    Searched among the rows the candidates of :func:`_search` involve: each
+    row alone, each pair ``(v, j)`` of a violated row and a partner, and that
+    pair with the row most violated at its intersection.  None if none does.
+    """
+    rel = [(row[1], row[2], _relaxed(row, tol, radius)) for row in every]
+    for k, (a0, a1, c) in enumerate(rel):
+        if c - math.hypot(a0, a1) * radius > 1e-12 * (1.0 + radius) * (1.0 + abs(c)):
+            return (k,), (1.0,)       # _excluded of the row alone
+    for v, rv in enumerate(r_all):
+        if not rv < 0.0:
+            continue
+        _, av0, av1, _, _, _ = every[v]
+        e = -rv
+        px, py = ux + e * av0, uy + e * av1
+        for j, (_, a0, a1, cj, _, _) in enumerate(every):
+            if not a0 * px + a1 * py - cj < 0.0:
+                continue
+            lam = _proof((rel[v], rel[j]), radius)
+            if lam is not None and _excluded((rel[v], rel[j]), lam, radius):
+                return (v, j), lam
+            s = av0 * a1 - av1 * a0
+            if not abs(s) > _PARALLEL:
+                continue
+            tau = -(a0 * px + a1 * py - cj) / s
+            x, y = px + tau * -av1, py + tau * av0
+            k = min(range(len(every)), key=lambda i: rel[i][0] * x + rel[i][1] * y - rel[i][2])
+            if k in (v, j):
+                continue
+            trio = (rel[v], rel[j], rel[k])
+            lam = _proof(trio, radius)
+            if lam is not None and _excluded(trio, lam, radius):
+                return (v, j, k), lam
+    return None
+
+
+def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
+                 spd=None, r_spd=None, inner2=-1.0, radius=None):
+    """Bisection of the largest feasible scale ``t`` of the rows ``var`` (one problem).
+
+    ``fixed`` (:func:`_search` rows, ``k`` their index in the list) with their
+    residuals ``r_fixed`` at ``u0`` and whether ``u0`` satisfies all of them
+    (``at_fixed``, ``spd`` included); ``var`` lists ``(a0, a1, b, |A|)`` of the
+    rows scaled to ``t b``; ``spd``, ``r_spd``, ``inner2`` as in
+    :func:`_search`, the ``k`` of ``spd[i]`` being ``-1 - i``.  The tests of
+    t = 0, then ``steps`` halvings of [0, 1], each keeping the upper half where
+    some candidate of the rows at ``t`` is feasible (the rows' order does not
+    change that).
+
+    Two shortcuts decide most tests without the search, each exactly:
+
+    * feasible: the candidate that decided the last feasible test still is one
+      (the same operations as the search, :func:`_candidate_holds`);
+    * infeasible (only with ``radius``: every point farther than ``radius``
+      from the origin fails some row of ``spd`` by far more than its
+      tolerance): the rows that proved the last infeasible test
+      (:func:`_certificate`) still exclude the disc ``|u| <= radius`` at this
+      ``t``, so every candidate fails one of them.
+
+    Returns ``t``, or None when infeasible at t = 0.
+    """
+    nf = len(fixed)
+    spd = spd or []
+    r_spd = r_spd or []
+    warm = []
+    # The last certificate: w's norm, the constant part of F and of its scale
+    # (:func:`_excluded`), and (index in var, lam) of its scaled rows.
+    cert = []
+
+    def feasible(t):
+        var_rows, r_var = [], []
+        at_u0 = at_fixed
+        for k, (a0, a1, bk, nk) in enumerate(var, nf):
+            ck = (t * bk) / nk
+            sk = tol * (1.0 + abs(ck))
+            rk = a0 * ux + a1 * uy - ck
+            var_rows.append((k, a0, a1, ck, sk, nk))
+            r_var.append(rk)
+            at_u0 = at_u0 and rk >= -(sk + tu)
+        if at_u0:
+            return True
+        if cert:
+            wnorm, f, scale, items = cert
+            for i, lk in items:
+                c = _relaxed(var_rows[i], tol, radius)
+                f += lk * c
+                scale += lk * (1.0 + abs(c))
+            if f - wnorm * radius > 1e-12 * (1.0 + radius) * scale:
+                return False
+        rows, r = fixed + var_rows, r_fixed + r_var
+        every, r_all = rows + spd, r + r_spd
+        if warm and _candidate_holds(every, r_all, *warm, ux, uy, tol, rows, inner2):
+            return True
+        best = _search(rows, r, ux, uy, tol, True, spd, r_spd, inner2)
+        if best is not None:
+            nr = len(rows)
+            warm[:] = [k if k >= 0 else nr - 1 - k for k in (best[2], best[5])]
+            return True
+        if radius is not None:
+            found = _certificate(every, r_all, ux, uy, tol, radius)
+            cert[:] = []
+            if found is not None:
+                ks, lam = found
+                wx = wy = f = scale = 0.0
+                items = []
+                for k, lk in zip(ks, lam):
+                    wx += lk * every[k][1]
+                    wy += lk * every[k][2]
+                    if nf <= k < nf + len(var):
+                        items.append((k - nf, lk))
+                    else:
+                        c = _relaxed(every[k], tol, radius)
+                        f += lk * c
+                        scale += lk * (1.0 + abs(c))
+                cert[:] = [math.hypot(wx, wy), f, scale, items]
+        return False
+
+    if not feasible(0.0):
+        return None
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if feasible(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 def _bisect_one(A, b, scaled, u0, tol, steps):
     """Bisection of the largest feasible scale ``t`` of the rows ``scaled`` (one problem).
 
     The tests of: t = 0, then ``steps`` halvings of [0, 1], each keeping the
     upper half where ``solve_qp2(A, where(scaled, t b, b), u0).feasible``;
     the feasibility test reuses the rows that do not scale and stops at the
-    first feasible candidate (:func:`_search`), which decides the same.
+    first feasible candidate (:func:`_bisect_rows`), which decides the same.
 
     Returns ``(t, u)``, ``u`` the optimum at ``t``; ``(0.0, None)`` when
     infeasible at t = 0; ``None`` when a scaled row is one the solver does not
@@ -407,34 +705,16 @@ def _bisect_one(A, b, scaled, u0, tol, steps):
             ck = bk / nk
             sk = tol * (1.0 + abs(ck))
             rk = a0 * ux + a1 * uy - ck
-            fixed.append((0, a0, a1, ck, sk, nk))
+            fixed.append((len(fixed), a0, a1, ck, sk, nk))
             r_fixed.append(rk)
             at_fixed = at_fixed and rk >= -(sk + tu)
         elif sk_:
             return None
         elif not (bk == -math.inf or (nk < _ZERO_ROW and bk <= tol)):
             return 0.0, None        # a row no input satisfies, at every t
-
-    def feasible(t):
-        rows, r, at_u0 = fixed[:], r_fixed[:], at_fixed
-        for a0, a1, bk, nk in var:
-            ck = (t * bk) / nk
-            sk = tol * (1.0 + abs(ck))
-            rk = a0 * ux + a1 * uy - ck
-            rows.append((0, a0, a1, ck, sk, nk))
-            r.append(rk)
-            at_u0 = at_u0 and rk >= -(sk + tu)
-        return at_u0 or _search(rows, r, ux, uy, tol, first=True) is not None
-
-    if not feasible(0.0):
+    lo = _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps)
+    if lo is None:
         return 0.0, None
-    lo, hi = 0.0, 1.0
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        if feasible(mid):
-            lo = mid
-        else:
-            hi = mid
     sol = _solve_one(A, np.where(scaled, lo * b, b), u0, tol)
     return lo, sol.u
 

@@ -44,6 +44,14 @@ ROW_KINDS = ('collision', 'connectivity', 'obstacle', 'boundary', 'speed')
 _RECOVERY_BISECTIONS = 12
 #: Problems below which :func:`_qp` loops over qp2's scalar path.
 _SCALAR_BATCH = 8
+#: Robots up to which :meth:`TeamSafetyFilter._filter` solves each robot on qp2's
+#: scalar search (from the rows it scaled once; the batched path costs a fixed ~140 us).
+_SCALAR_ROBOTS = 24
+#: Robots up to which the recovery bisects each robot on qp2's scalar search (the
+#: batched bisection, which solves the QP at every rate, costs more per robot).
+_SCALAR_RECOVERY = 256
+#: Edges above which :meth:`TeamSafetyFilter._rows` first bounds which can matter.
+_PRUNE_EDGES = 256
 #: Feasibility tolerance of the exact solver (``qp2.solve_qp2``'s default).
 _QP_TOL = 1e-9
 #: Statuses by code (:attr:`SafetyResult.status`), and whether each is a fallback.
@@ -205,6 +213,11 @@ def _starts(count):
     return start
 
 
+def _take(x, idx):
+    """``x[idx]`` along the first axis (np.take: much faster than fancy indexing on rows)."""
+    return np.take(x, idx, axis=0)
+
+
 def _dot(A, x):
     """Row products ``a_k^T x`` of padded rows A (N, m, 2) and x (N, 2), by components."""
     return A[..., 0] * x[:, 0, None] + A[..., 1] * x[:, 1, None]
@@ -242,6 +255,23 @@ class TeamSafetyFilter:
         self._vbound = vbound
         self._spd_A = -normals
         self._spd_b = np.full(p.n_speed_sides, -vbound)
+        # The speed rows as the solver sees them (qp2.unit_rows), the same for every
+        # robot: scaled once, and the disc inside which qp2's search may skip them.
+        self._sa0, self._sa1, self._sc, self._sslack, spd_norm = qp2.unit_rows(
+            self._spd_A[:, 0], self._spd_A[:, 1], self._spd_b, _QP_TOL)
+        self._spd_rows = list(zip(range(-1, -p.n_speed_sides - 1, -1), self._sa0.tolist(),
+                                  self._sa1.tolist(), self._sc.tolist(),
+                                  self._sslack.tolist(), spd_norm.tolist()))
+        self._inner2 = qp2.inner_radius2(self._spd_rows)
+        # Every u with |u| > _radius fails a speed row by far more than the solver's
+        # tolerance (by cos(pi / n) (|u| - v_max) >= 4e-6 v_max): the recovery's
+        # proofs of infeasibility need only look inside this disc (qp2._bisect_rows).
+        self._radius = p.v_max * (1.0 + 1e-5)
+        if not (math.cos(math.pi / p.n_speed_sides) * 1e-5 * p.v_max
+                > 100.0 * _QP_TOL * (1.0 + 2.0 * self._radius)):
+            self._radius = None
+        if not p.enable_speed:
+            self._spd_rows, self._inner2, self._radius = [], -1.0, None
         self._bnd_A = np.array(((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)))
         xmin, xmax, ymin, ymax = p.bounds
         bm = p.boundary_margin
@@ -250,6 +280,8 @@ class TeamSafetyFilter:
         self._bnd_idx = np.array((0, 0, 1, 1))
         # A unit row a^T u >= b with b <= -v_max holds on the whole speed disc.
         self._implied = -p.v_max * (1.0 + 1e-9)
+        # A pair row's b = -gamma h / 2 is above _implied only if h is below this.
+        self._binding_h = -self._implied / (0.5 * p.gamma) * (1.0 + 1e-12)
         # Connectivity reach, buffered like the collision barrier: jitter at a binding
         # edge must not carry it past the reach, where the caller stops keeping it.
         self._reach = p.sensing_range - p.connectivity_margin - p.buffer
@@ -259,131 +291,188 @@ class TeamSafetyFilter:
         self._A = np.zeros((0, 0, 2))
         self._b = np.zeros((0, 0))
         self._kind = np.zeros((0, 0), np.intp)
-        # Rate factor and kind of each slot of a block layout (w_col, w_con, n_obs, n_bnd).
-        self._layout = {}
+        # Robot of each obstacle and wall row, by batch size (_per_robot).
+        self._robot_rows = {}
 
     # -- rows ------------------------------------------------------------------------
 
     def _rows(self, q_i, C_i, owner, q_j, C_j, keep, obstacles, valid):
-        """Padded rows ``A u >= b`` of every valid robot, their kinds, smallest barrier, drops.
+        """Rows ``A u >= b`` of every valid robot, their kinds, smallest barrier, drops.
 
         Per robot, in order: collision (after the ``max_neighbors`` budget),
         connectivity, obstacle and boundary rows, without those that cannot
         bind in the speed disc, then the speed polygon.  Invalid robots get no
-        row.  The rows are first laid out in fixed blocks (one slot per kept
-        edge, obstacle and wall), then each robot's binding ones are packed in
-        that order.  Returns A (n, W, 2), b (n, W), kind (n, W), min_barrier
-        (n,), n_dropped (n,).
+        row.  Each kind's binding rows are kept in one flat list sorted by
+        robot; a stable sort by robot merges the lists into each robot's row
+        order (collision, connectivity, obstacles, walls: the order of the
+        kinds' blocks), and the rows are then padded per robot.
+
+        Returns A (n, W, 2), b (n, W), kind (n, W), min_barrier (n,), n_dropped
+        (n,) and the flat rows ``(robot, start, pos, ax, ay, b)``: robot
+        ascending, ``start`` (n + 1,) each robot's first row, ``pos`` each row's
+        slot in its robot's padded rows; the speed polygon is not among them.
         """
         p = self.params
         n = q_i.shape[0]
         n_dropped = np.zeros(n, np.intp)
         if len(owner) and not valid.all():
-            ev = valid[owner]
-            owner, q_j, C_j = owner[ev], q_j[ev], C_j[ev]
+            ev = np.flatnonzero(valid[owner])
+            owner, q_j, C_j = owner[ev], _take(q_j, ev), _take(C_j, ev)
             keep = None if keep is None else keep[ev]
         n_e = len(owner)
         conn = (n_e > 0 and p.enable_connectivity and keep is not None
                 and bool(keep.any()))
         col = n_e > 0 and p.enable_collision
-        width_e = 0
+        # The robots' own rows first (their barriers bound what an edge can change).
+        min_barrier = np.full(n, math.inf)
+        n_obs = obstacles.shape[0] if p.enable_obstacles else 0
+        if n_obs:
+            dist_o, a_o = _unit(q_i[:, None, :] - obstacles[None, :, :2])
+            sig = np.sqrt(np.maximum(lambda_max_2x2(C_i), 0.0))
+            h_o = dist_o - ((obstacles[:, 2] + p.obstacle_d_th)[None, :]
+                            + (self.kappa * sig)[:, None])
+            min_barrier = np.minimum(min_barrier, h_o.min(axis=1))
+        if p.enable_boundary:
+            h_w = self._bnd_sign * q_i[:, self._bnd_idx] - self._bnd_lo
+            min_barrier = np.minimum(min_barrier, h_w.min(axis=1))
+        # Candidate rows of each kind, robot ascending: (robot, ax, ay, b, kind).
+        blocks = []
         if n_e:
-            dist, a = _unit(q_i[owner] - q_j)
+            count = np.bincount(owner, minlength=n)
+            over = count > self.max_neighbors
+            if n_e > _PRUNE_EDGES and not over.any():
+                e = self._edges_that_matter(q_i, C_i, owner, q_j, C_j, keep if conn else None,
+                                            col, count, min_barrier)
+                owner, q_j, C_j = owner[e], _take(q_j, e), _take(C_j, e)
+                keep = None if keep is None else keep[e]
+                count = np.bincount(owner, minlength=n)
+            dist, a = _unit(_take(q_i, owner) - q_j)
             h_col = h_con = None
             if col:
-                lam = np.maximum(lambda_max_2x2(C_i[owner] + C_j), 0.0)
+                lam = np.maximum(lambda_max_2x2(_take(C_i, owner) + C_j), 0.0)
                 h_col = dist - (p.d_th + self.kappa * np.sqrt(lam))   # eqs. (8)-(9)
             if conn:
                 h_con = self._reach - dist
-            count = np.bincount(owner, minlength=n)
-            start = _starts(count)
-            rank = np.arange(n_e) - start[owner]
-            width_e = int(count.max())
-            over = count > self.max_neighbors
             if over.any():
                 # Keep each over-budget robot's most critical neighbours, in order of
                 # the score (stable: ties in edge order; NaN, then the padding, last);
                 # the other robots keep theirs in edge order.
+                start = _starts(count)
+                rank = np.arange(n_e) - start[owner]
                 score = h_col if col else np.full(n_e, math.inf)
                 if conn:
                     score = np.where(keep, np.minimum(score, h_con), score)
                 ro = np.flatnonzero(over)
                 e_over = over[owner]
-                table = np.full((len(ro), width_e), math.nan)
+                table = np.full((len(ro), int(count.max())), math.nan)
                 table[(np.cumsum(over) - 1)[owner[e_over]], rank[e_over]] = score[e_over]
                 best = np.argsort(table, axis=1, kind='stable')[:, :self.max_neighbors]
-                sel = np.concatenate((np.flatnonzero(~e_over), (start[ro, None] + best).ravel()))
-                rank = np.concatenate((rank[~e_over],
-                                       np.tile(np.arange(self.max_neighbors), len(ro))))
+                sel = np.concatenate((np.flatnonzero(~e_over),
+                                      (start[ro, None] + best).ravel()))
+                # Robot by robot again, each robot's kept edges in their new order.
+                sel = sel[np.argsort(owner[sel], kind='stable')]
                 n_dropped = np.maximum(count - self.max_neighbors, 0)
-                width_e = self.max_neighbors
-                owner, a = owner[sel], a[sel]
+                owner, a = owner[sel], _take(a, sel)
                 h_col = h_col[sel] if col else None
                 if conn:
                     keep, h_con = keep[sel], h_con[sel]
-            if not len(owner):
-                col = conn = False
-        n_obs = obstacles.shape[0] if p.enable_obstacles else 0
-        n_bnd = 4 if p.enable_boundary else 0
-        # Block layout: [collision | connectivity | obstacles | walls], barrier values h
-        # (inf in unused slots) and each block's rate factor (gamma / 2 shared pairs).
-        w_col = width_e if col else 0
-        w_con = width_e if conn else 0
-        o_obs = w_col + w_con
-        o_bnd = o_obs + n_obs
-        width_u = o_bnd + n_bnd
-        h = np.full((n, width_u), math.inf)
-        ax_u = np.zeros((n, width_u))
-        ay_u = np.zeros((n, width_u))
-        if col:
-            h[owner, rank] = h_col
-            ax_u[owner, rank] = a[:, 0]
-            ay_u[owner, rank] = a[:, 1]
-        if conn:
-            o, r_k, a_k = owner[keep], rank[keep] + w_col, a[keep]
-            h[o, r_k] = h_con[keep]
-            ax_u[o, r_k] = -a_k[:, 0]
-            ay_u[o, r_k] = -a_k[:, 1]
+                count = np.minimum(count, self.max_neighbors)
+            if len(owner) and (col or conn):
+                h_e = h_col if col else np.full(len(owner), math.inf)
+                if col:
+                    # -gamma h / 2: shared pairs
+                    blocks.append((owner, a[:, 0], a[:, 1], h_col * (-0.5 * p.gamma), 0))
+                if conn:
+                    h_e = np.where(keep, np.minimum(h_e, h_con), h_e)
+                    blocks.append((owner, -a[:, 0], -a[:, 1],
+                                   np.where(keep, h_con * (-0.5 * p.gamma), -math.inf), 1))
+                np.minimum.at(min_barrier, owner, h_e)
+        per_robot = self._per_robot(n, n_obs)
         if n_obs:
-            dist_o, a_o = _unit(q_i[:, None, :] - obstacles[None, :, :2])
-            sig = np.sqrt(np.maximum(lambda_max_2x2(C_i), 0.0))
-            h[:, o_obs:o_bnd] = dist_o - ((obstacles[:, 2] + p.obstacle_d_th)[None, :]
-                                          + (self.kappa * sig)[:, None])
-            ax_u[:, o_obs:o_bnd] = a_o[..., 0]
-            ay_u[:, o_obs:o_bnd] = a_o[..., 1]
-        if n_bnd:
-            h[:, o_bnd:] = self._bnd_sign * q_i[:, self._bnd_idx] - self._bnd_lo
-            ax_u[:, o_bnd:] = self._bnd_A[:, 0]
-            ay_u[:, o_bnd:] = self._bnd_A[:, 1]
-        min_barrier = h.min(axis=1, initial=math.inf)
-        layout = (w_col, w_con, n_obs, n_bnd)
-        rate, kind_u = self._layout.get(layout, (None, None))
-        if rate is None:
-            kind_u = np.repeat(np.arange(4), layout)
-            rate = np.array((-0.5 * p.gamma, -0.5 * p.gamma, -p.gamma, -p.gamma))[kind_u]
-            self._layout[layout] = rate, kind_u
-        b_u = h * rate     # -gamma h / 2 (pairs) or -gamma h; unused slots -inf
-        # Pack each valid robot's binding rows, in block order, then the speed polygon.
-        binding = (b_u > self._implied) & valid[:, None]
-        r, c = np.nonzero(binding)
-        count = np.bincount(r, minlength=n)
+            blocks.append((per_robot[0], a_o[..., 0].ravel(), a_o[..., 1].ravel(),
+                           (h_o * -p.gamma).ravel(), 2))
+        if p.enable_boundary:
+            blocks.append(per_robot[1:] + ((h_w * -p.gamma).ravel(), 3))
+        # Each kind's candidate rows, robot ascending, in one list; the binding ones,
+        # merged robot by robot (stable: each robot's rows in block order).
+        if len(blocks) == 1:
+            robot_c, ax_c, ay_c, b_c, kind_k = blocks[0]
+            kind_c = np.full(len(b_c), kind_k, np.intp)
+        elif blocks:
+            robot_c, ax_c, ay_c, b_c = (np.concatenate([blk[f] for blk in blocks])
+                                        for f in range(4))
+            kind_c = np.repeat(np.array([blk[4] for blk in blocks], np.intp),
+                               [len(blk[3]) for blk in blocks])
+        else:
+            robot_c = kind_c = np.zeros(0, np.intp)
+            ax_c = ay_c = b_c = np.zeros(0)
+        binding = b_c > self._implied
+        if not valid.all():
+            binding &= valid[robot_c]
+        idx = np.flatnonzero(binding)
+        if len(blocks) > 1:
+            idx = idx[np.argsort(robot_c[idx], kind='stable')]
+        robot, ax, ay, bf, kf = (x[idx] for x in (robot_c, ax_c, ay_c, b_c, kind_c))
+        count = np.bincount(robot, minlength=n)
+        start = _starts(count)
         width = int(count.max()) if n else 0
-        pos = np.arange(len(r)) - _starts(count)[r]
+        pos = np.arange(len(robot)) - start[robot]
         n_spd = len(self._spd_b) if p.enable_speed else 0
         A = np.zeros((n, width + n_spd, 2))
         b = np.full((n, width + n_spd), -math.inf)
         kind = np.full((n, width + n_spd), -1, np.intp)
-        A[r, pos, 0] = ax_u[r, c]
-        A[r, pos, 1] = ay_u[r, c]
-        b[r, pos] = b_u[r, c]
-        kind[r, pos] = kind_u[c]
+        A[robot, pos, 0] = ax
+        A[robot, pos, 1] = ay
+        b[robot, pos] = bf
+        kind[robot, pos] = kf
         if n_spd:
             # The speed polygon closes every valid robot's rows (after its padding:
             # the solver's tie-breaks only depend on the order of the real rows).
-            A[valid, width:] = self._spd_A
-            b[valid, width:] = self._spd_b
-            kind[valid, width:] = 4
-        return A, b, kind, min_barrier, n_dropped
+            rows = slice(None) if valid.all() else valid
+            A[rows, width:] = self._spd_A
+            b[rows, width:] = self._spd_b
+            kind[rows, width:] = 4
+        return A, b, kind, min_barrier, n_dropped, (robot, start, pos, ax, ay, bf)
+
+    def _per_robot(self, n, n_obs):
+        """Robot of each obstacle row (n * n_obs,), and robot, ax, ay of each wall row (4 n,)."""
+        key = (n, n_obs)
+        if key not in self._robot_rows:
+            if len(self._robot_rows) > 64:
+                self._robot_rows.clear()
+            self._robot_rows[key] = (np.repeat(np.arange(n), n_obs), np.repeat(np.arange(n), 4),
+                                     np.tile(self._bnd_A[:, 0], n), np.tile(self._bnd_A[:, 1], n))
+        return self._robot_rows[key]
+
+    def _edges_that_matter(self, q_i, C_i, owner, q_j, C_j, keep, col, count, h_own):
+        """Edges (indices, ascending) whose rows can bind or give a robot's smallest barrier.
+
+        Every other edge's collision barrier is, by bounds that hold for the
+        computed values, both above the binding threshold (its row ``b <=
+        -v_max``: dropped) and above a barrier value of its robot that is
+        computed anyway (not the minimum).  The bounds: ``|d| (1 -+ 1e-12)``
+        for ``dist`` (``hypot`` and ``sqrt`` within ulps), ``0 <= lambda_max(C_i
+        + C_j) <= 2 (max |C_i| + max |C_j|)`` (Gershgorin, over the batch).
+        ``keep`` (None: no connectivity rows) marks edges kept whatever their
+        barrier, ``h_own`` (n,) the robots' own (obstacle, wall) smallest barrier.
+        """
+        p = self.params
+        d = _take(q_i, owner) - q_j
+        s = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+        need = np.zeros(len(owner), bool) if keep is None else keep.copy()
+        if col:
+            m = float(np.abs(C_i).max() + np.abs(C_j).max())
+            margin = p.d_th + self.kappa * math.sqrt(2.0 * m) * (1.0 + 1e-12) + 1e-12 * (
+                1.0 + p.d_th)
+            h_lo = s * (1.0 - 1e-12) - margin
+            h_hi = s * (1.0 + 1e-12) + (1e-12 * (1.0 + p.d_th) - p.d_th)
+            # Upper bound of each robot's smallest barrier: its own, or an edge's.
+            bound = h_own.copy()
+            has = np.flatnonzero(count)
+            bound[has] = np.minimum(bound[has],
+                                    np.minimum.reduceat(h_hi, (np.cumsum(count) - count)[has]))
+            need |= h_lo <= np.maximum(bound, self._binding_h)[owner]
+        return np.flatnonzero(need)
 
     # -- solve -----------------------------------------------------------------------
 
@@ -416,7 +505,6 @@ class TeamSafetyFilter:
             Filtered inputs and diagnostics; the rows as applied are kept for
             :meth:`speed_interval`.
         """
-        p = self.params
         q_i = np.asarray(q_i, dtype=float).reshape(-1, 2)
         n = q_i.shape[0]
         C_i = np.asarray(C_i, dtype=float).reshape(n, 2, 2)
@@ -442,35 +530,21 @@ class TeamSafetyFilter:
         if not np.isfinite(obstacles).all():
             valid[:] = False
 
+        # (an invalid robot's obstacle and boundary rows are computed, then dropped)
         with np.errstate(invalid='ignore', divide='ignore', over='ignore'):
-            # (an invalid robot's obstacle and boundary rows are computed, then dropped)
-            A, b, kind, min_barrier, n_dropped = self._rows(q_i, C_i, owner, q_j, C_j, keep,
-                                                            obstacles, valid)
-        code = np.zeros(n, np.intp)            # index into _STATUS: 'skipped'
-        rate = np.ones(n)
-        solve_time = np.zeros(n)
-        u = u_nom.copy()
-        with np.errstate(invalid='ignore'):
-            ok = (_dot(A, u_nom) >= b).all(axis=1)
-        todo = np.flatnonzero(valid & ~ok)
-        if todo.size:
-            t0 = time.perf_counter()
-            A_t, b_t, u0 = A[todo], b[todo], u_nom[todo]
-            u_t, feasible = _qp(A_t, b_t, u0)
-            c_t = np.where(feasible, _SOLVED, _RECOVERY)
-            inf = np.flatnonzero(~feasible)
-            if inf.size:
-                # Infeasible: a row demands a positive rate.  Only where a barrier is
-                # negative by more than the buffer is the unbuffered barrier violated.
-                b_i = b_t[inf]
-                raw = b_i - np.where(kind[todo[inf]] <= 1, self._buffer_b, 0.0)
-                c_t[inf] = np.where((raw > p.feas_tol).any(axis=1), _RECOVERY, _BUFFER)
-                with np.errstate(invalid='ignore'):   # t * b of padding rows, unused
-                    u_t[inf], rate[todo[inf]], b[todo[inf]] = self._recover(A_t[inf], b_i,
-                                                                            u0[inf])
-            u[todo] = self._into_polygon(u_t)
-            code[todo] = c_t
-            solve_time[todo] = (time.perf_counter() - t0) * 1e6 / todo.size
+            A, b, kind, min_barrier, n_dropped, flat = self._rows(q_i, C_i, owner, q_j, C_j,
+                                                                  keep, obstacles, valid)
+            code = np.zeros(n, np.intp)            # index into _STATUS: 'skipped'
+            rate = np.ones(n)
+            solve_time = np.zeros(n)
+            u = u_nom.copy()
+            todo = np.flatnonzero(valid & ~self._nominal_holds(u_nom, flat))
+            if todo.size:
+                t0 = time.perf_counter()
+                u_t, c_t = self._filter(A, b, kind, u_nom, todo, flat, rate)
+                u[todo] = self._into_polygon(u_t)
+                code[todo] = c_t
+                solve_time[todo] = (time.perf_counter() - t0) * 1e6 / todo.size
         if not valid.all():
             u[~valid] = 0.0
             code[~valid] = _INVALID
@@ -479,6 +553,179 @@ class TeamSafetyFilter:
         self._A, self._b, self._kind = A, b, kind
         return TeamSafetyResult(u, u_nom, _STATUS[code], _FALLBACK[code], self._count_active(u),
                                 min_barrier, solve_time, n_dropped, rate)
+
+    def _nominal_holds(self, u_nom, flat):
+        """Robots whose nominal satisfies every row exactly (``A u_nom >= b``), shape (n,)."""
+        robot, _, _, ax, ay, bf = flat
+        ux, uy = u_nom[:, 0], u_nom[:, 1]
+        holds = np.ones(len(u_nom), bool)
+        holds[robot[~(ax * ux[robot] + ay * uy[robot] >= bf)]] = False
+        if self.params.enable_speed:
+            holds &= (self._spd_A[:, 0] * ux[:, None] + self._spd_A[:, 1] * uy[:, None]
+                      >= self._spd_b).all(axis=1)
+        return holds
+
+    def _filter(self, A, b, kind, u_nom, todo, flat, rate):
+        """The exact QPs of the robots ``todo`` and the recovery of the infeasible ones.
+
+        Returns their inputs (P, 2) and status codes (P,); sets the recovery
+        rates in ``rate`` and scales the recovered rows in ``b``.  The rows go
+        to the solver as qp2 scales them (:func:`qp2.unit_rows`, once for the
+        batch), unless a row is one it does not take as is (zero or non-finite
+        normal, infinite bound): then the padded rows do.
+        """
+        prep = self._prepare(u_nom, todo, flat)
+        A_t, b_t, u0 = _take(A, todo), _take(b, todo), _take(u_nom, todo)
+        if prep is None:
+            u_t, feasible = _qp(A_t, b_t, u0)
+        elif len(todo) <= _SCALAR_ROBOTS:
+            u_t, feasible = self._qp_each(prep, todo, u0)
+        else:
+            u_t, feasible = self._qp_batch(prep, todo, u0, A.shape[1])
+        c_t = np.where(feasible, _SOLVED, _RECOVERY)
+        inf = np.flatnonzero(~feasible)
+        if inf.size:
+            # Infeasible: a row demands a positive rate.  Only where a barrier is
+            # negative by more than the buffer is the unbuffered barrier violated.
+            b_i = b_t[inf]
+            raw = b_i - np.where(kind[todo[inf]] <= 1, self._buffer_b, 0.0)
+            c_t[inf] = np.where((raw > self.params.feas_tol).any(axis=1), _RECOVERY, _BUFFER)
+            if prep is not None and len(inf) <= _SCALAR_RECOVERY:
+                u_t[inf], t = self._recover_rows(prep, todo[inf], inf, u0[inf])
+                b_new = np.where(b_i > 0.0, t[:, None] * b_i, b_i)
+            else:
+                u_t[inf], t, b_new = self._recover(A_t[inf], b_i, u0[inf])
+            rate[todo[inf]], b[todo[inf]] = t, b_new
+        return u_t, c_t
+
+    def _prepare(self, u_nom, todo, flat):
+        """The solver's view of the rows of the robots ``todo`` (None: a row it does not keep).
+
+        All flat rows scaled once (:func:`qp2.unit_rows`) with their residuals
+        at the nominal, the speed polygon's (constant) residuals, and whether
+        the nominal satisfies each robot's rows within the solver's tolerance.
+        """
+        robot, start, pos, ax, ay, bf = flat
+        a0, a1, c, slack, norm = qp2.unit_rows(ax, ay, bf, _QP_TOL)
+        if not ((norm >= qp2._ZERO_ROW).all() and np.isfinite(c + norm).all()):
+            return None
+        ux, uy = u_nom[:, 0], u_nom[:, 1]
+        r = a0 * ux[robot] + a1 * uy[robot] - c
+        tu = _QP_TOL * np.sqrt(ux * ux + uy * uy)
+        at_u0 = np.ones(len(u_nom), bool)
+        at_u0[robot[~(r >= -(slack + tu[robot]))]] = False
+        at_u0 = at_u0[todo]
+        r_spd = at_spd = None
+        if self.params.enable_speed:
+            ut = _take(u_nom, todo)
+            r_spd = self._sa0 * ut[:, 0, None] + self._sa1 * ut[:, 1, None] - self._sc
+            at_spd = (r_spd >= -(self._sslack + tu[todo, None])).all(axis=1)
+            at_u0 &= at_spd
+        return dict(robot=robot, start=start, pos=pos, a0=a0, a1=a1, c=c, slack=slack,
+                    norm=norm, b=bf, r=r, r_spd=r_spd, at_spd=at_spd, tu=tu, at_u0=at_u0)
+
+    @staticmethod
+    def _lists(prep):
+        """The flat rows as Python lists for qp2's scalar search (made once per solve).
+
+        ``cols`` (a0, a1, c, slack, norm, b, r), the rows as :func:`qp2._search`
+        takes them (``k`` their flat index), the robots' first rows and the
+        speed polygon's residuals of each robot of ``todo``.
+        """
+        if 'lists' not in prep:
+            cols = [prep[x].tolist() for x in ('a0', 'a1', 'c', 'slack', 'norm', 'b', 'r')]
+            prep['lists'] = (cols, list(zip(range(len(cols[0])), *cols[:5])),
+                             prep['start'].tolist(),
+                             [[]] * len(prep['at_u0']) if prep['r_spd'] is None
+                             else prep['r_spd'].tolist())
+        return prep['lists']
+
+    def _qp_each(self, prep, todo, u0):
+        """:func:`_qp` of the robots ``todo`` one by one on qp2's scalar search."""
+        cols, rows, starts, spd = self._lists(prep)
+        r = cols[6]
+        out = u0.tolist()
+        feasible = prep['at_u0'].tolist()
+        for k, i in enumerate(todo.tolist()):
+            if feasible[k]:
+                continue
+            s, e = starts[i], starts[i + 1]
+            best = qp2._search(rows[s:e], r[s:e], *out[k], _QP_TOL, False, self._spd_rows,
+                               spd[k], self._inner2)
+            if best is not None:
+                feasible[k] = True
+                out[k] = best[:2]
+        return np.array(out), np.array(feasible)
+
+    def _qp_batch(self, prep, todo, u0, width):
+        """:func:`_qp` of the robots ``todo`` on qp2's batched path, from the scaled rows."""
+        robot, pos = prep['robot'], prep['pos']
+        n_spd = len(self._sc) if self.params.enable_speed else 0
+        n = len(prep['start']) - 1
+        a = np.zeros((n, width, 2))
+        cc = np.full((n, width), -math.inf)
+        a[robot, pos, 0] = prep['a0']
+        a[robot, pos, 1] = prep['a1']
+        cc[robot, pos] = prep['c']
+        if n_spd:
+            a[:, width - n_spd:, 0] = self._sa0
+            a[:, width - n_spd:, 1] = self._sa1
+            cc[:, width - n_spd:] = self._sc
+        u, feasible, _, _ = qp2._solve_unit(_take(a, todo), _take(cc, todo), u0, _QP_TOL)
+        return u, feasible
+
+    def _recover_rows(self, prep, rows, k_rows, u0):
+        """:meth:`_recover` of a few robots (batch indices ``rows``, ``k_rows`` in ``todo``).
+
+        qp2's bisection (:func:`qp2._bisect_rows`) on the scaled rows, then the
+        exact optimum at the rate found: the tests and the answer of
+        :meth:`_recover_each`.
+        """
+        (a0, a1, c, slack, norm, bf, r), _, starts, spd = self._lists(prep)
+        k_rows = k_rows.tolist()
+        spd = [spd[k] for k in k_rows]
+        at_spd = ([True] * len(k_rows) if prep['at_spd'] is None
+                  else prep['at_spd'][k_rows].tolist())
+        tus = prep['tu'][rows].tolist()
+        u = np.zeros((len(rows), 2))
+        t = np.zeros(len(rows))
+        for k, (i, (ux, uy)) in enumerate(zip(rows.tolist(), u0.tolist())):
+            s, e = starts[i], starts[i + 1]
+            tu = tus[k]
+            fixed, r_fixed, var = [], [], []
+            at_fixed = at_spd[k]
+            for x0, x1, ck, sk, nk, bk, rk in zip(a0[s:e], a1[s:e], c[s:e], slack[s:e],
+                                                  norm[s:e], bf[s:e], r[s:e]):
+                if bk > 0.0:
+                    var.append((x0, x1, bk, nk))
+                else:
+                    fixed.append((len(fixed), x0, x1, ck, sk, nk))
+                    r_fixed.append(rk)
+                    at_fixed = at_fixed and rk >= -(sk + tu)
+            lo = qp2._bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, _QP_TOL,
+                                  _RECOVERY_BISECTIONS, self._spd_rows, spd[k], self._inner2,
+                                  self._radius)
+            if lo is None:
+                continue
+            # The optimum at t = lo, the rows in their order (qp2._solve_one's steps).
+            rows_t, r_t = [], []
+            at_t = at_spd[k]
+            for j, (x0, x1, ck, sk, nk, bk, rk) in enumerate(zip(
+                    a0[s:e], a1[s:e], c[s:e], slack[s:e], norm[s:e], bf[s:e], r[s:e])):
+                if bk > 0.0:
+                    ck = (lo * bk) / nk
+                    sk = _QP_TOL * (1.0 + abs(ck))
+                    rk = x0 * ux + x1 * uy - ck
+                rows_t.append((j, x0, x1, ck, sk, nk))
+                r_t.append(rk)
+                at_t = at_t and rk >= -(sk + tu)
+            t[k] = lo
+            best = None
+            if not at_t:
+                best = qp2._search(rows_t, r_t, ux, uy, _QP_TOL, False, self._spd_rows,
+                                   spd[k], self._inner2)
+            u[k] = (ux, uy) if best is None else best[:2]
+        return u, t
 
     def disabled(self, u, u_nom) -> TeamSafetyResult:
         """The result of a step without the filter: ``u`` applied as is, status ``'disabled'``."""
@@ -565,17 +812,21 @@ class TeamSafetyFilter:
         """Remove the solver's ~1e-12 overshoot of the speed polygon (|u| <= v_max exactly)."""
         if not self.params.enable_speed:
             return u
-        s = _dot(np.broadcast_to(self._normals, (len(u),) + self._normals.shape),
-                 u).max(axis=1) / self._vbound
-        out = u.copy()
+        s = (self._normals[:, 0] * u[:, 0, None]
+             + self._normals[:, 1] * u[:, 1, None]).max(axis=1) / self._vbound
         over = s > 1.0
+        if not over.any():
+            return u
+        out = u.copy()
         out[over] = u[over] / s[over, None]
         return out
 
     def _count_active(self, u) -> np.ndarray:
         """Active rows of each kind at ``u`` (n, 5) under the applied rows."""
         act = np.abs(_dot(self._A, u) - self._b) <= self.params.feas_tol
-        return (act[:, :, None] & (self._kind[:, :, None] == np.arange(len(ROW_KINDS)))).sum(1)
+        r, c = np.nonzero(act)              # padding rows (b = -inf) are never active
+        return np.bincount(r * len(ROW_KINDS) + self._kind[r, c],
+                           minlength=len(ROW_KINDS) * len(u)).reshape(len(u), len(ROW_KINDS))
 
     def rows(self, i: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Robot ``i``'s rows of the last solve, as applied: A (m, 2), b (m,), kinds (m,)."""
@@ -671,7 +922,12 @@ def team_to_unicycle(mapping: str, u, heading, *, lookahead: float, k_omega: flo
         v, omega, realized = lookahead_to_unicycle_array(u, heading, lookahead, v_max,
                                                          omega_max)
         if clip:
-            turned = ~np.isclose(realized, u, rtol=0, atol=1e-12).all(axis=1)
+            # np.isclose(realized, u, rtol=0, atol=1e-12), without its ~15 numpy calls:
+            # equal (infinities included) or within 1e-12.
+            with np.errstate(invalid='ignore'):
+                close = np.abs(realized - u) <= 1e-12
+            close |= realized == u
+            turned = ~close.all(axis=1)
             if turned.any():
                 # The turn rate clipped: keep turning, and pick the forward speed
                 # that keeps the point's velocity v e + l omega e_perp within the rows.
