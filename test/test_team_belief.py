@@ -6,6 +6,7 @@ and the gate functions of wasser_agent.inputs (the logic of today's
 AgentCore.on_fix, which may itself come to wrap TeamBelief); a robot's numbers do
 not depend on which robots share its batch.
 """
+import copy
 import math
 
 import numpy as np
@@ -108,14 +109,14 @@ def _heading(rng):
     return float(rng.uniform(-np.pi, np.pi))
 
 
-def _steps(seed, n, n_steps, faults=True):
+def _steps(seed, n, n_steps, faults=True, missing=0.05):
     """Random fix, refusal and predict events for n robots.
 
     Yields ``(rows, z, R, heading, heading_var, refused, v, omega)``: the fixes of
     robots ``rows``, the robots refused without a fix, and every robot's command.
-    Faults: outliers, kidnappings (the streak resets the filter), covariances beyond
-    the gate, fixes outside the arena, non-finite or asymmetric fixes, bad heading
-    variances.
+    A robot has no fix with probability ``missing``.  Faults: outliers, kidnappings
+    (the streak resets the filter), covariances beyond the gate, fixes outside the
+    arena, non-finite or asymmetric fixes, bad heading variances.
     """
     rng = np.random.default_rng(seed)
     truth = np.column_stack((rng.uniform(-1.4, 1.4, n), rng.uniform(-0.8, 0.8, n),
@@ -125,9 +126,9 @@ def _steps(seed, n, n_steps, faults=True):
         refused = []
         for i in range(n):
             u = rng.random()
-            if u < 0.05:
+            if u < missing:
                 continue
-            if u < 0.07 and faults:
+            if u < missing + 0.02 and faults:
                 refused.append(i)
                 continue
             Ri = _spd(rng)
@@ -418,3 +419,109 @@ def test_single_robot_team_matches_belief_snapshot():
     assert np.array_equal(b.mean, [0.1, 0.2]) and b.heading == 3.0
     assert np.array_equal(b.cov, 1e-4 * np.eye(2)) and not b.clamped
     assert np.array_equal(team.meeting[0], [0.1, 0.2])
+
+
+def _common_path_calls(team):
+    """Count the fuse calls of ``team`` that take the common path (every gate passed)."""
+    seen = []
+    gate = team._all_pass
+
+    def counted(*args):
+        S = gate(*args)
+        seen.append(S is not None)
+        return S
+    team._all_pass = counted
+    return seen
+
+
+def test_whole_team_step_equals_per_robot_oracle():
+    """All robots fused at once (rows None), mostly on the common path, equal on_fix's."""
+    n, c = 10, CONFIG
+    team = TeamBelief(n, c)
+    robots = [_Robot(c) for _ in range(n)]
+    common = _common_path_calls(team)
+    err = _Errors()
+    for rows, z, R, th, hv, refused, v, omega in _steps(31, n, 300, faults=False, missing=0.0):
+        assert len(rows) == n and not len(refused)
+        status = team.fuse(z, R, th, hv)
+        for i in range(n):
+            want, msg = _outcome(robots[i], z[i], R[i], th[i], hv[i])
+            assert status[i] == want, (i, status[i], want, msg)
+        _check_gates(team, robots, err)
+        assert np.all(team.predict(v, omega, c.dt) == OK)
+        for i in range(n):
+            robots[i].est.predict(v[i], omega[i], c.dt)
+        _check_gates(team, robots, err)
+    err.assert_small()
+    assert sum(common) > 250 and not all(common)   # both paths ran
+
+
+def _corrupt(rng, z, R, th, hv):
+    """A copy of one robot's fix spoiled one way or another (a gate or a check refuses it)."""
+    z, R = z.copy(), R.copy()
+    kind = rng.integers(6)
+    if kind == 0:
+        z = z + 1.0                                 # an outlier: the innovation gate
+    elif kind == 1:
+        z = np.array((9.0, 0.0))                    # outside the arena
+    elif kind == 2:
+        R = 1e-13 * np.eye(2)                       # beyond the covariance gate
+    elif kind == 3:
+        R[0, 1] *= 1.0 + 1e-12                      # asymmetric: the exact SPD check
+    elif kind == 4:
+        th = np.nan                                 # invalid heading
+    else:
+        z[0] = np.inf                               # non-finite
+    return z, R, th, hv
+
+
+def test_a_bad_input_leaves_the_others_bits():
+    """One robot's refused or invalid input changes no other robot's numbers.
+
+    With every fix good, fuse and predict take the common path (the whole batch
+    checked at once, updated in place); one bad row sends the batch through the
+    general path (rows selected).  The other robots must not tell the difference.
+    """
+    n, c = 12, CONFIG
+    team = TeamBelief(n, c)
+    rng = np.random.default_rng(17)
+    common = _common_path_calls(team)
+    for rows, z, R, th, hv, refused, v, omega in _steps(41, n, 200, faults=False, missing=0.0):
+        if not team.ready.all():
+            team.fuse(z, R, th, hv)
+            team.predict(v, omega, c.dt)
+            continue
+        j = int(rng.integers(n))
+        other = np.arange(n) != j
+        bad = copy.deepcopy(team)
+        zb, Rb, thb, hvb = z.copy(), R.copy(), th.copy(), hv.copy()
+        zb[j], Rb[j], thb[j], hvb[j] = _corrupt(rng, z[j], R[j], th[j], hv[j])
+        s_good, s_bad = team.fuse(z, R, th, hv), bad.fuse(zb, Rb, thb, hvb)
+        assert np.array_equal(s_good[other], s_bad[other])
+        for u, w in zip(_arrays(team), _arrays(bad)):
+            if u.dtype == object:
+                assert list(u[other]) == list(w[other])
+            else:
+                assert np.array_equal(u[other], w[other], equal_nan=True)
+        bad = copy.deepcopy(team)
+        vb = v.copy()
+        vb[j] = np.nan
+        assert np.all(team.predict(v, omega, c.dt) == OK)
+        assert list(np.flatnonzero(bad.predict(vb, omega, c.dt))) == [j]
+        for u, w in zip(_arrays(team), _arrays(bad)):
+            assert np.array_equal(u[other], w[other], equal_nan=u.dtype.kind == 'f')
+    assert sum(common) > 150
+
+
+def test_empty_rows_change_nothing():
+    team = TeamBelief(3, CONFIG)
+    team.fuse(np.zeros((3, 2)), np.tile(1e-4 * np.eye(2), (3, 1, 1)), np.zeros(3),
+              np.full(3, 1e-3))
+    before = copy.deepcopy(team)
+    none = np.zeros(0, np.intp)
+    assert team.fuse(np.zeros((0, 2)), np.zeros((0, 2, 2)), [], [], none).shape == (0,)
+    assert team.predict([], [], CONFIG.dt, none).shape == (0,)
+    assert team.update(np.zeros((0, 2)), np.zeros((0, 2, 2)), none).shape == (0,)
+    assert team.update_heading([], [], none).shape == (0,)
+    assert team.nis(np.zeros((0, 2)), np.zeros((0, 2, 2)), none).shape == (0,)
+    _assert_identical(team, before)

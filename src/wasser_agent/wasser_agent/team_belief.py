@@ -12,6 +12,18 @@ elementwise products, in a fixed order), so a robot's numbers are bit-identical
 whether it is stepped alone or with others.  Against filterpy the numbers agree
 to rounding (its 2x2 inverse is LAPACK's, here the adjugate).
 
+Speed (the team step must fit in 1 ms at n = 10): the state is stored
+component-major, ``(3, n)`` for x and ``(3, 3, n)`` for P (``x`` and ``P`` are
+transposed views of it), so that a matrix entry of all robots is one contiguous
+row and a stacked 3x3 product a few numpy calls whatever n.  The common step
+(every robot ready, every fix through every gate) checks the gates of the whole
+batch at once and updates the stored rows in place; anything else takes the
+general path, which selects rows and calls the same kernels, so both paths give
+the same bits.  Counts across robots (``np.count_nonzero``) only choose between
+the paths, never enter a number.  The products drop the factors' exact zeros
+and keep their exact ones as additions, so the numbers are those of the full
+3x3 products, bit for bit (up to the sign of an exact zero).
+
 Pure numpy, no ROS import, no randomness.  ``config`` is duck-typed (an
 :class:`wasser_agent.agent_core.AgentConfig`): this module must not import
 agent_core, which will import the team kernel that imports this module.
@@ -49,33 +61,73 @@ _NOT_READY = 'no belief before the first fix'
 # differ in the last bit for ~0.2 % of arguments, which must not flip a decision.
 _NEAR = 1e-13
 
+# Constants as 0-d arrays: in small elementwise operations numpy takes them up
+# faster than Python floats (same values, so the same results).
+_C = np.array
+_HALF, _ONE, _TWO, _ZERO = _C(0.5), _C(1.0), _C(2.0), _C(0.0)
+_PI, _TWO_PI, _NEG_PI = _C(math.pi), _C(2.0 * math.pi), _C(-math.pi)
+_NEAR0, _COND = _C(_NEAR), _C(1e-8)
+# Component-major constants, shape (rows, cols, 1): they broadcast over the robots.
+_EYE = np.eye(3)[:, :, None]
+_ADJ_SIGN = np.array(((1.0, -1.0), (-1.0, 1.0)))[:, :, None]
+_F_SIGN = np.array((-1.0, 1.0))[:, None]
+
+
+def _wrap(a):
+    """:func:`wasser_agent.unicycle.wrap_angle` of a float array, bit for bit, to (-pi, pi].
+
+    Its formula, with the rare correction (mod() rounding up to exactly 2 pi)
+    applied only where it is needed instead of by np.where.
+    """
+    w = _PI - np.mod(_PI - a, _TWO_PI)
+    low = w <= _NEG_PI
+    if np.count_nonzero(low):   # (count_nonzero: a cheaper any() of a bool array)
+        w[low] += _TWO_PI
+    return w
+
 
 def _mm(A, B):
-    """Stacked product ``A @ B`` of (k, m, p) and (k, p, q) arrays, by components.
+    """Stacked product ``A @ B`` of component-major (m, p, k) and (p, q, k) arrays.
 
-    A sum of p elementwise products in index order, never BLAS: each robot's
-    product is computed alike whatever the batch.
+    ``out[i, j] = sum_l A[i, l] * B[l, j]``, a sum of p elementwise products in
+    index order, never BLAS: each robot's product is computed alike whatever the
+    batch.  Robot r's matrices are ``A[:, :, r]``, ``B[:, :, r]``.
     """
-    out = A[:, :, 0, None] * B[:, None, 0, :]
-    for j in range(1, A.shape[2]):
-        out = out + A[:, :, j, None] * B[:, None, j, :]
+    terms = A[:, :, None] * B                      # terms[i, l, j] = A[i, l] B[l, j]
+    out = terms[:, 0] + terms[:, 1]
+    for j in range(2, A.shape[1]):
+        out += terms[:, j]
     return out
 
 
 def _t(A):
-    """Transpose of each matrix of a stack (k, m, p) -> (k, p, m)."""
-    return A.transpose(0, 2, 1)
+    """Transpose of each matrix of a component-major stack (m, p, k) -> (p, m, k)."""
+    return A.transpose(1, 0, 2)
 
 
-def _sym(A):
-    """``0.5 (A + A^T)`` of each matrix of a stack, as the per-robot code symmetrises."""
-    return 0.5 * (A + _t(A))
+def _finite(A):
+    """Whether every entry of A is finite (of the whole batch: it only picks a formula).
+
+    The products below drop the terms with a factor's exact zero.  Where every
+    other factor of those terms is finite, that changes no number (x + 0 * y is
+    x); where one is not, the full product has 0 * inf = nan, so the kernels
+    check the intermediate those factors enter and then take the full products.
+    """
+    return np.count_nonzero(np.isfinite(A)) == A.size
+
+
+def _matrix(k, cols, last):
+    """Component-major (3, 3, k) matrices: columns 0 and 1 ``cols``, column 2 ``last``."""
+    A = np.empty((3, 3, k))
+    A[:, :2] = cols
+    A[:, 2] = last
+    return A
 
 
 def _eig_refresh(a, c, off):
     """Eigenvalues (lo, hi) of [[a, off], [off, c]] by BeliefEstimator._refresh's formula."""
-    half = 0.5 * (a + c)
-    rad = np.hypot(0.5 * (a - c), off)
+    half = _HALF * (a + c)
+    rad = np.hypot(_HALF * (a - c), off)
     return half - rad, half + rad, half, rad
 
 
@@ -98,6 +150,117 @@ def _lift(a, c, off, lo, hi, c_min):
             l2 * (sp * sp) + l1 * (cp * cp))
 
 
+def _predict_rows(X, P, v, omega, dt, Q):
+    """EKF time update in place of component-major blocks X (3, k), P (3, 3, k).
+
+    The mean by :func:`wasser_agent.unicycle.unicycle_step`, then ``F P F^T + Q``
+    with ``F = I + f02 e_0 e_2^T + f12 e_1 e_2^T``, ``f02 = -v sin(theta) dt``,
+    ``f12 = v cos(theta) dt`` (the mean's steps), then ``0.5 (M + M^T)``: rows 0
+    and 1 of ``F P`` and the upper-left block of ``F P F^T`` as stacked products,
+    those with F's zeros dropped and its ones kept as the entries themselves
+    (row 2 of ``F P`` is P's; (0, 2) and (1, 2) of ``F P F^T`` are those of
+    ``F P``, (2, 2) is P's).  P must be symmetric (it always is).  ``v``,
+    ``omega`` (k,) are the commands, ``dt`` a 0-d array and ``Q`` the process
+    noise, component-major (3, 3, 1).
+    """
+    th = X[2]
+    step = np.empty((2, len(th)))
+    np.cos(th, out=step[0])
+    np.sin(th, out=step[1])
+    step = v * step * dt                           # (dx, dy) = (f12, -f02)
+    F = step[::-1] * _F_SIGN                       # (f02, f12)
+    FP = P[:2] + F[:, None] * P[2]                 # rows 0, 1 of F P
+    X[:2] += step
+    X[2] = _wrap(th + omega * dt)
+    if not _finite(FP):                            # an overflow (see _finite)
+        Fm = _matrix(F.shape[1], _EYE[:, :2], _EYE[:, 2])
+        Fm[:2, 2] = F
+        M = _mm(_mm(Fm, P), _t(Fm)) + Q
+        np.multiply(_HALF, M + _t(M), out=P)
+        return
+    M = FP[:, :2] + FP[:, 2, None] * F             # [:2, :2] of F P F^T
+    M += Q[:2, :2]
+    np.multiply(_HALF, M + _t(M), out=P[:2, :2])
+    # (0, 2), (1, 2) and (2, 2) are symmetric: their halving is the identity but
+    # for an overflow of the sum, which the full symmetrisation keeps.
+    P[:2, 2] = P[2, :2] = _HALF * (FP[:, 2] + FP[:, 2])
+    p22 = P[2, 2] + Q[2, 2]
+    P[2, 2] = _HALF * (p22 + p22)
+
+
+def _update_pos_rows(X, P, z, Rs, S):
+    """EKF update in place of blocks X (3, k), P (3, 3, k) with position fixes, H = [I_2 0].
+
+    filterpy's update: ``S = H P H^T + sym(R)``, its adjugate inverse,
+    ``K = P H^T S^-1``, ``x += K (z - H x)`` (heading wrapped), Joseph form
+    ``P = (I - K H) P (I - K H)^T + K sym(R) K^T``, then symmetrised.  ``z`` (2, k)
+    are the fixes, ``Rs`` (2, 2, k) their symmetrised covariances and ``S`` (2, 2, k)
+    is ``P[:2, :2] + Rs``, which the caller has at hand.
+    """
+    N = S / (S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0])
+    SI = _t(N[::-1, ::-1]) * _ADJ_SIGN             # [[s11, -s01], [-s10, s00]] / det
+    K = _mm(P[:, :2], SI)                          # (3, 2, k) = P H^T S^-1
+    y = z - X[:2]
+    X += K[:, 0] * y[0] + K[:, 1] * y[1]
+    X[2] = _wrap(X[2])
+    # I - K H = [A2 | e_2], A2 = I[:, :2] - K: the products with e_2's zeros are
+    # dropped, its one is an addition (the sums in the order of the 3x3 products).
+    A2 = _EYE[:, :2] - K
+    AP = _mm(A2, P[:2])
+    AP[2] += P[2]
+    if _finite(AP):
+        T = _mm(AP[:, :2], _t(A2))                 # (I - K H) P (I - K H)^T
+        T[:, 2] += AP[:, 2]
+    else:                                          # see _finite
+        A = _matrix(A2.shape[2], A2, _EYE[:, 2])
+        T = _mm(_mm(A, P), _t(A))
+    T += _mm(_mm(K, Rs), _t(K))
+    np.multiply(_HALF, T + _t(T), out=P)
+
+
+def _update_heading_rows(X, P, theta, var):
+    """EKF update in place of blocks X, P with heading fixes theta, var (k,), H = [0 0 1].
+
+    The innovation is wrapped; Joseph form ``(I - K H) P (I - K H)^T + K var K^T``,
+    then symmetrised.
+    """
+    K = P[:, 2] * (_ONE / (P[2, 2] + var))         # (3, k)
+    X += K * _wrap(theta - X[2])
+    X[2] = _wrap(X[2])
+    # I - K H is I with column 2 set to e_2 - K: products with its zeros dropped,
+    # with its ones kept as the entries themselves.
+    a22 = _ONE - K[2]
+    AP = np.empty(P.shape)                         # (I - K H) P
+    np.subtract(P[:2], K[:2, None] * P[2], out=AP[:2])
+    np.multiply(a22, P[2], out=AP[2])
+    if _finite(AP):
+        T = np.empty(P.shape)                      # (I - K H) P (I - K H)^T
+        np.subtract(AP[:, :2], AP[:, 2, None] * K[:2], out=T[:, :2])
+        np.multiply(AP[:, 2], a22, out=T[:, 2])
+    else:                                          # see _finite
+        A = _matrix(K.shape[1], _EYE[:, :2], -K)
+        A[2, 2] = a22
+        T = _mm(_mm(A, P), _t(A))
+    T += (K * var)[:, None] * K
+    np.multiply(_HALF, T + _t(T), out=P)
+
+
+def _nis_rows(X, P, z, R):
+    """``BeliefEstimator.nis`` of blocks X, P with fixes z (2, k), R (2, 2, k), by components.
+
+    Returns the statistic, whether S is positive definite (a > 0, det > 0; where
+    it is not, the statistic is meaningless and ``nis`` reports inf) and
+    ``S = P[:2, :2] + R``.
+    """
+    nx, ny = z - X[:2]
+    S = P[:2, :2] + R
+    a, c = S[0, 0], S[1, 1]
+    b = _HALF * (S[0, 1] + S[1, 0])
+    det = a * c - b * b
+    q = (c * nx * nx - _TWO * b * nx * ny + a * ny * ny) / det
+    return q, (a > _ZERO) & (det > _ZERO), S
+
+
 class TeamBelief:
     """Beliefs and input gates of n robots, each as one robot's :class:`AgentCore` has them.
 
@@ -114,8 +277,10 @@ class TeamBelief:
     ----------
     x : ndarray, shape (n, 3)
         State estimates ``(x [m], y [m], theta [rad])``; NaN before the first fix.
+        A view of the component-major store (writes go through).
     P : ndarray, shape (n, 3, 3)
         The filters' state covariances (never clamped); NaN before the first fix.
+        A view of the component-major store (writes go through; keep it symmetric).
     ready : ndarray of bool, shape (n,)
         Whether the robot's filter is initialised (a first fix was fused).
     last_z, last_R : ndarray, shapes (n, 2), (n, 2, 2)
@@ -161,9 +326,26 @@ class TeamBelief:
                 np.isfinite(self.c_min) and np.isfinite(self.c_max)
                 and 0.0 < self.c_min <= self.c_max):
             self._config_error = 'need 0 < c_min <= c_max < inf'
+        # The gates' bounds, as fuse's per-robot checks compute them.
+        xmin, xmax, ymin, ymax = self.arena
+        m = self.arena_margin
+        self._arena_lo = np.array((xmin - m, ymin - m))
+        self._arena_hi = np.array((xmax + m, ymax + m))
+        self._gate_lo = self.c_min / self.cov_factor
+        self._gate_hi = self.cov_factor * self.c_max
+        # 0-d copies for the common path (see _HALF).
+        self._fast = {name: _C(val) for name, val in (
+            ('c_min', self.c_min), ('c_max', self.c_max), ('gate_lo', self._gate_lo),
+            ('gate_hi', min(self._gate_hi, 1e300)), ('nis_gate', self.nis_gate),
+            ('x_lo', xmin - m), ('x_hi', xmax + m), ('y_lo', ymin - m), ('y_hi', ymax + m))}
+        self._q0 = self.Q[:, :, None].copy()      # component-major (3, 3, 1)
 
-        self.x = np.full((n, 3), np.nan)
-        self.P = np.full((n, 3, 3), np.nan)
+        # Component-major stores: row j of _xc is state entry j of every robot;
+        # x, P and _cov are views of them, made on access (a stored view would
+        # not survive a copy or a pickle of the object).
+        self._xc = np.full((3, n), np.nan)
+        self._Pc = np.full((3, 3, n), np.nan)
+        self._Cc = np.full((2, 2, n), np.nan)
         self.ready = np.zeros(n, bool)
         self.last_z = np.full((n, 2), np.nan)
         self.last_R = np.full((n, 2, 2), np.nan)
@@ -174,9 +356,31 @@ class TeamBelief:
         self.n_above_c_max = np.zeros(n, np.int64)
         self.rejection = np.full(n, None, object)
         self.error = np.full(n, None, object)
-        self._cov = np.full((n, 2, 2), np.nan)
         self._clamped = np.zeros(n, bool)
         self._above = np.zeros(n, bool)
+
+    @property
+    def x(self) -> np.ndarray:
+        """ndarray, shape (n, 3): the state estimates, a view of the store (writable)."""
+        return self._xc.T
+
+    @x.setter
+    def x(self, value):
+        self._xc[...] = np.asarray(value, float).T
+
+    @property
+    def P(self) -> np.ndarray:
+        """ndarray, shape (n, 3, 3): the state covariances, a view of the store (writable)."""
+        return self._Pc.transpose(2, 0, 1)
+
+    @P.setter
+    def P(self, value):
+        self._Pc[...] = np.asarray(value, float).transpose(1, 2, 0)
+
+    @property
+    def _cov(self) -> np.ndarray:
+        """ndarray, shape (n, 2, 2): the exposed covariances, a view of the store."""
+        return self._Cc.transpose(2, 0, 1)
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -186,22 +390,64 @@ class TeamBelief:
             return np.arange(self.n)
         return np.asarray(rows, np.intp).reshape(-1)
 
-    def _refresh(self, idx):
-        """Exposed covariance and counters of rows ``idx`` after a filter step.
+    def _blocks(self, sel):
+        """Component-major (x, P) of rows ``sel``: the stores themselves for None, else copies."""
+        if sel is None:
+            return self._xc, self._Pc
+        return self._xc[:, sel], self._Pc[:, :, sel]
+
+    def _store(self, sel, X, P):
+        """Write back blocks from :meth:`_blocks` (nothing to do for the stores themselves)."""
+        if sel is not None:
+            self._xc[:, sel] = X
+            self._Pc[:, :, sel] = P
+
+    def _refresh(self, P, sel=None, expose=True):
+        """Exposed covariance and counters of rows ``sel`` (None: all) after a filter step.
 
         ``BeliefEstimator._refresh``: eigenvalues by ``(a + c)/2 -/+ hypot``, an
         eigenvalue below c_min lifted in the exposed covariance, one above c_max
-        reported; both counters incremented on every call.
+        reported; both counters incremented on every call.  ``P`` is the rows'
+        component-major (3, 3, k) covariance.  ``expose=False`` updates the counters
+        only, for a step whose exposed covariance the next step overwrites.
         """
-        if not len(idx):
-            return
-        P = self.P[idx]
-        a, c = P[:, 0, 0], P[:, 1, 1]
-        off = 0.5 * (P[:, 0, 1] + P[:, 1, 0])
+        if P.shape[2]:
+            self._refresh_steps(P[0:1, 0], P[1:2, 1], _HALF * (P[0:1, 1] + P[1:2, 0]), sel,
+                                expose)
+
+    def _refresh_steps(self, a, c, off, sel=None, expose=True):
+        """:meth:`_refresh` after each of m filter steps of rows ``sel``, the last one exposed.
+
+        ``a``, ``c``, ``off`` (m, k): ``P[0, 0]``, ``P[1, 1]`` and
+        ``(P[0, 1] + P[1, 0]) / 2`` after each step, in order; the steps share the
+        common case's test.
+        """
         lo, hi, half, rad = _eig_refresh(a, c, off)
-        scale = np.abs(half) + rad
-        near = ((np.abs(lo - self.c_min) <= _NEAR * scale)
-                | (np.abs(hi - self.c_max) <= _NEAR * scale))
+        tol = _NEAR0 * hi
+        f = self._fast
+        if np.count_nonzero((lo - f['c_min'] > tol) & (f['c_max'] - hi > tol)) == a.size:
+            # The common case: no eigenvalue near or beyond a bound, so nothing is
+            # clamped, the counters stay and the exposed covariance is P's block.
+            # (Where the test holds, half >= 0, so tol is the per-robot margin
+            # _NEAR (|half| + rad): see _all_pass.)
+            if expose:
+                self._expose(sel, a[-1], c[-1], off[-1])
+                if sel is None:
+                    self._above.fill(False)
+                    self._clamped.fill(False)
+                else:
+                    self._above[sel] = False
+                    self._clamped[sel] = False
+            return
+        m = len(a)
+        for s in range(m):
+            self._refresh_one(a[s], c[s], off[s], lo[s], hi[s], half[s], rad[s], sel,
+                              expose and s == m - 1)
+
+    def _refresh_one(self, a, c, off, lo, hi, half, rad, sel, expose):
+        """:meth:`_refresh` of one step from the entries and eigenvalues, every case."""
+        tol = _NEAR * (np.abs(half) + rad)
+        near = ((np.abs(lo - self.c_min) <= tol) | (np.abs(hi - self.c_max) <= tol))
         for r in np.flatnonzero(near):
             # The per-robot formula in Python floats, so no decision flips on a last bit.
             h = 0.5 * (float(a[r]) + float(c[r]))
@@ -209,18 +455,36 @@ class TeamBelief:
             lo[r], hi[r] = h - d, h + d
         above = hi > self.c_max
         low = lo < self.c_min
-        C = np.empty((len(idx), 2, 2))
-        C[:, 0, 0], C[:, 0, 1], C[:, 1, 0], C[:, 1, 1] = a, off, off, c
-        if low.any():
-            li = np.flatnonzero(low)
-            c00, c01, c11 = _lift(a[li], c[li], off[li], lo[li], hi[li], self.c_min)
-            C[li, 0, 0], C[li, 0, 1], C[li, 1, 0], C[li, 1, 1] = c00, c01, c01, c11
         clamped = above | low
-        self._cov[idx] = C
-        self._above[idx] = above
-        self._clamped[idx] = clamped
-        self.n_clamped[idx] += clamped
-        self.n_above_c_max[idx] += above
+        if sel is None:
+            self.n_clamped += clamped
+            self.n_above_c_max += above
+        else:
+            self.n_clamped[sel] += clamped
+            self.n_above_c_max[sel] += above
+        if not expose:
+            return
+        li = np.flatnonzero(low)
+        self._expose(sel, a, c, off, li, _lift(a[li], c[li], off[li], lo[li], hi[li],
+                                               self.c_min))
+        if sel is None:
+            self._above[...] = above
+            self._clamped[...] = clamped
+        else:
+            self._above[sel] = above
+            self._clamped[sel] = clamped
+
+    def _expose(self, sel, a, c, off, li=(), lifted=None):
+        """Set the exposed covariances of rows ``sel`` to [[a, off], [off, c]], rows li lifted."""
+        C = self._Cc if sel is None else np.empty((2, 2, len(a)))
+        C[0, 0], C[1, 1] = a, c
+        C[0, 1] = C[1, 0] = off
+        if len(li):
+            c00, c01, c11 = lifted
+            C[0, 0, li], C[1, 1, li] = c00, c11
+            C[0, 1, li] = C[1, 0, li] = c01
+        if sel is not None:
+            self._Cc[:, :, sel] = C
 
     def _start(self, i, z, R, heading, heading_var) -> Optional[str]:
         """(Re-)start row i's filter from a fix, as ``AgentCore._initialise``; the error or None.
@@ -243,48 +507,29 @@ class TeamBelief:
         self.x[i] = (z[0], z[1], wrap_angle(heading))
         self.P[i] = 0.5 * (P0 + P0.T)
         self.ready[i] = True
-        self._refresh(np.array([i]))
+        sel = np.array([i])
+        self._refresh(self._Pc[:, :, sel], sel)
         return None
 
     def _update_pos(self, idx, z, R):
         """EKF update of rows ``idx`` with position fixes, H = [I_2 0] (filterpy, Joseph form)."""
-        x, P = self.x[idx], self.P[idx]
-        Rs = _sym(R)
-        S = P[:, :2, :2] + Rs
-        s00, s01, s10, s11 = S[:, 0, 0], S[:, 0, 1], S[:, 1, 0], S[:, 1, 1]
-        det = s00 * s11 - s01 * s10
-        SI = np.empty_like(S)
-        SI[:, 0, 0], SI[:, 0, 1] = s11 / det, -s01 / det
-        SI[:, 1, 0], SI[:, 1, 1] = -s10 / det, s00 / det
-        K = _mm(P[:, :, :2], SI)                       # (k, 3, 2) = P H^T S^-1
-        y = z - x[:, :2]
-        x = x + (K[:, :, 0] * y[:, 0, None] + K[:, :, 1] * y[:, 1, None])
-        A = np.zeros_like(P)
-        A[:, 0, 0] = A[:, 1, 1] = A[:, 2, 2] = 1.0
-        A[:, :, :2] = A[:, :, :2] - K                  # I - K H
-        P = _mm(_mm(A, P), _t(A)) + _mm(_mm(K, Rs), _t(K))
-        x[:, 2] = wrap_angle(x[:, 2])
-        self.x[idx] = x
-        self.P[idx] = _sym(P)
-        self._refresh(idx)
+        if not len(idx):
+            return
+        X, P = self._blocks(idx)
+        Rc = np.ascontiguousarray(R.transpose(1, 2, 0))
+        Rs = 0.5 * (Rc + _t(Rc))
+        _update_pos_rows(X, P, np.ascontiguousarray(z.T), Rs, P[:2, :2] + Rs)
+        self._store(idx, X, P)
+        self._refresh(P, idx)
 
     def _update_heading(self, idx, theta, var):
         """EKF update of rows ``idx`` with heading fixes, H = [0 0 1], wrapped innovation."""
-        x, P = self.x[idx], self.P[idx]
-        SI = 1.0 / (P[:, 2, 2] + var)
-        K = P[:, :, 2] * SI[:, None]                   # (k, 3)
-        y = wrap_angle(theta - x[:, 2])
-        x = x + K * y[:, None]
-        A = np.zeros_like(P)
-        A[:, 0, 0] = A[:, 1, 1] = 1.0
-        A[:, :, 2] = -K
-        A[:, 2, 2] = 1.0 - K[:, 2]                     # I - K H
-        Kc = K[:, :, None]
-        P = _mm(_mm(A, P), _t(A)) + _mm(Kc * var[:, None, None], _t(Kc))
-        x[:, 2] = wrap_angle(x[:, 2])
-        self.x[idx] = x
-        self.P[idx] = _sym(P)
-        self._refresh(idx)
+        if not len(idx):
+            return
+        X, P = self._blocks(idx)
+        _update_heading_rows(X, P, theta, var)
+        self._store(idx, X, P)
+        self._refresh(P, idx)
 
     def _r_errors(self, R):
         """``_check_spd(R, 'R')`` of finite (k, 2, 2) fixes: the message or None per row."""
@@ -325,11 +570,23 @@ class TeamBelief:
             OK; INVALID (``error`` holds the per-robot ValueError's message: non-finite
             v, omega or dt, or dt <= 0) or NOT_READY, those rows unchanged.
         """
-        idx = self._rows(rows)
-        k = len(idx)
+        sel = None if rows is None else np.asarray(rows, np.intp).reshape(-1)
+        k = self.n if sel is None else len(sel)
         v = np.asarray(v, float).reshape(k)
         omega = np.asarray(omega, float).reshape(k)
         dt_given, dt = dt, float(dt)
+        ready = self.ready if sel is None else self.ready[sel]
+        # (count_nonzero: a cheaper all() of a bool array)
+        if (math.isfinite(dt) and dt > 0.0 and np.count_nonzero(ready) == k
+                and np.count_nonzero(np.isfinite(v)) == k
+                and np.count_nonzero(np.isfinite(omega)) == k):
+            # The common step: every robot moves, in place when all are stepped.
+            X, P = self._blocks(sel)
+            _predict_rows(X, P, v, omega, _C(dt), self._q0)
+            self._store(sel, X, P)
+            self._refresh(P, sel)
+            return np.zeros(k, np.int8)
+        idx = self._rows(rows)
         status = np.zeros(k, np.int8)
         finite = np.isfinite(v) & np.isfinite(omega) & math.isfinite(dt)
         msg = _STEP_INFINITE
@@ -342,28 +599,16 @@ class TeamBelief:
             else:
                 self.error[idx[r]] = _STEP_INFINITE
             status[r] = INVALID
-        ready = self.ready[idx]
         status[finite & ~ready] = NOT_READY
         self.error[idx[finite & ~ready]] = _NOT_READY
         go = np.flatnonzero(finite & ready)
         if not len(go):
             return status
-        sel, v, omega = idx[go], v[go], omega[go]
-        x, P = self.x[sel], self.P[sel]
-        th = np.ascontiguousarray(x[:, 2])
-        cos_th, sin_th = np.cos(th), np.sin(th)
-        F = np.zeros_like(P)
-        F[:, 0, 0] = F[:, 1, 1] = F[:, 2, 2] = 1.0
-        F[:, 0, 2] = -v * sin_th * dt
-        F[:, 1, 2] = v * cos_th * dt
-        xn = np.empty_like(x)
-        xn[:, 0] = x[:, 0] + v * cos_th * dt
-        xn[:, 1] = x[:, 1] + v * sin_th * dt
-        xn[:, 2] = wrap_angle(th + omega * dt)
-        P = _mm(_mm(F, P), _t(F)) + self.Q
-        self.x[sel] = xn
-        self.P[sel] = _sym(P)
-        self._refresh(sel)
+        sel = idx[go]
+        X, P = self._blocks(sel)
+        _predict_rows(X, P, v[go], omega[go], _C(dt), self._q0)
+        self._store(sel, X, P)
+        self._refresh(P, sel)
         return status
 
     def update(self, z, R, rows=None) -> np.ndarray:
@@ -411,7 +656,7 @@ class TeamBelief:
         fin = np.flatnonzero(zok & rok)
         with np.errstate(all='ignore'):
             err[fin] = self._r_errors(R[fin])
-        bad = np.array([e is not None for e in err], bool)
+        bad = np.not_equal(err, None).astype(bool)
         status[bad] = INVALID
         self.error[idx[bad]] = err[bad]
         return status, np.flatnonzero(~bad)
@@ -470,21 +715,16 @@ class TeamBelief:
         k = len(idx)
         z = np.asarray(z, float).reshape(k, 2)
         R = np.asarray(R, float).reshape(k, 2, 2)
-        x, P = self.x[idx], self.P[idx]
+        X, P = self._blocks(idx)
         with np.errstate(all='ignore'):
-            nx, ny = z[:, 0] - x[:, 0], z[:, 1] - x[:, 1]
-            a = P[:, 0, 0] + R[:, 0, 0]
-            b = 0.5 * ((P[:, 0, 1] + R[:, 0, 1]) + (P[:, 1, 0] + R[:, 1, 0]))
-            c = P[:, 1, 1] + R[:, 1, 1]
-            det = a * c - b * b
-            q = (c * nx * nx - 2.0 * b * nx * ny + a * ny * ny) / det
-        return np.where((a > 0.0) & (det > 0.0), q, np.inf)
+            q, pd, _ = _nis_rows(X, P, z.T, R.transpose(1, 2, 0))
+        return np.where(pd, q, np.inf)
 
     # -- the agent's fix -------------------------------------------------------------
 
     def _cov_in_gate(self, R):
         """``covariance_in_gate`` of each finite (k, 2, 2) fix, shape (k,) bool."""
-        lo_b, hi_b = self.c_min / self.cov_factor, self.cov_factor * self.c_max
+        lo_b, hi_b = self._gate_lo, self._gate_hi
         a, b, b2, d = R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1]
         with np.errstate(all='ignore'):
             half = 0.5 * a + 0.5 * d
@@ -496,6 +736,46 @@ class TeamBelief:
         for r in np.flatnonzero(near | ~np.isfinite(scale)):
             ok[r] = covariance_in_gate(R[r], self.c_min, self.c_max, self.cov_factor)
         return ok
+
+    def _all_pass(self, sel, X, P, z, R, heading, heading_var):
+        """``S = P[:2, :2] + R`` if all robots ``sel`` (None: all) pass, else None.
+
+        "Passes": it has a belief and its fix every gate, so that :meth:`fuse` is,
+        for its row, the position and heading updates (status OK).  A sufficient
+        test, for the whole batch at once, on the blocks X, P of the rows and the
+        component-major fixes z (2, k), R (2, 2, k): each row's part is the
+        per-robot decision (the same formulas) with no margin case, so no decision
+        is left to :func:`covariance_in_gate` in Python floats; the fix covariance
+        is symmetric and well conditioned (its Cholesky cannot fail:
+        ``_r_errors``) with eigenvalues below 1e300 (so that R is its own
+        symmetrisation, bit for bit); the heading fix is valid and the NIS within
+        the gate.  A non-finite entry fails a comparison.
+        """
+        k = len(heading)
+        if np.count_nonzero(self.ready if sel is None else self.ready[sel]) != k:
+            return None
+        f = self._fast
+        with np.errstate(all='ignore'):
+            # Covariance gate (_cov_in_gate) and symmetry / conditioning (_r_errors).
+            H = _HALF * R
+            half = H[0, 0] + H[1, 1]
+            rad = np.hypot(H[0, 0] - H[1, 1], H[0, 1] + H[1, 0])
+            lo, hi = half - rad, half + rad
+            # The margin _NEAR (|half| + rad) is _NEAR hi where the test can hold:
+            # half < 0 gives lo < 0 and lo - gate_lo <= min(0, lo) <= _NEAR hi.
+            tol = _NEAR0 * hi
+            good = ((lo - f['gate_lo'] > tol) & (f['gate_hi'] - hi > tol)
+                    & (R[0, 1] == R[1, 0]) & (lo > _COND * hi))
+            # Heading fix: var > 0, both finite (a product that overflows only
+            # sends the row to the general path).
+            good &= (heading_var > _ZERO) & np.isfinite(heading * heading_var)
+            # Arena gate.
+            good &= ((f['x_lo'] <= z[0]) & (z[0] <= f['x_hi'])
+                     & (f['y_lo'] <= z[1]) & (z[1] <= f['y_hi']))
+            # Innovation gate: S positive definite and the NIS within the quantile.
+            q, pd, S = _nis_rows(X, P, z, R)
+            good &= pd & (q <= f['nis_gate'])
+        return S if np.count_nonzero(good) == k else None
 
     def fuse(self, z, R, heading, heading_var, rows=None) -> np.ndarray:
         """Fuse this step's fixes of robots ``rows``: ``AgentCore.on_fix`` of each.
@@ -533,12 +813,48 @@ class TeamBelief:
             after a good position fix keeps the position update (two checks apart
             in ``on_fix``). :meth:`raise_for` raises the per-robot exception.
         """
-        idx = self._rows(rows)
-        k = len(idx)
+        sel = None if rows is None else np.asarray(rows, np.intp).reshape(-1)
+        k = self.n if sel is None else len(sel)
         z = np.asarray(z, float).reshape(k, 2)
         R = np.asarray(R, float).reshape(k, 2, 2)
         heading = np.asarray(heading, float).reshape(k)
         heading_var = np.asarray(heading_var, float).reshape(k)
+        X, P = self._blocks(sel)
+        zc = np.ascontiguousarray(z.T)
+        Rc = np.ascontiguousarray(R.transpose(1, 2, 0))
+        S = self._all_pass(sel, X, P, zc, Rc, heading, heading_var)
+        if S is not None:
+            # The common step: both updates of every row, in place when all are
+            # fused.  R is symmetric (_all_pass): its own sym(R) and last_R.  W holds
+            # the exposed covariance's entries after each update, for one refresh.
+            W = np.empty((3, 2, k))
+            _update_pos_rows(X, P, zc, Rc, S)
+            W[0, 0], W[1, 0] = P[0, 0], P[1, 1]
+            np.add(P[0, 1], P[1, 0], out=W[2, 0])
+            _update_heading_rows(X, P, heading, heading_var)
+            self._store(sel, X, P)
+            W[0, 1], W[1, 1] = P[0, 0], P[1, 1]
+            np.add(P[0, 1], P[1, 0], out=W[2, 1])
+            W[2] *= _HALF
+            self._refresh_steps(W[0], W[1], W[2], sel)
+            if sel is None:
+                self.rejection.fill(None)
+                self.error.fill(None)
+                self.last_z[...] = z
+                self.last_R[...] = R
+                self.streak.fill(0)
+            else:
+                self.rejection[sel] = None
+                self.error[sel] = None
+                self.last_z[sel] = z
+                self.last_R[sel] = R
+                self.streak[sel] = 0
+            return np.zeros(k, np.int8)
+        return self._fuse_rows(self._rows(rows), z, R, heading, heading_var)
+
+    def _fuse_rows(self, idx, z, R, heading, heading_var):
+        """:meth:`fuse` of any rows: the gates row by row, then each row's outcome."""
+        k = len(idx)
         status = np.zeros(k, np.int8)
         self.rejection[idx] = None
         self.error[idx] = None
@@ -548,10 +864,9 @@ class TeamBelief:
         fin = np.flatnonzero(finite)
         cov_bad = np.zeros(k, bool)
         cov_bad[fin] = ~self._cov_in_gate(R[fin])
-        xmin, xmax, ymin, ymax = self.arena
-        m = self.arena_margin
-        inside = ((xmin - m <= z[:, 0]) & (z[:, 0] <= xmax + m)
-                  & (ymin - m <= z[:, 1]) & (z[:, 1] <= ymax + m))
+        lo_a, hi_a = self._arena_lo, self._arena_hi
+        inside = ((lo_a[0] <= z[:, 0]) & (z[:, 0] <= hi_a[0])
+                  & (lo_a[1] <= z[:, 1]) & (z[:, 1] <= hi_a[1]))
         arena_bad = finite & ~cov_bad & ~inside
         gated = finite & ~cov_bad & ~arena_bad & ready
         innov = np.zeros(k, bool)
@@ -607,7 +922,7 @@ class TeamBelief:
             up = up[good]
             self._update_heading(idx[up], heading[up], heading_var[up])
             self.last_z[idx[up]] = z[up]
-            self.last_R[idx[up]] = _sym(R[up])
+            self.last_R[idx[up]] = 0.5 * (R[up] + R[up].transpose(0, 2, 1))
             self.streak[idx[up]] = 0
         return status
 
@@ -679,12 +994,12 @@ class TeamBelief:
     @property
     def heading(self) -> np.ndarray:
         """ndarray, shape (n,): heading estimates [rad] in (-pi, pi]."""
-        return self.x[:, 2].copy()
+        return self._xc[2].copy()
 
     @property
     def heading_var(self) -> np.ndarray:
         """ndarray, shape (n,): heading variances [rad^2]."""
-        return self.P[:, 2, 2].copy()
+        return self._Pc[2, 2].copy()
 
     @property
     def clamped(self) -> np.ndarray:
