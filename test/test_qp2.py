@@ -17,6 +17,7 @@ import osqp
 import pytest
 import scipy.sparse as sp
 
+from wasser_agent import qp2
 from wasser_agent.qp2 import drop_implied, solve_qp2
 
 V_MAX = 0.5
@@ -471,3 +472,98 @@ def test_kkt_check_can_fail():
     k = np.flatnonzero(good.active)[0]
     t = np.array((-A[k, 1], A[k, 0])) / np.hypot(*A[k])
     assert kkt_residual(A, b, u0, good.u + 1e-2 * t, good.lam) > 1e-4
+
+
+# ----------------------------------------------------------------------------- shortcuts
+
+def _with_polygon(rng):
+    """Rows of one robot (a few unit rows, some demanding a rate: b > 0) and the polygon."""
+    As, bs, _ = speed_rows()
+    m = int(rng.integers(1, 8))
+    A = unit(rng.uniform(0, 2 * np.pi, m))
+    if m > 1 and rng.random() < 0.4:        # squeezed: a nearly opposite pair
+        A[1] = -A[0] + rng.normal(scale=0.05, size=2)
+        A[1] /= np.hypot(*A[1])
+    b = rng.uniform(-0.3, 0.1, m) * rng.choice((0.1, 1.0))
+    if rng.random() < 0.5:                  # rates that the polygon cannot all give
+        b += rng.uniform(0.0, 0.8) * (rng.random(m) < 0.5)
+    u0 = rng.normal(scale=rng.choice((0.01, 0.3, 2.0)), size=2)
+    return np.vstack((A, As)), np.concatenate((b, bs)), u0
+
+
+def _split(A, b, u0, tol=1e-9):
+    """qp2's rows of a :func:`_with_polygon` problem, the polygon apart (k = -1 - i)."""
+    ux, uy, tu, rows, r, _, at_u0 = qp2._scalar_rows(A, b, u0, tol)
+    gen, spd = rows[:-N_SIDES], [(-1 - i,) + row[1:] for i, row in enumerate(rows[-N_SIDES:])]
+    return ux, uy, tu, rows, r, gen, r[:-N_SIDES], spd, r[-N_SIDES:], at_u0
+
+
+def test_search_skips_the_polygon_only_where_it_cannot_matter():
+    """_search with the polygon rows apart (skipped inside its inner disc) = the full search."""
+    rng = np.random.default_rng(21)
+    inner = 0
+    for _ in range(4000):
+        A, b, u0 = _with_polygon(rng)
+        ux, uy, _, rows, r, gen, r_gen, spd, r_spd, _ = _split(A, b, u0)
+        inner2 = qp2.inner_radius2(spd)
+        assert 0.0 < inner2 < (V_MAX * math.cos(math.pi / N_SIDES)) ** 2
+        inner += ux * ux + uy * uy <= inner2
+        for first in (False, True):
+            want = qp2._search(rows, r, ux, uy, 1e-9, first)
+            got = qp2._search(gen, r_gen, ux, uy, 1e-9, first, spd, r_spd, inner2)
+            assert (got is None) == (want is None)
+            if got is not None:
+                # The same point and multipliers; the polygon's rows are labelled -1 - i.
+                assert got[:2] == want[:2] and got[4] == want[4] and got[7] == want[7]
+                for k_got, k_want in ((got[2], want[2]), (got[5], want[5])):
+                    assert k_got == k_want if k_got >= 0 else k_want == len(gen) - 1 - k_got
+    assert inner > 1000
+
+
+def test_bisection_shortcuts_decide_as_a_solve_per_step():
+    """qp2._bisect_rows with the polygon apart, warm candidates and certificates = the
+    bisection that solves the QP at every rate (solve_qp2(...).feasible)."""
+    rng = np.random.default_rng(22)
+    radius = V_MAX * (1.0 + 1e-5)
+    proofs, found = 0, qp2._certificate
+
+    def counting(*args):
+        nonlocal proofs
+        out = found(*args)
+        proofs += out is not None
+        return out
+
+    qp2._certificate = counting
+    try:
+        for _ in range(1500):
+            A, b, u0 = _with_polygon(rng)
+            scaled = b > 0.0
+            if not scaled.any():
+                continue
+            ux, uy, tu, rows, r, gen, r_gen, spd, r_spd, _ = _split(A, b, u0)
+            fixed, r_fixed, var = [], [], []
+            at_fixed = all(rk >= -(row[4] + tu) for row, rk in zip(spd, r_spd))
+            for row, rk, sk in zip(gen, r_gen, scaled[:-N_SIDES]):
+                if sk:
+                    var.append((row[1], row[2], b[row[0]], row[5]))
+                else:
+                    fixed.append((len(fixed),) + row[1:])
+                    r_fixed.append(rk)
+                    at_fixed = at_fixed and rk >= -(row[4] + tu)
+            got = qp2._bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, 1e-9, 12,
+                                   spd, r_spd, qp2.inner_radius2(spd), radius)
+            with np.errstate(invalid='ignore'):
+                if not solve_qp2(A, np.where(scaled, 0.0, b), u0).feasible:
+                    assert got is None
+                    continue
+                lo, hi = 0.0, 1.0
+                for _ in range(12):
+                    mid = 0.5 * (lo + hi)
+                    if solve_qp2(A, np.where(scaled, mid * b, b), u0).feasible:
+                        lo = mid
+                    else:
+                        hi = mid
+            assert got == lo
+    finally:
+        qp2._certificate = found
+    assert proofs > 200

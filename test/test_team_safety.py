@@ -251,3 +251,50 @@ def test_fast_recovery_bisection_equals_a_solve_per_step():
         assert (got[1] is None) == (want[1] is None)
         assert got[1] is None or np.array_equal(got[1], want[1])
     assert fast > 2500
+
+
+def test_edge_bounds_drop_only_edges_that_cannot_matter():
+    """Above _PRUNE_EDGES edges the filter first bounds which edges can bind or give a
+    robot's smallest barrier: the same outcome and rows as evaluating every edge, and as
+    each robot alone (with too few edges to bound)."""
+    rng = np.random.default_rng(16)
+    pruned = 0
+    for k in range(6):
+        n = 60
+        team = random_team(rng, n, max_degree=40, bad=0.02 * (k % 2))
+        q_i, C_i, u_nom, owner, q_j, C_j, keep = team
+        assert len(owner) > team_safety._PRUNE_EDGES
+        filt = TeamSafetyFilter(40, len(OBSTACLES), PARAMS)
+        obstacles = OBSTACLES if k % 3 else None
+        bound = filt._edges_that_matter
+
+        def counting(q, C, owner_, *rest):
+            nonlocal pruned
+            e = bound(q, C, owner_, *rest)
+            pruned += len(owner_) - len(e)
+            return e
+
+        filt._edges_that_matter = counting
+        got = filt.solve(q_i, C_i, u_nom, owner, q_j, C_j, keep, obstacles)
+        del filt._edges_that_matter
+        got_rows = [filt.rows(i) for i in range(n)]
+        before = team_safety._PRUNE_EDGES
+        team_safety._PRUNE_EDGES = 10 ** 9
+        try:
+            want = filt.solve(q_i, C_i, u_nom, owner, q_j, C_j, keep, obstacles)
+        finally:
+            team_safety._PRUNE_EDGES = before
+        for name in ('u', 'status', 'fallback', 'active', 'min_barrier', 'n_dropped',
+                     'recovery_rate'):
+            assert _same(getattr(got, name), getattr(want, name)), name
+        for i in range(n):
+            for x, y in zip(got_rows[i], filt.rows(i)):
+                assert np.array_equal(x, y)
+        one = LocalSafetyFilter(40, len(OBSTACLES), PARAMS)
+        for i in rng.choice(n, 10, replace=False):
+            m_j, S_j, k_j = _edges_of(team, i)
+            alone = one.solve(q_i[i], C_i[i], u_nom[i], m_j, S_j, k_j, obstacles)
+            assert np.array_equal(alone.u, got.u[i]) and alone.status == got.status[i]
+            assert _same(alone.min_barrier, got.min_barrier[i])
+    # The far edges (their bounds are loose here: covariances up to 1e-2 m^2) are dropped.
+    assert pruned > 500

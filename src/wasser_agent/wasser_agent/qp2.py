@@ -208,23 +208,31 @@ def _candidates(a, c, slack, u0, r, todo, tol):
     >= -tol`` (module docstring).  Costs: ``e_v^2`` and ``e_v^2 + tau^2``.
     """
     m = c.shape[1]
+    # Gathers by flat index and take: numpy's fancy indexing of rows is slow.
     q, v = np.nonzero((r < 0.0) & todo[:, None])
-    e = -r[q, v]
-    av0, av1 = a[q, v, 0], a[q, v, 1]
-    p = u0[q] + e[:, None] * a[q, v]
-    aq, cq, sq = a[q], c[q], slack[q]
+    qv = q * m + v
+    e = -r.take(qv)
+    av = a.reshape(-1, 2).take(qv, axis=0)
+    av0, av1 = av[:, 0], av[:, 1]
+    p = u0.take(q, axis=0) + e[:, None] * av
+    aq, cq, sq = a.take(q, axis=0), c.take(q, axis=0), slack.take(q, axis=0)
     res_p = _residual(aq, cq, p)
     s = av0[:, None] * aq[..., 1] - av1[:, None] * aq[..., 0]
     i, j = np.nonzero((res_p < 0.0) & (np.abs(s) > _PARALLEL))
-    s_ij = s[i, j]
-    tau = -res_p[i, j] / s_ij
+    ij = i * m + j
+    s_ij = s.take(ij)
+    tau = -res_p.take(ij) / s_ij
     lam_j = tau / s_ij
-    lam_v = e[i] - (av0[i] * aq[i, j, 0] + av1[i] * aq[i, j, 1]) * lam_j
+    aj = aq.reshape(-1, 2).take(ij, axis=0)
+    lam_v = e[i] - (av0[i] * aj[:, 0] + av1[i] * aj[:, 1]) * lam_j
     keep = lam_v >= -tol
-    i, j, tau, lam_j, lam_v = i[keep], j[keep], tau[keep], lam_j[keep], lam_v[keep]
-    x = np.stack((p[i, 0] + tau * -av1[i], p[i, 1] + tau * av0[i]), -1)
-    res_x = _residual(aq[i], cq[i], x)
-    good = np.concatenate((_holds(res_p, sq, p, tol), _holds(res_x, sq[i], x, tol)))
+    if not keep.all():
+        i, j, tau, lam_j, lam_v = i[keep], j[keep], tau[keep], lam_j[keep], lam_v[keep]
+    x = np.empty((len(i), 2))
+    x[:, 0], x[:, 1] = p[i, 0] + tau * -av1[i], p[i, 1] + tau * av0[i]
+    res_x = _residual(aq.take(i, axis=0), cq.take(i, axis=0), x)
+    good = np.concatenate((_holds(res_p, sq, p, tol),
+                           _holds(res_x, sq.take(i, axis=0), x, tol)))
     return _Candidates(
         prob=np.concatenate((q, q[i])),
         key=np.concatenate((v * (m + 1), v[i] * (m + 1) + 1 + j)),
@@ -555,7 +563,9 @@ def _certificate(every, r_all, ux, uy, tol, radius):
     row alone, each pair ``(v, j)`` of a violated row and a partner, and that
     pair with the row most violated at its intersection.  None if none does.
     """
-    rel = [(row[1], row[2], _relaxed(row, tol, radius)) for row in every]
+    slack_r = tol * radius
+    rel = [(a0, a1, c - (sk + slack_r) - 1e-14 * (1.0 + radius + abs(c)))
+           for _, a0, a1, c, sk, _ in every]       # _relaxed of each row
     for k, (a0, a1, c) in enumerate(rel):
         if c - math.hypot(a0, a1) * radius > 1e-12 * (1.0 + radius) * (1.0 + abs(c)):
             return (k,), (1.0,)       # _excluded of the row alone
@@ -634,7 +644,8 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
         if cert:
             wnorm, f, scale, items = cert
             for i, lk in items:
-                c = _relaxed(var_rows[i], tol, radius)
+                _, _, _, ck, sk, _ = var_rows[i]
+                c = ck - (sk + tol * radius) - 1e-14 * (1.0 + radius + abs(ck))   # _relaxed
                 f += lk * c
                 scale += lk * (1.0 + abs(c))
             if f - wnorm * radius > 1e-12 * (1.0 + radius) * scale:

@@ -213,9 +213,26 @@ def _starts(count):
     return start
 
 
+#: ndarray.all / any without their Python-level wrappers (~0.3 us a call).
+_all, _any = np.logical_and.reduce, np.logical_or.reduce
+
+
+def _full(shape, value, dtype=float):
+    """np.full without its Python-level overhead."""
+    out = np.empty(shape, dtype)
+    out.fill(value)
+    return out
+
+
+def _finite(x):
+    """Whether every entry of ``x`` is finite, by one sum (finite only if they all are;
+    a false alarm, on overflow, only costs the entry-wise test)."""
+    return math.isfinite(np.add.reduce(x, None))
+
+
 def _take(x, idx):
-    """``x[idx]`` along the first axis (np.take: much faster than fancy indexing on rows)."""
-    return np.take(x, idx, axis=0)
+    """``x[idx]`` along the first axis (``take``: much faster than fancy indexing on rows)."""
+    return x.take(idx, axis=0)
 
 
 def _dot(A, x):
@@ -252,6 +269,7 @@ class TeamSafetyFilter:
         self.kappa = kappa_eps(p.eps)
         normals, vbound = speed_polygon(p.v_max, p.n_speed_sides)
         self._normals = normals
+        self._nx, self._ny = normals[:, 0].copy(), normals[:, 1].copy()
         self._vbound = vbound
         self._spd_A = -normals
         self._spd_b = np.full(p.n_speed_sides, -vbound)
@@ -316,7 +334,7 @@ class TeamSafetyFilter:
         n = q_i.shape[0]
         n_dropped = np.zeros(n, np.intp)
         if len(owner) and not valid.all():
-            ev = np.flatnonzero(valid[owner])
+            ev = valid[owner].nonzero()[0]
             owner, q_j, C_j = owner[ev], _take(q_j, ev), _take(C_j, ev)
             keep = None if keep is None else keep[ev]
         n_e = len(owner)
@@ -324,7 +342,7 @@ class TeamSafetyFilter:
                 and bool(keep.any()))
         col = n_e > 0 and p.enable_collision
         # The robots' own rows first (their barriers bound what an edge can change).
-        min_barrier = np.full(n, math.inf)
+        min_barrier = _full(n, math.inf)
         n_obs = obstacles.shape[0] if p.enable_obstacles else 0
         if n_obs:
             dist_o, a_o = _unit(q_i[:, None, :] - obstacles[None, :, :2])
@@ -378,7 +396,7 @@ class TeamSafetyFilter:
                     keep, h_con = keep[sel], h_con[sel]
                 count = np.minimum(count, self.max_neighbors)
             if len(owner) and (col or conn):
-                h_e = h_col if col else np.full(len(owner), math.inf)
+                h_e = h_col if col else _full(len(owner), math.inf)
                 if col:
                     # -gamma h / 2: shared pairs
                     blocks.append((owner, a[:, 0], a[:, 1], h_col * (-0.5 * p.gamma), 0))
@@ -397,21 +415,21 @@ class TeamSafetyFilter:
         # merged robot by robot (stable: each robot's rows in block order).
         if len(blocks) == 1:
             robot_c, ax_c, ay_c, b_c, kind_k = blocks[0]
-            kind_c = np.full(len(b_c), kind_k, np.intp)
+            kind_c = _full(len(b_c), kind_k, np.intp)
         elif blocks:
-            robot_c, ax_c, ay_c, b_c = (np.concatenate([blk[f] for blk in blocks])
-                                        for f in range(4))
-            kind_c = np.repeat(np.array([blk[4] for blk in blocks], np.intp),
-                               [len(blk[3]) for blk in blocks])
+            robots, axs, ays, bs, kinds = zip(*blocks)
+            robot_c, ax_c, ay_c, b_c = (np.concatenate(robots), np.concatenate(axs),
+                                        np.concatenate(ays), np.concatenate(bs))
+            kind_c = np.repeat(np.array(kinds, np.intp), [len(x) for x in bs])
         else:
             robot_c = kind_c = np.zeros(0, np.intp)
             ax_c = ay_c = b_c = np.zeros(0)
         binding = b_c > self._implied
         if not valid.all():
             binding &= valid[robot_c]
-        idx = np.flatnonzero(binding)
+        idx = binding.nonzero()[0]
         if len(blocks) > 1:
-            idx = idx[np.argsort(robot_c[idx], kind='stable')]
+            idx = idx[robot_c[idx].argsort(kind='stable')]
         robot, ax, ay, bf, kf = (x[idx] for x in (robot_c, ax_c, ay_c, b_c, kind_c))
         count = np.bincount(robot, minlength=n)
         start = _starts(count)
@@ -419,8 +437,8 @@ class TeamSafetyFilter:
         pos = np.arange(len(robot)) - start[robot]
         n_spd = len(self._spd_b) if p.enable_speed else 0
         A = np.zeros((n, width + n_spd, 2))
-        b = np.full((n, width + n_spd), -math.inf)
-        kind = np.full((n, width + n_spd), -1, np.intp)
+        b = _full((n, width + n_spd), -math.inf)
+        kind = _full((n, width + n_spd), -1, np.intp)
         A[robot, pos, 0] = ax
         A[robot, pos, 1] = ay
         b[robot, pos] = bf
@@ -468,11 +486,11 @@ class TeamSafetyFilter:
             h_hi = s * (1.0 + 1e-12) + (1e-12 * (1.0 + p.d_th) - p.d_th)
             # Upper bound of each robot's smallest barrier: its own, or an edge's.
             bound = h_own.copy()
-            has = np.flatnonzero(count)
+            has = count.nonzero()[0]
             bound[has] = np.minimum(bound[has],
-                                    np.minimum.reduceat(h_hi, (np.cumsum(count) - count)[has]))
+                                    np.minimum.reduceat(h_hi, (count.cumsum() - count)[has]))
             need |= h_lo <= np.maximum(bound, self._binding_h)[owner]
-        return np.flatnonzero(need)
+        return need.nonzero()[0]
 
     # -- solve -----------------------------------------------------------------------
 
@@ -522,11 +540,16 @@ class TeamSafetyFilter:
         obstacles = _obstacle_rows(obstacles, self.n_obstacles)
 
         # Non-finite input of a robot (its own, its edges' or the obstacles'): u = 0.
-        valid = np.isfinite(np.concatenate((q_i, C_i.reshape(n, 4), u_nom), axis=1)).all(1)
-        if n_e:
-            bad_e = ~np.isfinite(np.concatenate((q_j, C_j.reshape(n_e, 4)), axis=1)).all(1)
-            if bad_e.any():
-                valid &= np.bincount(owner[bad_e], minlength=n) == 0
+        # (whole-array tests first: the per-robot ones only when some entry is not finite)
+        if _finite(q_i) and _finite(C_i) and _finite(u_nom):
+            valid = _full(n, True, bool)
+        else:
+            valid = _all(np.isfinite(np.concatenate((q_i, C_i.reshape(n, 4), u_nom), axis=1)),
+                         axis=1)
+        if n_e and not (_finite(q_j) and _finite(C_j)):
+            bad_e = ~_all(np.isfinite(np.concatenate((q_j, C_j.reshape(n_e, 4)), axis=1)),
+                          axis=1)
+            valid &= np.bincount(owner[bad_e], minlength=n) == 0
         if not np.isfinite(obstacles).all():
             valid[:] = False
 
@@ -535,13 +558,14 @@ class TeamSafetyFilter:
             A, b, kind, min_barrier, n_dropped, flat = self._rows(q_i, C_i, owner, q_j, C_j,
                                                                   keep, obstacles, valid)
             code = np.zeros(n, np.intp)            # index into _STATUS: 'skipped'
-            rate = np.ones(n)
+            rate = _full(n, 1.0)
             solve_time = np.zeros(n)
             u = u_nom.copy()
-            todo = np.flatnonzero(valid & ~self._nominal_holds(u_nom, flat))
+            holds, u_rows = self._nominal_holds(u_nom, flat)
+            todo = (valid & ~holds).nonzero()[0]
             if todo.size:
                 t0 = time.perf_counter()
-                u_t, c_t = self._filter(A, b, kind, u_nom, todo, flat, rate)
+                u_t, c_t = self._filter(A, b, kind, u_nom, todo, flat + u_rows, rate)
                 u[todo] = self._into_polygon(u_t)
                 code[todo] = c_t
                 solve_time[todo] = (time.perf_counter() - t0) * 1e6 / todo.size
@@ -555,15 +579,19 @@ class TeamSafetyFilter:
                                 min_barrier, solve_time, n_dropped, rate)
 
     def _nominal_holds(self, u_nom, flat):
-        """Robots whose nominal satisfies every row exactly (``A u_nom >= b``), shape (n,)."""
+        """Robots whose nominal satisfies every row exactly (``A u_nom >= b``), shape (n,).
+
+        Also returns the nominal of each flat row's robot, ``(u_x, u_y)``.
+        """
         robot, _, _, ax, ay, bf = flat
         ux, uy = u_nom[:, 0], u_nom[:, 1]
-        holds = np.ones(len(u_nom), bool)
-        holds[robot[~(ax * ux[robot] + ay * uy[robot] >= bf)]] = False
+        uxr, uyr = ux[robot], uy[robot]
+        holds = _full(len(u_nom), True, bool)
+        holds[robot[~(ax * uxr + ay * uyr >= bf)]] = False
         if self.params.enable_speed:
-            holds &= (self._spd_A[:, 0] * ux[:, None] + self._spd_A[:, 1] * uy[:, None]
-                      >= self._spd_b).all(axis=1)
-        return holds
+            holds &= _all(self._spd_A[:, 0] * ux[:, None] + self._spd_A[:, 1] * uy[:, None]
+                          >= self._spd_b, axis=1)
+        return holds, (uxr, uyr)
 
     def _filter(self, A, b, kind, u_nom, todo, flat, rate):
         """The exact QPs of the robots ``todo`` and the recovery of the infeasible ones.
@@ -583,7 +611,7 @@ class TeamSafetyFilter:
         else:
             u_t, feasible = self._qp_batch(prep, todo, u0, A.shape[1])
         c_t = np.where(feasible, _SOLVED, _RECOVERY)
-        inf = np.flatnonzero(~feasible)
+        inf = (~feasible).nonzero()[0]
         if inf.size:
             # Infeasible: a row demands a positive rate.  Only where a barrier is
             # negative by more than the buffer is the unbuffered barrier violated.
@@ -605,21 +633,21 @@ class TeamSafetyFilter:
         at the nominal, the speed polygon's (constant) residuals, and whether
         the nominal satisfies each robot's rows within the solver's tolerance.
         """
-        robot, start, pos, ax, ay, bf = flat
+        robot, start, pos, ax, ay, bf, uxr, uyr = flat
         a0, a1, c, slack, norm = qp2.unit_rows(ax, ay, bf, _QP_TOL)
-        if not ((norm >= qp2._ZERO_ROW).all() and np.isfinite(c + norm).all()):
+        if not (_all(norm >= qp2._ZERO_ROW) and _all(np.isfinite(c + norm))):
             return None
         ux, uy = u_nom[:, 0], u_nom[:, 1]
-        r = a0 * ux[robot] + a1 * uy[robot] - c
+        r = a0 * uxr + a1 * uyr - c
         tu = _QP_TOL * np.sqrt(ux * ux + uy * uy)
-        at_u0 = np.ones(len(u_nom), bool)
+        at_u0 = _full(len(u_nom), True, bool)
         at_u0[robot[~(r >= -(slack + tu[robot]))]] = False
         at_u0 = at_u0[todo]
         r_spd = at_spd = None
         if self.params.enable_speed:
             ut = _take(u_nom, todo)
             r_spd = self._sa0 * ut[:, 0, None] + self._sa1 * ut[:, 1, None] - self._sc
-            at_spd = (r_spd >= -(self._sslack + tu[todo, None])).all(axis=1)
+            at_spd = _all(r_spd >= -(self._sslack + tu[todo, None]), axis=1)
             at_u0 &= at_spd
         return dict(robot=robot, start=start, pos=pos, a0=a0, a1=a1, c=c, slack=slack,
                     norm=norm, b=bf, r=r, r_spd=r_spd, at_spd=at_spd, tu=tu, at_u0=at_u0)
@@ -663,7 +691,7 @@ class TeamSafetyFilter:
         n_spd = len(self._sc) if self.params.enable_speed else 0
         n = len(prep['start']) - 1
         a = np.zeros((n, width, 2))
-        cc = np.full((n, width), -math.inf)
+        cc = _full((n, width), -math.inf)
         a[robot, pos, 0] = prep['a0']
         a[robot, pos, 1] = prep['a1']
         cc[robot, pos] = prep['c']
@@ -812,10 +840,10 @@ class TeamSafetyFilter:
         """Remove the solver's ~1e-12 overshoot of the speed polygon (|u| <= v_max exactly)."""
         if not self.params.enable_speed:
             return u
-        s = (self._normals[:, 0] * u[:, 0, None]
-             + self._normals[:, 1] * u[:, 1, None]).max(axis=1) / self._vbound
+        s = np.maximum.reduce(self._nx * u[:, 0, None] + self._ny * u[:, 1, None],
+                              axis=1) / self._vbound
         over = s > 1.0
-        if not over.any():
+        if not _any(over):
             return u
         out = u.copy()
         out[over] = u[over] / s[over, None]
@@ -824,7 +852,7 @@ class TeamSafetyFilter:
     def _count_active(self, u) -> np.ndarray:
         """Active rows of each kind at ``u`` (n, 5) under the applied rows."""
         act = np.abs(_dot(self._A, u) - self._b) <= self.params.feas_tol
-        r, c = np.nonzero(act)              # padding rows (b = -inf) are never active
+        r, c = act.nonzero()                # padding rows (b = -inf) are never active
         return np.bincount(r * len(ROW_KINDS) + self._kind[r, c],
                            minlength=len(ROW_KINDS) * len(u)).reshape(len(u), len(ROW_KINDS))
 
@@ -860,7 +888,13 @@ class TeamSafetyFilter:
             The interval [m/s]; ``lo > hi`` (``inf, -inf``) where no ``v``
             satisfies every row.
         """
-        A, b = (self._A, self._b) if rows is None else (self._A[rows], self._b[rows])
+        if rows is None:
+            A, b = self._A, self._b
+        else:
+            rows = np.asarray(rows)
+            if rows.dtype == bool:
+                rows = np.flatnonzero(rows)
+            A, b = _take(self._A, rows), _take(self._b, rows)
         d = np.asarray(direction, dtype=float).reshape(-1, 2)
         c = _dot(A, d)
         if offset is not None:
@@ -872,7 +906,8 @@ class TeamSafetyFilter:
         hi = np.where(neg, ratio, math.inf).min(axis=1, initial=math.inf)
         # A row along which v does not move must already hold (padding: b = -inf).
         blocked = (np.where(pos | neg, -math.inf, b) > self.params.feas_tol).any(axis=1)
-        lo[blocked], hi[blocked] = math.inf, -math.inf
+        if blocked.any():
+            lo[blocked], hi[blocked] = math.inf, -math.inf
         return lo, hi
 
 
@@ -917,7 +952,6 @@ def team_to_unicycle(mapping: str, u, heading, *, lookahead: float, k_omega: flo
     u = np.asarray(u, dtype=float).reshape(-1, 2)
     heading = np.asarray(heading, dtype=float).reshape(-1)
     clip = clip and filt is not None
-    c, s = np.cos(heading), np.sin(heading)
     if mapping == 'lookahead':
         v, omega, realized = lookahead_to_unicycle_array(u, heading, lookahead, v_max,
                                                          omega_max)
@@ -927,14 +961,17 @@ def team_to_unicycle(mapping: str, u, heading, *, lookahead: float, k_omega: flo
             with np.errstate(invalid='ignore'):
                 close = np.abs(realized - u) <= 1e-12
             close |= realized == u
-            turned = ~close.all(axis=1)
-            if turned.any():
+            turned = ~_all(close, axis=1)
+            if _any(turned):
                 # The turn rate clipped: keep turning, and pick the forward speed
                 # that keeps the point's velocity v e + l omega e_perp within the rows.
-                idx = np.flatnonzero(turned)
+                idx = turned.nonzero()[0]
+                c, s = np.cos(heading), np.sin(heading)
                 lw = lookahead * omega[idx]
-                e = np.stack((c[idx], s[idx]), axis=1)
-                turn = np.stack((lw * -s[idx], lw * c[idx]), axis=1)
+                e = np.empty((len(idx), 2))         # (np.stack costs ~4 us)
+                e[:, 0], e[:, 1] = c[idx], s[idx]
+                turn = np.empty((len(idx), 2))
+                turn[:, 0], turn[:, 1] = lw * -e[:, 1], lw * e[:, 0]
                 lo, hi = filt.speed_interval(e, turn, rows=idx)
                 v[idx] = np.where(lo <= hi, np.minimum(np.maximum(v[idx], lo), hi), 0.0)
         return v, omega
@@ -943,6 +980,6 @@ def team_to_unicycle(mapping: str, u, heading, *, lookahead: float, k_omega: flo
     v, omega = to_unicycle(u, heading, k_omega, v_max, omega_max)
     v, omega = np.array(v, float).reshape(-1), np.array(omega, float).reshape(-1)
     if clip:
-        lo, hi = filt.speed_interval(np.stack((c, s), axis=1))
+        lo, hi = filt.speed_interval(np.stack((np.cos(heading), np.sin(heading)), axis=1))
         v = np.where(lo <= hi, np.minimum(np.maximum(v, lo), hi), 0.0)
     return v, omega
