@@ -265,13 +265,14 @@ def _solve_batch(A, b, u0, tol):
     return _solve_unit(a, c, u0, tol, bad, norm)
 
 
-def _solve_unit(a, c, u0, tol, bad=None, norm=None):
+def _solve_unit(a, c, u0, tol, bad=None, norm=None, multipliers=True):
     """:func:`_solve_batch` of rows already scaled as :func:`_unit_rows` scales them.
 
     ``a`` (n, m, 2) unit normals and ``c`` (n, m) offsets, ignored rows ``a = 0,
     c = -inf``; ``bad`` (n,) marks problems with a row no input satisfies
     (default none) and ``norm`` (n, m) the caller's row norms, which scale the
-    multipliers (default 1).  Returns ``u, feasible, active, lam``.
+    multipliers (default 1).  Returns ``u, feasible, active, lam``; ``active``
+    and ``lam`` are None unless ``multipliers``.
     """
     n, m = c.shape
     slack = tol * (1.0 + np.abs(c))
@@ -280,21 +281,23 @@ def _solve_unit(a, c, u0, tol, bad=None, norm=None):
     if bad is not None:
         at_u0 &= ~bad
     u = u0.copy()
-    active = np.zeros((n, m), bool)
-    lam = np.zeros((n, m))
+    active = np.zeros((n, m), bool) if multipliers else None
+    lam = np.zeros((n, m)) if multipliers else None
     todo = ~at_u0 if bad is None else ~at_u0 & ~bad
     if not todo.any():
         return u, at_u0, active, lam
     with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
         cand = _candidates(a, c, slack, u0, r, todo, tol)
     prob, k = _best(cand)
-    v, j = cand.v[k], cand.j[k]
     u[prob] = cand.u[k]
+    feasible = at_u0.copy()
+    feasible[prob] = True
+    if not multipliers:
+        return u, feasible, None, None
+    v, j = cand.v[k], cand.j[k]
     lam[prob, v] = cand.lam_v[k]
     lam[prob, j] += cand.lam_j[k]
     active[prob, v] = active[prob, j] = True
-    feasible = at_u0.copy()
-    feasible[prob] = True
     lam = np.maximum(lam, 0.0)
     return u, feasible, active, lam if norm is None else lam / norm
 

@@ -18,7 +18,11 @@ Batch invariance.  A robot's rows are built with elementwise operations only
 ones: min, max, any, counts), and padded into an ``(n, W, 2)`` block whose
 padding rows (``A = 0``, ``b = -inf``) the solver ignores.  A robot's result
 is therefore bit-identical whether it is solved alone or with others, and
-whatever the padding width ``W``.
+whatever the padding width ``W``.  Where work is skipped (edges that cannot
+matter, the speed polygon inside its inner disc, recovery tests decided by a
+warm candidate or an infeasibility certificate), the bounds hold for the
+computed values, so the skipped work could not have changed a result; bounds
+taken over the batch (its largest covariance) change only how much is skipped.
 
 Pure numpy, no ROS.
 """
@@ -209,7 +213,7 @@ def _bisect_each(A, b, violated, u0):
 def _starts(count):
     """Offsets (n + 1,) of consecutive segments of ``count`` items each."""
     start = np.zeros(len(count) + 1, np.intp)
-    np.cumsum(count, out=start[1:])
+    count.cumsum(out=start[1:])
     return start
 
 
@@ -225,8 +229,11 @@ def _full(shape, value, dtype=float):
 
 
 def _finite(x):
-    """Whether every entry of ``x`` is finite, by one sum (finite only if they all are;
-    a false alarm, on overflow, only costs the entry-wise test)."""
+    """Whether every entry of ``x`` is finite, by one sum.
+
+    The sum is finite only if every entry is; a false alarm (on overflow) only
+    costs the caller the entry-wise test.
+    """
     return math.isfinite(np.add.reduce(x, None))
 
 
@@ -320,10 +327,12 @@ class TeamSafetyFilter:
         Per robot, in order: collision (after the ``max_neighbors`` budget),
         connectivity, obstacle and boundary rows, without those that cannot
         bind in the speed disc, then the speed polygon.  Invalid robots get no
-        row.  Each kind's binding rows are kept in one flat list sorted by
-        robot; a stable sort by robot merges the lists into each robot's row
-        order (collision, connectivity, obstacles, walls: the order of the
-        kinds' blocks), and the rows are then padded per robot.
+        row.  Each kind's candidate rows (robot ascending) go into one flat
+        list; a stable sort by robot of the binding ones gives each robot's
+        rows in block order (collision, connectivity, obstacles, walls), which
+        are then padded per robot.  Above ``_PRUNE_EDGES`` edges (and no robot
+        over its budget), the edges that provably can neither bind nor give a
+        robot's smallest barrier are dropped first (:meth:`_edges_that_matter`).
 
         Returns A (n, W, 2), b (n, W), kind (n, W), min_barrier (n,), n_dropped
         (n,) and the flat rows ``(robot, start, pos, ax, ay, b)``: robot
@@ -333,7 +342,8 @@ class TeamSafetyFilter:
         p = self.params
         n = q_i.shape[0]
         n_dropped = np.zeros(n, np.intp)
-        if len(owner) and not valid.all():
+        all_valid = bool(_all(valid, None))
+        if len(owner) and not all_valid:
             ev = valid[owner].nonzero()[0]
             owner, q_j, C_j = owner[ev], _take(q_j, ev), _take(C_j, ev)
             keep = None if keep is None else keep[ev]
@@ -351,7 +361,7 @@ class TeamSafetyFilter:
                             + (self.kappa * sig)[:, None])
             min_barrier = np.minimum(min_barrier, h_o.min(axis=1))
         if p.enable_boundary:
-            h_w = self._bnd_sign * q_i[:, self._bnd_idx] - self._bnd_lo
+            h_w = self._bnd_sign * q_i.take(self._bnd_idx, axis=1) - self._bnd_lo
             min_barrier = np.minimum(min_barrier, h_w.min(axis=1))
         # Candidate rows of each kind, robot ascending: (robot, ax, ay, b, kind).
         blocks = []
@@ -402,7 +412,8 @@ class TeamSafetyFilter:
                     blocks.append((owner, a[:, 0], a[:, 1], h_col * (-0.5 * p.gamma), 0))
                 if conn:
                     h_e = np.where(keep, np.minimum(h_e, h_con), h_e)
-                    blocks.append((owner, -a[:, 0], -a[:, 1],
+                    out = -a                # connectivity rows point the other way
+                    blocks.append((owner, out[:, 0], out[:, 1],
                                    np.where(keep, h_con * (-0.5 * p.gamma), -math.inf), 1))
                 np.minimum.at(min_barrier, owner, h_e)
         per_robot = self._per_robot(n, n_obs)
@@ -425,7 +436,7 @@ class TeamSafetyFilter:
             robot_c = kind_c = np.zeros(0, np.intp)
             ax_c = ay_c = b_c = np.zeros(0)
         binding = b_c > self._implied
-        if not valid.all():
+        if not all_valid:
             binding &= valid[robot_c]
         idx = binding.nonzero()[0]
         if len(blocks) > 1:
@@ -433,7 +444,7 @@ class TeamSafetyFilter:
         robot, ax, ay, bf, kf = (x[idx] for x in (robot_c, ax_c, ay_c, b_c, kind_c))
         count = np.bincount(robot, minlength=n)
         start = _starts(count)
-        width = int(count.max()) if n else 0
+        width = int(np.maximum.reduce(count)) if n else 0
         pos = np.arange(len(robot)) - start[robot]
         n_spd = len(self._spd_b) if p.enable_speed else 0
         A = np.zeros((n, width + n_spd, 2))
@@ -446,7 +457,7 @@ class TeamSafetyFilter:
         if n_spd:
             # The speed polygon closes every valid robot's rows (after its padding:
             # the solver's tie-breaks only depend on the order of the real rows).
-            rows = slice(None) if valid.all() else valid
+            rows = slice(None) if all_valid else valid
             A[rows, width:] = self._spd_A
             b[rows, width:] = self._spd_b
             kind[rows, width:] = 4
@@ -475,21 +486,25 @@ class TeamSafetyFilter:
         barrier, ``h_own`` (n,) the robots' own (obstacle, wall) smallest barrier.
         """
         p = self.params
-        d = _take(q_i, owner) - q_j
-        s = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
         need = np.zeros(len(owner), bool) if keep is None else keep.copy()
         if col:
-            m = float(np.abs(C_i).max() + np.abs(C_j).max())
+            d = _take(q_i, owner) - q_j
+            s = np.sqrt(np.add.reduce(d * d, axis=1))
+            m = (max(np.maximum.reduce(C_i, None), -np.minimum.reduce(C_i, None))
+                 + max(np.maximum.reduce(C_j, None), -np.minimum.reduce(C_j, None)))
+            # h_col >= s (1 - 1e-12) - margin, and h_col <= s (1 + 1e-12) + top.
             margin = p.d_th + self.kappa * math.sqrt(2.0 * m) * (1.0 + 1e-12) + 1e-12 * (
                 1.0 + p.d_th)
-            h_lo = s * (1.0 - 1e-12) - margin
-            h_hi = s * (1.0 + 1e-12) + (1e-12 * (1.0 + p.d_th) - p.d_th)
-            # Upper bound of each robot's smallest barrier: its own, or an edge's.
+            top = 1e-12 * (1.0 + p.d_th) - p.d_th
+            # Upper bound of each robot's smallest barrier: its own, or its nearest edge's.
             bound = h_own.copy()
             has = count.nonzero()[0]
-            bound[has] = np.minimum(bound[has],
-                                    np.minimum.reduceat(h_hi, (count.cumsum() - count)[has]))
-            need |= h_lo <= np.maximum(bound, self._binding_h)[owner]
+            bound[has] = np.minimum(bound[has], np.minimum.reduceat(
+                s, (count.cumsum() - count)[has]) * (1.0 + 1e-12) + top)
+            # An edge matters if its lower bound reaches max(bound, binding threshold): if
+            # s (1 - 1e-12) - margin <= that, i.e. s <= (that + margin) / (1 - 1e-12).
+            reach = (np.maximum(bound, self._binding_h) + margin) * (1.0 + 1e-11)
+            need |= s <= reach[owner]
         return need.nonzero()[0]
 
     # -- solve -----------------------------------------------------------------------
@@ -629,9 +644,11 @@ class TeamSafetyFilter:
     def _prepare(self, u_nom, todo, flat):
         """The solver's view of the rows of the robots ``todo`` (None: a row it does not keep).
 
-        All flat rows scaled once (:func:`qp2.unit_rows`) with their residuals
-        at the nominal, the speed polygon's (constant) residuals, and whether
-        the nominal satisfies each robot's rows within the solver's tolerance.
+        All flat rows (``flat``: :meth:`_rows`' flat rows and the nominal of each
+        row's robot, :meth:`_nominal_holds`) scaled once (:func:`qp2.unit_rows`)
+        with their residuals at the nominal, the speed polygon's residuals, and
+        whether the nominal satisfies each robot's rows within the solver's
+        tolerance (:func:`qp2._scalar_rows`' ``at_u0``).
         """
         robot, start, pos, ax, ay, bf, uxr, uyr = flat
         a0, a1, c, slack, norm = qp2.unit_rows(ax, ay, bf, _QP_TOL)
@@ -699,7 +716,8 @@ class TeamSafetyFilter:
             a[:, width - n_spd:, 0] = self._sa0
             a[:, width - n_spd:, 1] = self._sa1
             cc[:, width - n_spd:] = self._sc
-        u, feasible, _, _ = qp2._solve_unit(_take(a, todo), _take(cc, todo), u0, _QP_TOL)
+        u, feasible, _, _ = qp2._solve_unit(_take(a, todo), _take(cc, todo), u0, _QP_TOL,
+                                            multipliers=False)
         return u, feasible
 
     def _recover_rows(self, prep, rows, k_rows, u0):
@@ -709,16 +727,28 @@ class TeamSafetyFilter:
         exact optimum at the rate found: the tests and the answer of
         :meth:`_recover_each`.
         """
-        (a0, a1, c, slack, norm, bf, r), _, starts, spd = self._lists(prep)
+        if 'lists' in prep:
+            (a0, a1, c, slack, norm, bf, r), _, starts, spd = prep['lists']
+            spd = [spd[k] for k in k_rows.tolist()]
+            seg = [(starts[i], starts[i + 1]) for i in rows.tolist()]
+        else:
+            # Only these robots' rows (few, when the QP went to the batched path).
+            first = prep['start'][rows]
+            count = prep['start'][rows + 1] - first
+            ends = count.cumsum()
+            idx = np.arange(ends[-1]) + (first - (ends - count)).repeat(count)
+            a0, a1, c, slack, norm, bf, r = (prep[x].take(idx).tolist() for x in
+                                             ('a0', 'a1', 'c', 'slack', 'norm', 'b', 'r'))
+            seg = list(zip([0] + ends[:-1].tolist(), ends.tolist()))
+            spd = ([[]] * len(rows) if prep['r_spd'] is None
+                   else prep['r_spd'].take(k_rows, axis=0).tolist())
         k_rows = k_rows.tolist()
-        spd = [spd[k] for k in k_rows]
         at_spd = ([True] * len(k_rows) if prep['at_spd'] is None
                   else prep['at_spd'][k_rows].tolist())
         tus = prep['tu'][rows].tolist()
         u = np.zeros((len(rows), 2))
         t = np.zeros(len(rows))
-        for k, (i, (ux, uy)) in enumerate(zip(rows.tolist(), u0.tolist())):
-            s, e = starts[i], starts[i + 1]
+        for k, ((s, e), (ux, uy)) in enumerate(zip(seg, u0.tolist())):
             tu = tus[k]
             fixed, r_fixed, var = [], [], []
             at_fixed = at_spd[k]
