@@ -165,3 +165,27 @@ def test_w2_bounds_eq14():
     A, B = random_spd(rng, 500), random_spd(rng, 500)
     mi, mj = rng.normal(size=(2, 500, 2))
     assert np.all(w2(mi, A, mj, B) >= np.linalg.norm(mi - mj, axis=-1))
+
+
+def test_root_rows_give_the_component_formula_bit_for_bit():
+    """The stacked evaluation the team laws use (roots once per matrix, two components
+    per operation) is the component formula of bures_sq, bit for bit, on arrays: with
+    zero, equal, nearly singular and rounding-asymmetric covariances among them."""
+    from wasser_agent.gaussian import _bures_parts, _bures_rows, _root_rows, _sqrt_parts
+    rng = np.random.default_rng(12)
+    A, B = random_spd(rng, 400, (-12.0, 1.0)), random_spd(rng, 400, (-12.0, 1.0))
+    A[:20] = 0.0
+    B[20:40] = A[20:40]
+    A[40:60, 0, 1] *= 1 + 1e-13
+    B[60:80] = np.diag([1e-3, 0.0])
+    for X, Y in ((A, B), (B, A), (A, A)):
+        roots = _root_rows(X)
+        parts = _sqrt_parts(X)
+        for k in range(3):
+            assert np.array_equal(roots[k], parts[k])
+        assert np.array_equal(roots[3], 2.0 * parts[1])
+        with np.errstate(invalid='ignore', divide='ignore'):
+            ref = _bures_parts(*_sqrt_parts(X), *_sqrt_parts(Y))
+        got = _bures_rows(_root_rows(X), _root_rows(Y))
+        assert np.array_equal(got.view(np.int64), ref.view(np.int64))
+        assert np.array_equal(bures_sq(X, Y).view(np.int64), ref.view(np.int64))

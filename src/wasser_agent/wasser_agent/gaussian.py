@@ -13,6 +13,21 @@ import numpy as np
 __all__ = ['sqrtm_spd_2x2', 'bures_sq', 'w2_sq', 'w2']
 
 
+def _const(x):
+    """A constant operand as a read-only 0-d float64 array.
+
+    The same number as the Python float, but a numpy call converts it faster: on
+    the small arrays of one team's step, where a call takes well under a
+    microsecond, a Python scalar operand costs a third more.
+    """
+    c = np.array(x, dtype=float)
+    c.flags.writeable = False
+    return c
+
+
+_ZERO, _HALF, _TWO = _const(0.0), _const(0.5), _const(2.0)
+
+
 def sqrtm_spd_2x2(C):
     """Principal square root of symmetric positive (semi-)definite 2x2 matrices.
 
@@ -44,12 +59,72 @@ def _sqrt_parts(C):
     # Filters leave covariances asymmetric by rounding; use the symmetric part
     # so that the root is exactly symmetric.
     b = 0.5 * (C[..., 0, 1] + C[..., 1, 0])
-    # Rounding can make det(A) of a (near-)singular PSD matrix slightly negative.
-    s = np.sqrt(np.maximum(a * d - b * b, 0.0))
-    t = np.sqrt(np.maximum(a + d + 2.0 * s, 0.0))
-    # t == 0 only for the zero matrix, whose numerator is zero too.
-    t = np.where(t > 0.0, t, 1.0)
+    s, t = _det_trace_roots(a, b, d)
     return (a + s) / t, b / t, (d + s) / t
+
+
+def _det_trace_roots(a, b, d):
+    """``s = sqrt(det A)`` and ``t = sqrt(tr A + 2 s)`` (1 where 0) of ``[[a, b], [b, d]]``."""
+    # Rounding can make det(A) of a (near-)singular PSD matrix slightly negative.
+    s = np.sqrt(np.maximum(a * d - b * b, _ZERO))
+    t = np.sqrt(np.maximum(a + d + _TWO * s, _ZERO))
+    # t == 0 only for the zero matrix, whose numerator is zero too.
+    if not (t.size and np.minimum.reduce(t, None) > 0.0):
+        t = np.where(t > 0.0, t, 1.0)
+    return s, t
+
+
+def _root_rows(C):
+    """The roots of :func:`sqrtm_spd_2x2` as rows: ``(S00, S01, S11, 2 S01)``, shape (4, M).
+
+    ``C`` (M, 2, 2).  The same numbers as :func:`_sqrt_parts` (the doubled
+    off-diagonal is ``2.0 * S01``, as :func:`_bures_rows` uses it), stacked so
+    that :func:`_bures_rows` treats two components in one operation and a
+    caller can take each matrix's roots once and index them per pair.
+    """
+    C = np.asarray(C, dtype=float)
+    a, d = C[:, 0, 0], C[:, 1, 1]
+    b = _HALF * (C[:, 0, 1] + C[:, 1, 0])
+    s, t = _det_trace_roots(a, b, d)
+    out = np.empty((4, len(C)))
+    np.add(a, s, out=out[0])
+    out[1] = b
+    np.add(d, s, out=out[2])
+    out[:3] /= t
+    np.multiply(out[1], _TWO, out=out[3])
+    return out
+
+
+def _bures_rows(Ri, Rj):
+    """:func:`bures_sq` from the root rows (:func:`_root_rows`) of ``Ci`` and ``Cj``, (4, K) each.
+
+    Rows ``i`` of ``Ri`` and ``Rj`` are ``(a, b, d, 2b)`` of ``Ci^1/2`` and
+    ``Cj^1/2``; every entry below is the operation the formula of
+    :func:`bures_sq` names, two of its components per array operation
+    (``(a, b)`` and ``(b, d)`` are the views ``[0:2]`` and ``[1:3]``).
+    """
+    # p = ai aj + 2 bi bj + di dj and q = (bi aj - ai bj) + (di bj - bi dj): only
+    # tr X and X10 - X01 of X = Si @ Sj are needed; grouped so that q == 0 exactly
+    # when Si == Sj.
+    ab = Ri[0:4:3] * Rj[0:2]                       # ai aj, (2 bi) bj
+    p = (ab[0] + ab[1]) + Ri[2] * Rj[2]
+    z = Ri[1:3] * Rj[0:2] - Ri[0:2] * Rj[1:3]      # bi aj - ai bj, di bj - bi dj
+    q = z[0] + z[1]
+    r = np.hypot(p, q)
+    if r.size and np.minimum.reduce(r) > 0.0:
+        c = p / r
+    else:
+        # X == 0 (a zero covariance): every rotation is optimal, take the identity.
+        zero = r == 0.0
+        r = np.where(zero, 1.0, r)
+        c = np.where(zero, 1.0, p / r)
+    s = q / r
+    # Sj @ R^T with R = [[c, -s], [s, c]] the polar factor of X: its entries
+    # (aj c - bj s, aj s + bj c; bj c - dj s, bj s + dj c).
+    x, y = Rj[0:2], Rj[1:3]                        # (aj, bj), (bj, dj)
+    e13 = (Ri[0:2] - (x * c - y * s)) ** 2         # entries 00 and 10 of Si - Sj R^T
+    e24 = (Ri[1:3] - (x * s + y * c)) ** 2         # entries 01 and 11
+    return ((e13[0] + e24[0]) + e13[1]) + e24[1]
 
 
 def bures_sq(Ci, Cj):
@@ -84,19 +159,29 @@ def bures_sq(Ci, Cj):
     numpy.ndarray, shape (...)
         Bures term in m^2, ``>= 0``.
     """
-    ai, bi, di = _sqrt_parts(Ci)
-    aj, bj, dj = _sqrt_parts(Cj)
-    # Only tr X and X10 - X01 of X = Si @ Sj are needed; grouped so that
-    # q == 0 exactly when Si == Sj.
+    Ci, Cj = np.broadcast_arrays(np.asarray(Ci, dtype=float), np.asarray(Cj, dtype=float))
+    shape = Ci.shape[:-2]
+    if not shape:
+        # One pair: numpy scalars, as this function always evaluated it (a scalar's
+        # x ** 2 is pow(), which can differ from an array's x * x in the last bit).
+        return _bures_parts(*_sqrt_parts(Ci), *_sqrt_parts(Cj))
+    return _bures_rows(_root_rows(Ci.reshape(-1, 2, 2)),
+                       _root_rows(Cj.reshape(-1, 2, 2))).reshape(shape)
+
+
+def _bures_parts(ai, bi, di, aj, bj, dj):
+    """:func:`bures_sq` from the entries of the roots, component by component.
+
+    The same operations as :func:`_bures_rows` (tested equal on arrays), kept for one
+    pair of matrices given as numpy scalars.
+    """
     p = ai * aj + 2.0 * bi * bj + di * dj
     q = (bi * aj - ai * bj) + (di * bj - bi * dj)
     r = np.hypot(p, q)
-    # X == 0 (a zero covariance): every rotation is optimal, take the identity.
     zero = r == 0.0
     r = np.where(zero, 1.0, r)
     c = np.where(zero, 1.0, p / r)
     s = q / r
-    # Sj @ R^T with R = [[c, -s], [s, c]] the polar factor of X.
     return ((ai - (aj * c - bj * s)) ** 2 + (bi - (aj * s + bj * c)) ** 2
             + (bi - (bj * c - dj * s)) ** 2 + (di - (bj * s + dj * c)) ** 2)
 
