@@ -99,7 +99,7 @@ def branches(monkeypatch):
     """Counts of the robots that went through the contact, roll and obstacle code."""
     seen = {'contacts': 0, 'roll': 0, 'obstacles': 0, 'cone': 0}
     for name, key in (('_contacts', 'contacts'), ('_roll_sense', 'roll'),
-                      ('_skirt_obstacles', 'obstacles'), ('_cone_projection', 'cone')):
+                      ('_skirt_obstacles', 'obstacles'), ('_cone_rows', 'cone')):
         def spy(*args, _f=getattr(team_laws, name), _k=key):
             seen[_k] += 1
             return _f(*args)
@@ -161,6 +161,31 @@ def test_nominal_control_is_the_batch_of_one():
                 assert res.u.shape == (2,) and isinstance(res.n_saturated, int)
                 assert np.array_equal(res.u, team.u[i])
                 assert np.array_equal(res.weights, team.weights[e])
+
+
+@pytest.mark.parametrize('law', LAWS)
+@pytest.mark.parametrize('task', TASKS)
+def test_j_rows_and_a_zero_cap_change_no_number(task, law):
+    """W2's roots taken once per robot (``j_rows``, some neighbours outside the batch)
+    give the numbers of the roots per edge; a zero cohesion cap is still batch-invariant."""
+    rng = np.random.default_rng([7, TASKS.index(task), LAWS.index(law)])
+    gains = LawGains(law=law, k_target=1.5, v_max=0.3, target_cohesion=0.0)
+    for _ in range(20):
+        x = random_team(rng, 'wasserstein', task)
+        # The neighbour of each edge as a robot of the batch: C_j is C_i[nb] exactly.
+        nb = np.argmax((x['C_j'][:, None] == x['C_i'][None]).all((2, 3)), 1)
+        assert np.array_equal(x['C_i'][nb], x['C_j'])
+        out = np.where(rng.random(len(nb)) < 0.3, -1, nb)      # not in the batch
+        team = call(x, gains)
+        for j_rows in (nb, out):
+            other = call(dict(x, j_rows=j_rows), gains)
+            for a, b in zip(team, other):
+                assert np.array_equal(a, b)
+        for i in range(len(x['p_i'])):
+            one, e = robot_alone(x, i)
+            alone = call(dict(one, j_rows=np.full(len(e), -1)), gains)
+            assert np.array_equal(alone.u[0], team.u[i])
+            assert np.array_equal(alone.distances, team.distances[e])
 
 
 def test_a_lone_robot_packs_at_lone_spacing():

@@ -13,17 +13,29 @@ components, and the small QP of eq. (S2) pads a robot's rows with rows that neve
 enter a floating-point operation of a real one.  The per-robot
 :func:`wasser_agent.laws.nominal_control` is this module with ``n = 1``.
 
+The work is a few hundred numpy calls on arrays of ``n`` or ``E`` entries, so for a
+small team each call's overhead is the cost, and the code is written to make few of
+them: vectors are the rows x, y of one (2, n) or (2, E) array (one call for both
+components; the output ``u`` is transposed back to (n, 2)), a sum over the edges of
+both rows is one :func:`numpy.bincount`, W2's square roots are taken once per
+robot and indexed per edge, constants are 0-d arrays (a Python float costs each
+call a conversion), gathers are :meth:`numpy.ndarray.take` (not fancy indexing),
+and a branch no robot of the batch needs (contact, roll, obstacle) costs one test.
+Every value is still the same floating-point operation on the same operands as in
+the per-component form, in the same order.
+
 Equations: (2)-(6), (20)-(21) of the paper; (S1)-(S5) of ``docs/safety.md``;
 (U1)-(U2) of ``docs/uncertainty_law.md``.  Pure numpy, no ROS.
 """
+import math
 from typing import NamedTuple
 
 import numpy as np
 
 from .barriers import lambda_max_2x2
-from .gaussian import bures_sq
+from .gaussian import _bures_rows, _const, _root_rows
 from .laws import (CONTROLLERS, TASKS, LawGains, _check_name, _guarded, _slots_required,
-                   spacing_weights, target_attraction)
+                   target_attraction)
 from .packing import hex_packing_radius
 from .qp2 import _PARALLEL, _ZERO_ROW, solve_qp2
 from .uncertainty_law import _edge_pair_weights, _information_meeting, precision, rest_lengths
@@ -32,6 +44,13 @@ __all__ = ['TeamLaw', 'team_nominal', 'team_meeting', 'team_spacing']
 
 #: Feasibility tolerance of the QP2 of eq. (S2) (``solve_qp2``'s default).
 _QP_TOL = 1e-9
+
+# Constant operands as 0-d arrays (gaussian._const): the same numbers.
+_ZERO, _QUARTER, _HALF, _ONE = _const(0.0), _const(0.25), _const(0.5), _const(1.0)
+_TINY, _NANO, _MINUS_ONE = _const(1e-12), _const(1e-9), _const(-1.0)
+_INF, _NINF = _const(np.inf), _const(-np.inf)
+_TOL, _NTOL, _QUARTER_TOL = _const(_QP_TOL), _const(-_QP_TOL), _const(0.25 * _QP_TOL)
+_ZERO_ROW_, _PARALLEL_ = _const(_ZERO_ROW), _const(_PARALLEL)
 
 #: Neighbours within this many spacings decide a jammed outlier's roll sense (eq. S2).
 ROLL_REACH = 2.5
@@ -68,14 +87,6 @@ def _sum_rows(owner, n, w, v):
     return out
 
 
-def _sum_vectors(owner, n, v):
-    """``sum_e v_e`` over each robot's edges, in edge order: (E, 2) -> (n, 2)."""
-    out = np.empty((n, 2))
-    out[:, 0] = np.bincount(owner, weights=v[:, 0], minlength=n)
-    out[:, 1] = np.bincount(owner, weights=v[:, 1], minlength=n)
-    return out
-
-
 def _rendezvous_sum(owner, n, weights, diff):
     """Consensus sums ``-sum_j w_ij (m_i - m_j)`` of eqs. (2), (5) and (S1), shape (n, 2)."""
     return -_sum_rows(owner, n, weights, diff)
@@ -83,22 +94,88 @@ def _rendezvous_sum(owner, n, weights, diff):
 
 def _formation_sum(owner, n, diff, dist, d_des, weights, distance_floor):
     """Eq. (20): ``-sum_j w_ij (D_ij - d_des_ij) (m_i - m_j) / max(D_ij, floor)``, (n, 2)."""
+    return -_sum_rows(owner, n, _formation_scale(dist, d_des, weights, distance_floor), diff)
+
+
+def _formation_scale(dist, d_des, weights, distance_floor):
+    """The per-edge factor ``w_ij (D_ij - d_des_ij) / max(D_ij, floor)`` of eq. (20)."""
     scale = np.asarray(weights, float) * (dist - np.asarray(d_des, float))
-    return -_sum_rows(owner, n, scale / np.maximum(dist, distance_floor), diff)
+    return scale / np.maximum(dist, distance_floor)
 
 
-def _norms(v):
-    """``hypot`` of the rows of ``v`` (..., 2)."""
-    return np.hypot(v[..., 0], v[..., 1])
+class _Gains(NamedTuple):
+    """The gains the 'spacing' law uses in array operations, as 0-d arrays (_const)."""
+
+    neg_k_spacing: np.ndarray       # -k_spacing
+    k_target: np.ndarray
+    v_max: np.ndarray
+    cohesion_cap: np.ndarray        # target_cohesion * v_max
+    contact_tolerance: np.ndarray
+    outlier_factor: np.ndarray
+    distance_floor: np.ndarray
 
 
-def _cap(u, speed_cap):
-    """Scale the rows of ``u`` (n, 2) longer than ``speed_cap`` (m/s) down to it."""
-    speed = _norms(u)
+#: The last LawGains seen and its _Gains (a team's gains do not change); one tuple,
+#: so that a thread never reads one's gains with another's arrays.
+_GAINS = (None, None)
+
+
+def _gain_arrays(gains):
+    """The :class:`_Gains` of ``gains`` (recomputed when another LawGains comes)."""
+    global _GAINS
+    cached = _GAINS
+    if cached[0] is gains:
+        return cached[1]
+    out = _Gains(_const(-gains.k_spacing), _const(gains.k_target), _const(gains.v_max),
+                 _const(gains.target_cohesion * gains.v_max), _const(gains.contact_tolerance),
+                 _const(gains.outlier_factor), _const(gains.distance_floor))
+    _GAINS = (gains, out)
+    return out
+
+
+def _sums(owner, n, V, bins=None):
+    """``sum_e V[:, e]`` over each robot's edges, in edge order: (2, E) -> (2, n).
+
+    One :func:`numpy.bincount` over both rows: ``bins`` (2E,) is ``owner`` for the
+    x row and ``owner + n`` for the y row (:func:`_bins`), and a bin's entries are
+    added in edge order, as the per-row sums would add them.
+    """
+    if bins is None:
+        bins = _bins(owner, n)
+    return np.bincount(bins, weights=V.ravel(), minlength=2 * n).reshape(2, n)
+
+
+def _bins(owner, n):
+    """The bins of :func:`_sums`: ``owner`` then ``owner + n``, shape (2E,)."""
+    return np.concatenate((owner, owner + n))
+
+
+def _cap(U, speed_cap):
+    """Scale the columns of ``U`` (2, n) longer than ``speed_cap`` (m/s) down to it."""
+    speed = np.hypot(U[0], U[1])
     over = speed > speed_cap
-    if not over.any():
-        return u
-    return np.where(over[:, None], u * (speed_cap / np.where(over, speed, 1.0))[:, None], u)
+    if not np.count_nonzero(over):
+        return U
+    if speed_cap > 0.0:
+        # The factor is speed_cap / speed where over and speed_cap / speed_cap = 1
+        # elsewhere, and u * 1.0 is u: one product for all columns.
+        return U * (speed_cap / np.where(over, speed, speed_cap))
+    return np.where(over, U * (speed_cap / np.where(over, speed, _ONE)), U)
+
+
+def _columns(point, n):
+    """A point (2,) as a column (2, 1), or one point per robot (n, 2) as columns (2, n)."""
+    point = np.asarray(point, float)
+    if point.ndim == 1:
+        return point.reshape(2, 1)
+    if len(point) != n:
+        point = np.broadcast_to(point, (n, 2))
+    return point.T
+
+
+def _at(X, idx):
+    """Columns ``idx`` of per-robot columns ``X`` (2, n); a shared column (2, 1) itself."""
+    return X if X.shape[1] == 1 else X.take(idx, 1)
 
 
 #: Packing radii of 0, 1, 2, ... robots at unit spacing (grown on demand).
@@ -118,15 +195,32 @@ def _unit_radii(n_max):
     return _UNIT_RADII
 
 
-def _as_rows(x, n):
-    """A (2,) or (n, 2) array as (n, 2) (a read-only view for a shared one)."""
-    x = np.asarray(x, float)
-    return np.broadcast_to(x, (n, 2)) if x.ndim == 1 else x
+def _pair_bures(C_i, owner, C_j, j_rows):
+    """Bures term of eq. (4) of every edge (m^2): ``bures_sq(C_i[owner], C_j)``.
+
+    The square roots of the covariances are taken once per robot of the batch and
+    indexed per edge; with ``j_rows`` (see :func:`team_nominal`) a neighbour that is
+    a robot of the batch reuses that robot's roots too.  The roots are elementwise,
+    so each edge's value is the one :func:`wasser_agent.gaussian.bures_sq` gives.
+    """
+    n = len(C_i)
+    if j_rows is None:
+        roots = _root_rows(np.concatenate((C_i, C_j)))
+        return _bures_rows(roots[:, :n].take(owner, 1), roots[:, n:])
+    j_rows = np.asarray(j_rows, np.intp).reshape(-1)
+    if len(j_rows) != len(C_j):
+        raise ValueError(f'j_rows has {len(j_rows)} edges, C_j {len(C_j)}')
+    roots = _root_rows(C_i)
+    R_j = roots.take(j_rows, 1)               # -1 (not in the batch): replaced below
+    lost = j_rows < 0
+    if np.count_nonzero(lost):
+        R_j[:, lost] = _root_rows(C_j[lost])
+    return _bures_rows(roots.take(owner, 1), R_j)
 
 
 def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(), d_th,
                  d_des=None, target=None, spacing=None, lone_spacing=None, slots=None,
-                 obstacles=None, team_size=None, roll_sign=None) -> TeamLaw:
+                 obstacles=None, team_size=None, roll_sign=None, j_rows=None) -> TeamLaw:
     """Nominal inputs of ``n`` robots for any controller and task (batched ``nominal_control``).
 
     Exactly :func:`wasser_agent.laws.nominal_control` for every robot of the batch
@@ -178,6 +272,12 @@ def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(
         'spacing' rendezvous: the team's size N (the disc of eqs. S2, S5).
     roll_sign : array_like, shape (n,), optional
         Per-robot ``roll_sign`` (eq. S2) in place of ``gains.roll_sign``.
+    j_rows : array_like of int, shape (E,), optional
+        ``'wasserstein'`` only, a shortcut that changes no number: ``j_rows[e] = k``
+        states that ``C_j[e]`` is ``C_i[k]`` bit for bit (the neighbour is robot ``k``
+        of this batch, and the batch's own covariances are what it publishes), so
+        the square roots of W2 (eq. 4) are taken once per robot instead of once per
+        edge; ``-1`` where the neighbour is not in the batch (its ``C_j[e]`` is used).
 
     Returns
     -------
@@ -193,9 +293,11 @@ def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(
     n, E = len(p_i), len(p_j)
     if len(owner) != E:
         raise ValueError(f'owner has {len(owner)} edges, p_j {E}')
-    if E and (owner[0] < 0 or owner[-1] >= n or (owner[1:] < owner[:-1]).any()):
+    if E and (owner[0] < 0 or owner[-1] >= n or np.count_nonzero(owner[1:] < owner[:-1])):
         raise ValueError(f'owner must be ascending in [0, {n})')
-    diff = p_i[owner] - p_j                      # m_i - m_j of each edge
+    # m_i - m_j of each edge, as the rows x, y of D (2, E).
+    D = p_i.T.take(owner, 1)
+    D -= p_j.T
     wasserstein = controller == 'wasserstein'
     if wasserstein:
         if C_i is None or C_j is None:
@@ -204,9 +306,10 @@ def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(
         C_j = np.asarray(C_j, dtype=float).reshape(-1, 2, 2)
     # ||m_i - m_j|| as numpy.linalg.norm and gaussian.w2 evaluate it (the squares'
     # sum, then the root), so W2 of equal covariances is the Euclidean distance exactly.
-    sq = diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]
+    D2 = D * D
+    sq = D2[0] + D2[1]
     euclid = np.sqrt(sq)
-    dist = np.sqrt(sq + bures_sq(C_i[owner], C_j)) if wasserstein else euclid
+    dist = np.sqrt(sq + _pair_bures(C_i, owner, C_j, j_rows)) if wasserstein else euclid
     if task == 'formation' and d_des is None and gains.law == 'paper':
         raise ValueError("task 'formation' needs d_des")
     if task == 'target' and target is None:
@@ -225,21 +328,22 @@ def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(
                 weights = 1.0 / np.bincount(owner, minlength=n)[owner]
             u = _formation(p_i, owner, p_j, weights, slots, target, gains)
             return TeamLaw(u, weights, dist, np.zeros(n, int))
-        u, weights = _spacing_law(task, p_i, owner, p_j, diff, dist, euclid, gains, spacing,
+        u, weights = _spacing_law(task, p_i, owner, p_j, D, sq, dist, euclid, gains, spacing,
                                   lone_spacing, d_th, target, obstacles, team_size, roll_sign)
         return TeamLaw(u, weights, dist, np.zeros(n, int))
 
     # The paper's laws ('uncertainty' has none there: its baseline, 'distance').
     if task == 'formation':
         weights, saturated = _guarded(dist, d_th, gains.weight_floor, gains.w_max)
-        u = _formation_sum(owner, n, diff, dist, d_des, weights, gains.distance_floor)
+        w = _formation_scale(dist, d_des, weights, gains.distance_floor)
     else:
         if controller == 'gps':
             weights, saturated = np.ones(E), None
         else:
             weights, saturated = _guarded(dist, d_th, gains.weight_floor, gains.w_max)
-        u = _rendezvous_sum(owner, n, weights, diff)
-    u = gains.k_consensus * u
+        w = weights
+    # k (-sum_e w_e (m_i - m_j)): (-k) s is k (-s) exactly (rounding is odd in the sign).
+    u = (-gains.k_consensus * _sums(owner, n, D * w)).T.copy()
     if task == 'target':
         u = u + target_attraction(p_i, target, gains.k_target, gains.target_speed_cap)
     n_sat = (np.zeros(n, int) if saturated is None
@@ -255,20 +359,29 @@ def _formation(p_i, owner, p_j, weights, slots, target, gains):
     # Linear consensus in the world frame: it reaches the shape up to a common
     # translation over any connected graph, where the distance law (20) needs a
     # rigid one (and the circle of a large team is not rigid within R_s).
-    centre_i = p_i - o_i
-    u = gains.k_spacing * _sum_rows(owner, n, weights, (p_j - o_j) - centre_i[owner])
+    centre = (p_i - o_i).T                             # (2, n)
+    V = (p_j - o_j).T - centre.take(owner, 1)
+    U = gains.k_spacing * _sums(owner, n, V * weights)
     if target is not None:
         # A pinned formation (eq. S3'): the centre each robot's slot implies is also
         # pulled to the given centre, so every robot converges to its slot there even
         # while the graph is split; the consensus keeps the shape.
-        pin = gains.k_target * (np.asarray(target, float) - centre_i)
-        u = _cap(u, gains.target_cohesion * gains.v_max) + _cap(pin, gains.v_max)
-    return _cap(u, gains.v_max)
+        pin = gains.k_target * (_columns(target, n) - centre)
+        U = _cap(U, gains.target_cohesion * gains.v_max) + _cap(pin, gains.v_max)
+    return _cap(U, gains.v_max).T.copy()
 
 
-def _spacing_law(task, p_i, owner, p_j, diff, dist, euclid, gains, spacing, lone_spacing,
+def _centroid(p_i, owner, p_j, count):
+    """Centroid of each robot and its neighbours, ``(m_i + sum_j m_j) / (K + 1)``: (2, n)."""
+    return (p_i.T + _sums(owner, len(p_i), p_j.T)) / (count + 1)
+
+
+def _spacing_law(task, p_i, owner, p_j, D, sq, dist, euclid, gains, spacing, lone_spacing,
                  d_th, target, obstacles, team_size, roll_sign):
-    """The 'spacing' rendezvous and target laws (S1, S2, S4, S5), capped at ``v_max``."""
+    """The 'spacing' rendezvous and target laws (S1, S2, S4, S5), capped at ``v_max``.
+
+    ``D`` (2, E) holds each edge's ``m_i - m_j`` as rows, ``sq`` (E,) its squared length.
+    """
     n, E = len(p_i), len(p_j)
     if spacing is None:
         spacing = d_th
@@ -278,24 +391,36 @@ def _spacing_law(task, p_i, owner, p_j, diff, dist, euclid, gains, spacing, lone
     if spacing.ndim == 0:
         pack = np.full(n, float(spacing))
     else:
-        has = count > 0
+        lone = np.count_nonzero(count) < n
         if lone_spacing is None:
-            if np.ndim(d_th) and not has.all():
+            if np.ndim(d_th) and lone:
                 raise ValueError('a robot without neighbours needs lone_spacing where the '
                                  'rest lengths default to a per-edge d_th')
             lone_spacing = d_th if np.ndim(d_th) == 0 else 0.0    # 0.0: not used
-        pack = np.where(has, np.bincount(owner, weights=spacing, minlength=n)
-                        / np.where(has, count, 1), lone_spacing)
-    weights = spacing_weights(dist, euclid, spacing, gains.distance_floor)
-    u = gains.k_spacing * _rendezvous_sum(owner, n, weights, diff)
+        total = np.bincount(owner, weights=spacing, minlength=n)
+        if lone:
+            has = count > 0
+            pack = np.where(has, total / np.where(has, count, 1), lone_spacing)
+        else:
+            pack = total / count
+    # Eq. (S1): springs of rest length s_ij that only pull, w = max(D - s, 0) / |m_i - m_j|
+    # (laws.spacing_weights).
+    g = _gain_arrays(gains)
+    stretch = dist - spacing
+    weights = np.maximum(stretch, _ZERO) / np.maximum(euclid, g.distance_floor)
+    # k (-sum_j w (m_i - m_j)), as (-k) sum: the same numbers (rounding is odd).
+    U = g.neg_k_spacing * _sums(owner, n, D * weights)              # (2, n)
     # The disc the team packs in: for a rendezvous of a known team, N robots about the
     # meeting point; otherwise the robots this one sees, about their centroid.
     disc = task == 'rendezvous' and team_size is not None and target is not None
     if disc:
-        unit = np.full(n, hex_packing_radius(int(team_size), 1.0))
+        unit = hex_packing_radius(int(team_size), 1.0)
     else:
         unit = _unit_radii(int(count.max()) + 1 if n else 1)[count + 1]
+    radius = pack * unit                     # the disc's packing radius (m)
+    rest = _HALF * radius
     centroid = None
+    gap = None
     if target is not None:
         # The team's drift to its goal (the target; for a rendezvous, the meeting
         # point of eq. S5).  A rendezvous pulls each robot to the meeting point
@@ -303,37 +428,43 @@ def _spacing_law(task, p_i, owner, p_j, diff, dist, euclid, gains, spacing, lone
         # centroid there: the springs are internal forces, so the packed team travels
         # as one.  The drift stops within half a packing radius, so a goal near a
         # wall does not press the team into it.
+        goal = _columns(target, n)
         if task == 'rendezvous':
-            here = p_i
+            G = goal - p_i.T
         else:
-            centroid = (p_i + _sum_vectors(owner, n, p_j)) / (count + 1)[:, None]
-            here = centroid
-        to_goal = np.asarray(target, float) - here
-        gap = _norms(to_goal)
-        rest = 0.5 * (pack * unit)
+            centroid = _centroid(p_i, owner, p_j, count)
+            G = goal - centroid
+        gap = np.hypot(G[0], G[1])
         far = gap > rest
-        drift = np.where(far[:, None],
-                         (gains.k_target * (gap - rest) / np.where(far, gap, 1.0))[:, None]
-                         * to_goal, 0.0 * u)
+        pull = g.k_target * (gap - rest)
+        if np.count_nonzero(far) == n:
+            drift = G * (pull / gap)
+        else:
+            drift = np.where(far, G * (pull / np.where(far, gap, _ONE)), _ZERO * U)
         # On the way to a target the springs are capped lower than the drift: a team
         # split by an obstacle then goes round it in parts and packs at the target,
         # where equal caps held it straddling the obstacle.
-        u = _cap(u, gains.target_cohesion * gains.v_max) + _cap(drift, gains.v_max)
+        U = _cap(U, g.cohesion_cap) + _cap(drift, g.v_max)
     if E:
-        touching = dist - spacing <= gains.contact_tolerance
-        if touching.any():
-            if centroid is None and not disc:
-                centroid = (p_i + _sum_vectors(owner, n, p_j)) / (count + 1)[:, None]
-            centre = _as_rows(target, n) if disc else centroid
-            sign = (np.full(n, float(gains.roll_sign)) if roll_sign is None
+        touching = stretch <= g.contact_tolerance
+        if np.count_nonzero(touching):
+            if disc:
+                # |centre - m_i| of the outlier test is the distance to the meeting point.
+                centre = goal
+            else:
+                centre = _centroid(p_i, owner, p_j, count) if centroid is None else centroid
+                gap = None
+            sign = (float(gains.roll_sign) if roll_sign is None
                     else np.asarray(roll_sign, float).reshape(n))
-            u = _contacts(u, p_i, owner, p_j, touching, centre, pack, unit, disc, gains, sign)
+            U = _contacts(U, p_i, owner, p_j, D, sq, touching, centre, gap, pack, radius, rest,
+                          disc, g, sign)
     if obstacles is not None and np.size(obstacles):
-        u = _skirt_obstacles(u, p_i, obstacles, gains)
-    return _cap(u, gains.v_max), weights
+        U = _skirt_obstacles(U, p_i, obstacles, gains)
+    return _cap(U, g.v_max).T.copy(), weights
 
 
-def _contacts(u, p_i, owner, p_j, touching, centre, pack, unit, disc, gains, sign):
+def _contacts(U, p_i, owner, p_j, D, sq, touching, centre, gap, pack, radius, rest, disc, g,
+              sign):
     """Eq. (S2): no pushing into touching neighbours, pressing on the robots it leans
     on, and jammed outliers roll around the team.
 
@@ -354,62 +485,63 @@ def _contacts(u, p_i, owner, p_j, touching, centre, pack, unit, disc, gains, sig
     the centre along the contact, as discs under gravity do: an arch of robots that
     stop where they touch then opens instead of holding the team loose.
 
-    Only the robots with a touching edge change; ``unit`` (n,) is the unit-spacing
-    packing radius of each robot's disc, ``pack`` (n,) its spacing.
+    Vectors are columns: ``U`` (2, n) the inputs so far, ``D`` (2, E) each edge's
+    ``m_i - m_j`` (``sq`` (E,) its squared length), ``centre`` (2, n) or (2, 1);
+    ``gap`` (n,) is ``|centre - m_i|`` where known (else None); per robot (n,):
+    ``pack`` the disc's spacing, ``radius`` its packing radius, ``rest = radius / 2``.
+    ``g`` holds the gains (:class:`_Gains`).  Only the robots with a touching edge
+    change; returns the new ``U``.
     """
-    n = len(p_i)
-    te = np.flatnonzero(touching)
+    n = U.shape[1]
+    te = touching.nonzero()[0]
     to = owner[te]
-    blocked = p_j[te] - p_i[to]              # unit vectors to the touching neighbours
-    blocked = blocked / np.maximum(_norms(blocked), 1e-12)[:, None]
+    P = p_i.T
+    Q = p_j.T.take(te, 1)                    # the touching neighbours (2, T)
+    B = Q - P.take(to, 1)                    # unit vectors to them
+    B /= np.maximum(np.hypot(B[0], B[1]), _TINY)
     if disc:
-        out = p_j[te] - centre[to]
-        gap_j = _norms(out)
-        rest = 0.5 * (pack[to] * unit[to])
-        pull = np.minimum(gains.k_target * np.maximum(gap_j - rest, 0.0), gains.v_max)
+        out = Q - _at(centre, to)
+        gap_j = np.hypot(out[0], out[1])
+        pull = np.minimum(g.k_target * np.maximum(gap_j - rest[to], _ZERO), g.v_max)
         # inward = -out / |out|: the pull's part along the contact j -> i, -blocked
         # (the two signs cancel exactly in the products).
-        outward = out / np.maximum(gap_j, 1e-12)[:, None]
-        along = pull * (outward[:, 0] * blocked[:, 0] + outward[:, 1] * blocked[:, 1])
-        u = u - _sum_rows(to, n, np.maximum(along, 0.0), blocked)
-    # The cone projection: one QP2 (rows -blocked . v >= 0) per robot with touching
-    # edges, its rows in edge order, padded with ignored rows to the widest robot.
-    rows = np.bincount(to, minlength=n)
-    robots = np.flatnonzero(rows)
-    rows = rows[robots]
-    width = int(rows.max())
-    which = np.repeat(np.arange(len(robots)), rows)
-    slot = np.arange(len(te)) - np.repeat(np.cumsum(rows) - rows, rows)
-    A0 = np.zeros((width, len(robots)))
-    A1 = np.zeros((width, len(robots)))
-    A0[slot, which] = -blocked[:, 0]
-    A1[slot, which] = -blocked[:, 1]
-    u_r = u[robots]
-    free = _cone_projection(A0, A1, u_r)
-    radius = pack[robots] * unit[robots]
-    reach = gains.outlier_factor * radius
+        out /= np.maximum(gap_j, _TINY)
+        out *= B
+        U = U - _sums(to, n, B * np.maximum(pull * (out[0] + out[1]), _ZERO))
+    # The cone projection: one QP2 (rows -blocked . v >= 0) per robot, its rows in
+    # edge order, padded with ignored rows to the widest robot; a robot without a
+    # touching edge has only padding, and the projection returns its input.
+    width = int(np.bincount(to).max())
+    A = np.zeros((2, width, n))
+    A[:, np.arange(len(te)) - np.searchsorted(to, to), to] = -B
+    F = _cone_rows(A, U)
+    reach = g.outlier_factor * radius
     if disc:
         # A team within one hexagonal shell (N <= 7): a robot resting against its edge
         # is not an outlier, a quarter of a spacing beyond the disc at least (at N = 4
         # the factor alone left three robots rolling for good round a fourth).
-        shell = radius <= pack[robots]
-        reach = np.where(shell, np.maximum(reach, radius + 0.25 * pack[robots]), reach)
-    outlier = _norms(centre[robots] - p_i[robots]) > reach
-    jammed = outlier & (_norms(free) < 0.5 * _norms(u_r))
-    new = np.where(outlier[:, None], u_r, free)
-    if jammed.any():
-        u_j = u_r[jammed]
-        side = np.empty_like(u_j)
-        side[:, 0] = -u_j[:, 1]
-        side[:, 1] = u_j[:, 0]
-        sense = _roll_sense(side, robots[jammed], p_i, owner, p_j, pack, sign)
-        new[jammed] = u_j + sense[:, None] * side
-    u = u.copy()
-    u[robots] = new
-    return u
+        shell = radius <= pack
+        reach = np.where(shell, np.maximum(reach, radius + _QUARTER * pack), reach)
+    if gap is None:
+        C = centre - P
+        gap = np.hypot(C[0], C[1])
+    outlier = gap > reach
+    # (The projection of a robot without rows is its input: never jammed, unchanged.)
+    jammed = outlier & (np.hypot(F[0], F[1]) < _HALF * np.hypot(U[0], U[1]))
+    F = np.where(outlier, U, F)
+    if np.count_nonzero(jammed):
+        # The roll: the pull plus the sideways term sense * (-u_y, u_x) of its size
+        # (u_x + u_y (-sense) is u_x - sense u_y exactly).
+        sense = _roll_sense(U, jammed, owner, D, sq, pack, sign)
+        F = np.where(jammed, U + U[::-1] * (sense * _TURN), F)
+    return F
 
 
-#: Up to this many touching neighbours, :func:`_cone_projection` solves the QP itself.
+#: Signs of the sideways term (-u_y, u_x) of :func:`_contacts`, as a column.
+_TURN = np.array([[-1.0], [1.0]])
+_TURN.flags.writeable = False
+
+#: Up to this many touching neighbours, :func:`_cone_rows` solves the QP itself.
 _DENSE_ROWS = 8
 
 
@@ -417,80 +549,97 @@ def _cone_projection(A0, A1, u0):
     """``solve_qp2(A, 0, u0).u`` for the cone ``{v : A_k . v >= 0}`` of eq. (S2).
 
     ``A0``, ``A1`` (m, R): the row normals' components, rows first, of R robots
-    (a robot with fewer rows pads with zero rows, which the solver ignores as it
-    does any ``0 >= 0``); ``u0`` (R, 2).  Bit-identical to
-    :func:`wasser_agent.qp2.solve_qp2` (tested): the same candidates (``u0``, the
-    projections ``p_v`` on the rows violated at ``u0``, the intersections with the
-    rows violated at ``p_v``), computed with the same floating-point operations, the
-    same tolerances and the same choice (the feasible candidate of largest cost,
-    ties to the lowest rows), but evaluated densely over all row pairs, which for a
-    few rows costs a fraction of the general solver's bookkeeping.  The offsets
-    ``c_k = b_k / |A_k| = 0`` drop out exactly (``x - 0.0 == x``), and a row the
-    solver ignores gets the normal 0, which makes it hold everywhere and never
-    violated, so no mask is needed.  More than ``_DENSE_ROWS`` rows (the work grows
-    as rows^3), or a non-finite entry, and the whole batch goes to the solver itself.
+    (a robot with fewer rows pads with zero rows); ``u0`` (R, 2); returns (R, 2).
+    See :func:`_cone_rows`.
     """
-    tol = _QP_TOL
-    norm = np.sqrt(A0 * A0 + A1 * A1)
-    if len(A0) > _DENSE_ROWS or not (np.isfinite(norm).all() and np.isfinite(u0).all()):
-        A = np.stack((A0.T, A1.T), -1)
-        return solve_qp2(A, np.zeros(A.shape[:2]), u0, tol).u
-    # qp2's unit rows A / |A|; the rows it ignores (|A| < 1e-12) become 0 / inf = 0.
-    norm = np.where(norm >= _ZERO_ROW, norm, np.inf)
-    a0, a1 = A0 / norm, A1 / norm
-    ux, uy = u0[:, 0], u0[:, 1]
-    r = a0 * ux + a1 * uy                                            # (m, R) at u0
-    todo = (r < -(tol + tol * np.sqrt(ux * ux + uy * uy))).any(0)
-    out = u0.copy()
-    if not todo.any():
-        return out
-    a0, a1, r, ux, uy = a0[:, todo], a1[:, todo], r[:, todo], ux[todo], uy[todo]
-    viol = r < 0.0                                                   # (v, T)
-    e = -r
-    p0 = ux + e * a0
-    p1 = uy + e * a1
-    k0, k1 = a0[:, None], a1[:, None]                                # rows k: (k, 1, T)
+    A = np.stack((np.asarray(A0, float), np.asarray(A1, float)))
+    return _cone_rows(A, np.asarray(u0, float).T).T.copy()
+
+
+def _cone_rows(A, U):
+    """:func:`_cone_projection` on columns: rows ``A`` (2, m, R), inputs ``U`` (2, R) -> (2, R).
+
+    Bit-identical to :func:`wasser_agent.qp2.solve_qp2` (tested): the same
+    candidates (``u0``, the projections ``p_v`` on the rows violated at ``u0``, the
+    intersections with the rows violated at ``p_v``), computed with the same
+    floating-point operations, the same tolerances and the same choice (the
+    feasible candidate of largest cost, ties to the lowest rows), but evaluated
+    densely over all row pairs and all R robots at once, which for a few rows costs
+    a fraction of the general solver's bookkeeping.  The offsets ``c_k = b_k / |A_k|
+    = 0`` drop out exactly (``x - 0.0 == x``), and a row the solver ignores (padding,
+    or a robot without rows) gets the normal 0, which makes it hold everywhere and
+    never violated, so no mask is needed; a robot whose input satisfies its rows
+    keeps it.  More than ``_DENSE_ROWS`` rows (the work grows as rows^3), or a
+    non-finite entry, and the whole batch goes to the solver itself.  The x and y
+    components of every vector are the rows of one array, one operation for both.
+    """
+    tol, ntol = _TOL, _NTOL
+    sq = A * A
+    norm = np.sqrt(sq[0] + sq[1])
+    m, R = norm.shape
+    # A non-finite row goes to the solver (which gives that robot u0).  A non-finite
+    # u0 needs no test: its |u0| is not finite, no row is violated by more than
+    # tol (1 + |u0|), and u0 is kept, as the solver keeps it (so is a huge one whose
+    # |u0| overflows: the solver finds every row holds within that tolerance).
+    if m > _DENSE_ROWS or not math.isfinite(np.maximum.reduce(norm, None)):
+        return solve_qp2(A.transpose(2, 1, 0), np.zeros((R, m)), U.T, _QP_TOL).u.T
+    # -(tol + tol |x|) is computed as -tol - tol |x| (the same number: rounding is odd).
     with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        # qp2's unit rows A / |A|; the rows it ignores (|A| < 1e-12) become 0 / inf = 0.
+        A = A / np.where(norm >= _ZERO_ROW_, norm, _INF)
+        r = A * U[:, None]
+        e = -(r[0] + r[1])                                           # (m, R): -r at u0
+        sq = U * U
+        # r < -(tol + tol |u0|) at u0
+        todo = np.logical_or.reduce(e > tol * np.sqrt(sq[0] + sq[1]) - ntol, 0)
+        if not np.count_nonzero(todo):
+            return U
+        viol = e > _ZERO                                             # (v, R): r_v < 0
+        Pv = U[:, None] + e * A                                      # p_v (2, v, R)
+        # Candidates of row v (axis 1) with row k (axis 2): (2, v, k, R).
+        Av, Ak = A[:, :, None], A[:, None]
         # Every row holds at a point where the least residual does (no NaN here).
-        rp = k0 * p0 + k1 * p1                                       # (k, v, T) at p_v
-        good_p = viol & (rp.min(0) >= -(tol + tol * np.sqrt(p0 * p0 + p1 * p1)))
-        s = a0 * k1 - a1 * k0
-        pair = viol & (rp < 0.0) & (np.abs(s) > _PARALLEL)
+        rp = Ak * Pv[:, :, None]
+        rp = rp[0] + rp[1]                                           # rows k at p_v
+        sq = Pv * Pv
+        good_p = viol & (np.minimum.reduce(rp, 1) >= ntol - tol * np.sqrt(sq[0] + sq[1]))
+        s = Av * Ak[::-1]
+        s = s[0] - s[1]                                              # a_v x a_k
+        pair = (rp < _ZERO) & (np.abs(s) > _PARALLEL_) & viol[:, None]
         tau = -rp / s
-        pair &= e - (a0 * k0 + a1 * k1) * (tau / s) >= -tol
-        x0 = p0 + tau * -a1                                          # (k, v, T)
-        x1 = p1 + tau * a0
+        c = Av * Ak
+        pair &= e[:, None] - (c[0] + c[1]) * (tau / s) >= ntol
+        # Candidate points, in qp2's key order along axis 2: p_v, then (v, 0), (v, 1), ...
+        # x = p_v + tau t_v with t_v = (-a_v1, a_v0).
+        X = np.empty((2, m, m + 1, R))
+        X[:, :, 0] = Pv
+        x = np.add(Pv[:, :, None], tau * (Av[::-1] * _TURN[:, :, None, None]), out=X[:, :, 1:])
         # The two lines meet at the origin, so x is a rounding error away from it and
         # every row holds there: |a_l . x| <= |x| (1 + 4 eps) for unit rows, within
         # the tolerance tol (1 + |x|) whenever |x| <= tol / 4.  The rows are checked
         # one by one only where that bound does not settle it (near-parallel rows).
-        nx = np.sqrt(x0 * x0 + x1 * x1)
-        loose = pair & ~(nx <= 0.25 * tol)
-        if loose.any():
-            rx = k0[:, None] * x0 + k1[:, None] * x1                 # (l, k, v, T)
-            pair &= ~loose | (rx.min(0) >= -(tol + tol * nx))
-        good_x = pair
+        # (A pair's tau is finite, so its |x| is not NaN.)
+        sq = x * x
+        nx = np.sqrt(sq[0] + sq[1])
+        loose = pair & (nx > _QUARTER_TOL)
+        if np.count_nonzero(loose):
+            rx = A[:, :, None, None] * x[:, None]                    # (2, l, v, k, R)
+            rx = rx[0] + rx[1]
+            pair &= ~loose | (np.minimum.reduce(rx, 0) >= ntol - tol * nx)
         ee = e * e
-        cost_p = np.where(good_p, ee, -np.inf)                       # (v, T)
-        cost_x = np.where(good_x, ee + tau * tau, -np.inf)           # (k, v, T)
-    # The largest cost, then qp2's key order: the lowest v, p_v before v's pairs
-    # (v, 0), (v, 1), ...
-    top = np.maximum(cost_p.max(0), cost_x.max((0, 1)))
-    hit_x = cost_x == top
-    hit_p = cost_p == top
-    v = np.argmax(hit_p | hit_x.any(0), 0)
-    t = np.arange(len(ux))
-    on_p = hit_p[v, t]
-    k = np.argmax(hit_x[:, v, t], 0)
-    pick = np.empty((len(t), 2))
-    pick[:, 0] = np.where(on_p, p0[v, t], x0[k, v, t])
-    pick[:, 1] = np.where(on_p, p1[v, t], x1[k, v, t])
-    found = top > -np.inf
-    out[todo] = np.where(found[:, None], pick, out[todo])
-    return out
+        cost = np.empty((m, m + 1, R))
+        cost[:, 0] = np.where(good_p, ee, _NINF)
+        cost[:, 1:] = np.where(pair, ee[:, None] + tau * tau, _NINF)
+    # The largest cost, ties to the first in key order (the lowest v, p_v before v's
+    # pairs, then the lowest k): argmax's first maximum.
+    cost = cost.reshape(-1, R)
+    best = cost.argmax(0)
+    t = np.arange(R)
+    found = todo & (cost[best, t] > _NINF)
+    return np.where(found, X.reshape(2, -1, R)[:, best, t], U)
 
 
-def _roll_sense(side, jammed, p_i, owner, p_j, pack, tie_sign):
+def _roll_sense(U, jammed, owner, D, sq, pack, tie_sign):
     """Sense (+1 along ``side``, -1 against it) in which each jammed outlier rolls.
 
     Toward the emptier side: the neighbours within ``ROLL_REACH`` spacings, each
@@ -499,32 +648,28 @@ def _roll_sense(side, jammed, p_i, owner, p_j, pack, tie_sign):
     next to each other then roll apart instead of head on, and a team that came
     together long on one axis fills out the other (with senses fixed by id, a
     50-robot rendezvous froze as an ellipse 1.5 times as long as wide).
-    ``tie_sign`` (n,) (by id) decides when the sides balance.
+    ``tie_sign`` (n,) (by id, or one for all) decides when the sides balance.
 
-    ``jammed`` (J,) are the batch indices of the robots that roll, ascending, and
-    ``side`` (J, 2) their sideways directions; returns the senses (J,).
+    ``jammed`` (n,) marks the robots that roll, ``side = (-u_y, u_x)`` with ``U``
+    (2, n) their sideways directions; ``D`` (2, E) and ``sq`` (E,) are each edge's
+    ``m_i - m_j`` and its squared length.  Returns the senses of all n robots
+    (meaningful where jammed).
     """
-    n = len(p_i)
-    side_n = np.zeros((n, 2))
-    side_n[jammed] = side
-    mine = np.zeros(n, bool)
-    mine[jammed] = True
-    edges = np.flatnonzero(mine[owner])
-    o = owner[edges]
-    rel = p_j[edges] - p_i[o]
-    d2 = rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1]
-    near = d2 <= (ROLL_REACH * pack[o]) ** 2
-    o, rel, d2 = o[near], rel[near], d2[near]
-    s = side_n[o]
-    lateral = (rel[:, 0] * s[:, 0] + rel[:, 1] * s[:, 1]) / np.maximum(d2, 1e-12)
-    crowd = np.bincount(o, weights=lateral, minlength=n)[jammed]
-    spread = np.bincount(o, weights=np.abs(lateral), minlength=n)[jammed]
-    seen = np.bincount(o, minlength=n)[jammed] > 0
-    tie = ~seen | (np.abs(crowd) <= 1e-9 * spread)
-    return np.where(tie, tie_sign[jammed], np.where(crowd > 0.0, -1.0, 1.0))
+    n = U.shape[1]
+    near = jammed[owner] & (sq <= ((ROLL_REACH * pack) ** 2)[owner])
+    e = near.nonzero()[0]
+    o = owner[e]
+    # (m_j - m_i) . side / |m_j - m_i|^2 with side = (-u_y, u_x).
+    lateral = D.take(e, 1) * U[::-1].take(o, 1)
+    lateral = (lateral[0] - lateral[1]) / np.maximum(sq[e], _TINY)
+    crowd = np.bincount(o, weights=lateral, minlength=n)
+    spread = np.bincount(o, weights=np.abs(lateral), minlength=n)
+    seen = np.bincount(o, minlength=n) > 0
+    tie = ~seen | (np.abs(crowd) <= _NANO * spread)
+    return np.where(tie, tie_sign, np.where(crowd > _ZERO, _MINUS_ONE, _ONE))
 
 
-def _skirt_obstacles(u, p_i, obstacles, gains):
+def _skirt_obstacles(U, p_i, obstacles, gains):
     """Eq. (S4): a robot pulled into an obstacle it touches slides around it instead.
 
     ``obstacles`` (K, 3) or (n, K, 3) are circles ``(x, y, r)`` whose radius is the
@@ -532,31 +677,35 @@ def _skirt_obstacles(u, p_i, obstacles, gains):
     component of ``u`` into it is replaced by a tangential one of the same size
     (toward the side ``u`` already leans to; counter-clockwise when head on): the
     filter alone would stop a robot pulled straight at an obstacle for good.  The
-    obstacles are visited in order (a loop over the few K, vectorised over robots).
+    obstacles are visited in order (a loop over those some robot touches,
+    vectorised over robots); ``U`` (2, n) in and out.
     """
+    n = U.shape[1]
     obstacles = np.asarray(obstacles, float)
     if obstacles.ndim < 3:
-        obstacles = np.broadcast_to(obstacles.reshape(-1, 3), (len(p_i), obstacles.size // 3, 3))
-    for k in range(obstacles.shape[1]):
-        ob = obstacles[:, k]
-        out = p_i - ob[:, :2]
-        d = _norms(out)
-        act = (d > 0.0) & ~(d - ob[:, 2] > gains.contact_tolerance)
-        if not act.any():
+        obstacles = np.broadcast_to(obstacles.reshape(-1, 3), (n, obstacles.size // 3, 3))
+    # Which robot touches which obstacle depends on the positions only.
+    out_x = p_i[:, 0, None] - obstacles[:, :, 0]                     # (n, K)
+    out_y = p_i[:, 1, None] - obstacles[:, :, 1]
+    d = np.hypot(out_x, out_y)
+    touch = (d > 0.0) & ~(d - obstacles[:, :, 2] > gains.contact_tolerance)
+    for k in np.flatnonzero(np.logical_or.reduce(touch, 0)):
+        act = touch[:, k]
+        w = np.where(act, d[:, k], 1.0)
+        nx, ny = out_x[:, k] / w, out_y[:, k] / w
+        ux, uy = U
+        inward = -(ux * nx + uy * ny)
+        act = act & ~(inward <= 0.0)
+        if not np.count_nonzero(act):
             continue
-        nrm = out / np.where(act, d, 1.0)[:, None]
-        inward = -(u[:, 0] * nrm[:, 0] + u[:, 1] * nrm[:, 1])
-        act &= ~(inward <= 0.0)
-        if not act.any():
-            continue
-        t0, t1 = -nrm[:, 1], nrm[:, 0]
-        side = u[:, 0] * t0 + u[:, 1] * t1
+        side = ux * -ny + uy * nx                                    # u . t, t = (-n_y, n_x)
         side = np.where(np.abs(side) < 1e-9 * np.maximum(1.0, inward), 1.0, side)
         turn = np.copysign(inward, side)
-        slid = np.stack(((u[:, 0] + inward * nrm[:, 0]) + turn * t0,
-                         (u[:, 1] + inward * nrm[:, 1]) + turn * t1), -1)
-        u = np.where(act[:, None], slid, u)
-    return u
+        slid = np.empty((2, n))
+        slid[0] = (ux + inward * nx) + turn * -ny
+        slid[1] = (uy + inward * ny) + turn * nx
+        U = np.where(act, slid, U)
+    return U
 
 
 def team_meeting(meeting, owner, meet_j, has_meet, *, controller, C_i=None, C_j=None):
@@ -594,15 +743,23 @@ def team_meeting(meeting, owner, meet_j, has_meet, *, controller, C_i=None, C_j=
     meeting = np.asarray(meeting, float).reshape(-1, 2)
     n = len(meeting)
     has = np.asarray(has_meet, bool).reshape(-1)
-    o = np.asarray(owner, np.intp).reshape(-1)[has]
-    z_j = np.asarray(meet_j, float).reshape(-1, 2)[has]
+    o = np.asarray(owner, np.intp).reshape(-1)
+    z_j = np.asarray(meet_j, float).reshape(-1, 2)
+    if len(has) != len(o):
+        raise ValueError(f'has_meet has {len(has)} edges, owner {len(o)}')
+    every = np.count_nonzero(has) == len(has)
+    if not every:
+        o, z_j = o[has], z_j[has]
     if controller == 'uncertainty':
         # Eq. (U2): well-localized robots anchor the meeting point.
-        p_j = precision(np.asarray(C_j, float).reshape(-1, 2, 2)[has])
+        C_j = np.asarray(C_j, float).reshape(-1, 2, 2)
         return _information_meeting(meeting, precision(np.asarray(C_i, float).reshape(-1, 2, 2)),
-                                    o, z_j, p_j)
+                                    o, z_j, precision(C_j if every else C_j[has]))
     count = np.bincount(o, minlength=n)
-    new = (meeting + _sum_vectors(o, n, z_j)) / (count + 1)[:, None]
+    c1 = count + 1
+    new = ((meeting.T + _sums(o, n, z_j.T)) / c1).T.copy()
+    if np.count_nonzero(count) == n:
+        return new
     return np.where((count > 0)[:, None], new, meeting)
 
 
@@ -647,10 +804,14 @@ def team_spacing(controller, base, C_i, owner, C_j, R_i=None, R_j=None, *, kappa
     owner = np.asarray(owner, np.intp).reshape(-1)
     C_i = np.asarray(C_i, float).reshape(-1, 2, 2)
     C_j = np.asarray(C_j, float).reshape(-1, 2, 2)
+    # (take: the same copy as C_i[owner], without fancy indexing's per-row cost.)
     if controller == 'uncertainty':
         # Eq. (U1): the margin with the buffer of the pair's own belief jitter.
-        return rest_lengths(C_i[owner], np.asarray(R_i, float).reshape(-1, 2, 2)[owner], C_j,
+        return rest_lengths(C_i.take(owner, 0),
+                            np.asarray(R_i, float).reshape(-1, 2, 2).take(owner, 0), C_j,
                             R_j, base=base, buffer=buffer, kappa=kappa,
                             process_noise=process_noise, sigmas=sigmas, gamma=gamma, dt=dt,
                             belief=belief)
-    return base + kappa * np.sqrt(np.maximum(lambda_max_2x2(C_i[owner] + C_j), 0.0))
+    S = C_i.take(owner, 0)
+    S += C_j
+    return base + kappa * np.sqrt(np.maximum(lambda_max_2x2(S), 0.0))
