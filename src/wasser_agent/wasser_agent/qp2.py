@@ -37,6 +37,15 @@ operations in the same order and so bit-identical results: a NumPy one
 vectorised over any leading batch dimensions (a team of robots), and a
 scalar one with Python floats for one small problem (one robot), where NumPy's
 per-call overhead would dominate.
+
+A caller that builds many problems may scale their rows once itself
+(:func:`unit_rows`) and hand them to either path (:func:`_solve_unit`,
+:func:`_search`).  The scalar search can take a polygon around the origin
+(the speed polygon) apart and skip its rows at points where they provably
+hold strictly (:func:`inner_radius2`), and the recovery bisection
+(:func:`_bisect_rows`) decides most of its tests by one candidate or by an
+infeasibility certificate: shortcuts that give the same answers, not
+approximations.
 """
 
 import math
