@@ -68,8 +68,10 @@ def sweeps(seeds_50: str, seeds_100: str) -> tuple:
                        f'--steps 1200 --set "{BIG}"'),
         ('n50_formation', f'--tasks formation --noise 0.05,0.15 --robots 50 '
                           f'--seeds {seeds_50} --steps 1500 {formation_settings(50)}'),
+        # At N = 100 the outliers need longer still: seeds 0 and 1 ended 1.00 and 1.02
+        # times the bound at 1800 steps, 0.96 and 0.92 at 3600.
         ('n100', f'--tasks rendezvous --noise 0.05,0.1 --robots 100 '
-                 f'--seeds {seeds_100} --steps 1800 --set "{BIG}"'),
+                 f'--seeds {seeds_100} --steps 3600 --set "{BIG}"'),
         ('n100_target', f'--tasks target --noise 0.05,0.1 --robots 100 '
                         f'--seeds {seeds_100} --steps 1200 --set "{BIG}"'),
         ('n100_formation', f'--tasks formation --noise 0.05,0.1 --robots 100 '
@@ -141,7 +143,10 @@ def write(lines: list) -> None:
                '"share < d_th": fraction of '
                'neighbouring pair-steps with a true distance below 0.15 m (eps = 0.05); '
                '"enforced": below d_th plus the derived buffer. Recovery: robot-steps on '
-               'which a barrier was negative (docs/safety.md).', ''] + lines + ['', END]
+               'which a barrier was negative (docs/safety.md). Steps of 0.033 s: 900 at '
+               'N = 10; rendezvous 1800 at N = 50 and 3600 at N = 100 (its outliers roll '
+               'round the packed team for minutes), target 1200, formation 1500 and 2400.',
+               ''] + lines + ['', END]
     text = DOC.read_text() if DOC.exists() else '# Robustness and safety figures\n'
     if BEGIN in text:
         head, rest = text.split(BEGIN, 1)
