@@ -264,3 +264,18 @@ def test_meeting_and_rest_lengths_do_not_depend_on_the_batch():
                     assert np.array_equal(ref, team[i])
                     assert np.array_equal(own, rest_lengths(C_i[i], R_i[i], C_j[e], R_j[e],
                                                             base=0.2, **kw))
+
+
+def test_row_sums_are_the_same_over_many_edges(monkeypatch):
+    """_sums adds both rows in one bincount for a few edges, row by row for many:
+    the same sums, in edge order, bit for bit."""
+    rng = np.random.default_rng(4)
+    n = 50
+    owner = np.sort(rng.integers(0, n, 3000))
+    V = rng.normal(size=(2, 3000)) * 10.0 ** rng.integers(-8, 8, (2, 3000))
+    many = team_laws._sums(owner, n, V)
+    monkeypatch.setattr(team_laws, '_MANY_EDGES', 10 ** 9)
+    few = team_laws._sums(owner, n, V)
+    for row in range(2):
+        ref = np.bincount(owner, weights=V[row], minlength=n)
+        assert np.array_equal(many[row], ref) and np.array_equal(few[row], ref)

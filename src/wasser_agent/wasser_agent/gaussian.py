@@ -99,7 +99,8 @@ def _bures_rows(Ri, Rj):
     """:func:`bures_sq` from the root rows (:func:`_root_rows`) of ``Ci`` and ``Cj``, (4, K) each.
 
     Rows ``i`` of ``Ri`` and ``Rj`` are ``(a, b, d, 2b)`` of ``Ci^1/2`` and
-    ``Cj^1/2``; every entry below is the operation the formula of
+    ``Cj^1/2`` (``Rj`` may stop at ``d``: (3, K)); every entry below is the operation
+    the formula of
     :func:`bures_sq` names, two of its components per array operation
     (``(a, b)`` and ``(b, d)`` are the views ``[0:2]`` and ``[1:3]``).
     """

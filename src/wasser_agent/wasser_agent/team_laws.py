@@ -138,11 +138,21 @@ def _sums(owner, n, V, bins=None):
 
     One :func:`numpy.bincount` over both rows: ``bins`` (2E,) is ``owner`` for the
     x row and ``owner + n`` for the y row (:func:`_bins`), and a bin's entries are
-    added in edge order, as the per-row sums would add them.
+    added in edge order, as the per-row sums would add them.  Over many edges
+    (where the copies cost more than a call) one bincount per row: the same sums.
     """
+    if len(owner) > _MANY_EDGES:
+        out = np.empty((2, n))
+        out[0] = np.bincount(owner, weights=V[0], minlength=n)
+        out[1] = np.bincount(owner, weights=V[1], minlength=n)
+        return out
     if bins is None:
         bins = _bins(owner, n)
     return np.bincount(bins, weights=V.ravel(), minlength=2 * n).reshape(2, n)
+
+
+#: Above this many edges :func:`_sums` sums each row by itself.
+_MANY_EDGES = 1000
 
 
 def _bins(owner, n):
@@ -211,10 +221,10 @@ def _pair_bures(C_i, owner, C_j, j_rows):
     if len(j_rows) != len(C_j):
         raise ValueError(f'j_rows has {len(j_rows)} edges, C_j {len(C_j)}')
     roots = _root_rows(C_i)
-    R_j = roots.take(j_rows, 1)               # -1 (not in the batch): replaced below
+    R_j = roots[:3].take(j_rows, 1)           # -1 (not in the batch): replaced below
     lost = j_rows < 0
     if np.count_nonzero(lost):
-        R_j[:, lost] = _root_rows(C_j[lost])
+        R_j[:, lost] = _root_rows(C_j[lost])[:3]
     return _bures_rows(roots.take(owner, 1), R_j)
 
 
