@@ -56,6 +56,9 @@ class Neighbors(NamedTuple):
     meeting: np.ndarray       # (E, 2) its meeting-point estimate, eq. (S5) [m]
     has_meeting: np.ndarray   # (E,) bool: ``meeting`` is known
     clear: np.ndarray         # (E,) bool: keep clear only (no current belief)
+    #: (E,) the neighbour's row in this batch when ``cov`` is that row's published
+    #: covariance bit for bit (-1: a belief from elsewhere); None: unknown.
+    row: Optional[np.ndarray] = None
 
     @classmethod
     def empty(cls) -> 'Neighbors':
@@ -199,7 +202,7 @@ class TeamKernel:
                               d_th=c.d_th, d_des=d_des, target=target, spacing=spacing,
                               lone_spacing=self._spacing_base, slots=slots,
                               obstacles=self._obstacle_margins(C_i), team_size=c.n_robots,
-                              roll_sign=self.roll_sign[rows])
+                              roll_sign=self.roll_sign[rows], j_rows=self._rows_of(nb, law, rows))
         u_law = result.u
         speed = np.hypot(u_law[:, 0], u_law[:, 1])
         if c.safety:
@@ -228,6 +231,15 @@ class TeamKernel:
         self.belief.predict(v, omega, c.dt, rows)
         return TeamDecision(v, omega, u_law, res, np.asarray(result.n_saturated, int),
                             segment_count(lo, n))
+
+    def _rows_of(self, nb: Neighbors, law, rows) -> Optional[np.ndarray]:
+        """Law edges' neighbour rows among ``rows`` (-1: not stepped here), or None."""
+        if nb.row is None:
+            return None
+        where = np.full(self.n, -1, np.intp)
+        where[rows] = np.arange(len(rows))
+        r = np.asarray(nb.row, np.intp)[law]
+        return np.where(r >= 0, where[np.maximum(r, 0)], -1)
 
     def spacing(self, C_i, owner, C_j, R_i, R_j):
         """Rest lengths s_ij [m] of the 'spacing' law on each edge (:func:`team_spacing`)."""
@@ -281,4 +293,4 @@ def team_neighbors(published: Published, pairs, ids=None) -> Neighbors:
     p = published
     ids = np.arange(len(p.mean)) if ids is None else np.asarray(ids, np.intp)
     return Neighbors(i, ids[j], p.mean[j], p.cov[j], p.fix[j], p.fix_cov[j], p.heading[j],
-                     p.meeting[j], np.ones(len(j), bool), np.zeros(len(j), bool))
+                     p.meeting[j], np.ones(len(j), bool), np.zeros(len(j), bool), j)
