@@ -80,19 +80,54 @@ def random_initial_poses(s: Scenario, rng: np.random.Generator) -> np.ndarray:
         pts[0] = rng.uniform(lo, hi)
         while not clear(pts[0]):
             pts[0] = rng.uniform(lo, hi)
-        count, tries = 1, 0
-        while count < s.n_robots and tries < 500 * s.n_robots:
-            tries += 1
-            cand = rng.uniform(lo, hi)
-            d = np.linalg.norm(pts[:count] - cand, axis=1)
-            if d.min() >= sep and d.min() <= reach and clear(cand):
-                pts[count] = cand
-                count += 1
+        count = _place(pts, rng, lo, hi, sep, reach, clear, 500 * s.n_robots)
         pts = pts[:count]
         if len(pts) == s.n_robots:
             theta = rng.uniform(-np.pi, np.pi, s.n_robots)
             return np.column_stack([np.asarray(pts), theta])
     return lattice_initial_poses(s, rng)
+
+
+#: Candidates :func:`_place` draws at a time.
+_PLACE_BLOCK = 256
+
+
+def _place(pts, rng, lo, hi, sep, reach, clear, max_tries) -> int:
+    """Fill ``pts[1:]`` by random sequential placement; returns how many are placed.
+
+    Candidate k is ``rng.uniform(lo, hi)``, accepted when its nearest placed robot
+    is between ``sep`` and ``reach`` away and it is ``clear`` of the obstacles,
+    until every robot is placed or ``max_tries`` candidates were drawn.  The
+    candidates are drawn and measured against the robots placed so far a block at
+    a time, then decided one by one (measured also against the block's accepted
+    ones); the generator is left exactly where drawing them one by one leaves it.
+    """
+    n, count, tries = len(pts), 1, 0
+    while count < n and tries < max_tries:
+        state = rng.bit_generator.state
+        block = rng.uniform(lo, hi, size=(min(_PLACE_BLOCK, max_tries - tries), 2))
+        diff = pts[None, :count, :] - block[:, None, :]
+        d_min = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]).min(axis=1)
+        used = 0
+        first = count
+        for b, cand in enumerate(block):
+            if count >= n:
+                break
+            used = b + 1
+            d = d_min[b]
+            if count > first:
+                new = pts[first:count] - cand
+                d = min(d, float(np.sqrt(new[:, 0] * new[:, 0] + new[:, 1] * new[:, 1]).min()))
+            if sep <= d <= reach and clear(cand):
+                pts[count] = cand
+                count += 1
+        tries += used
+        if used < len(block):
+            # Give back the candidates never looked at: the stream goes on as if drawn
+            # one by one.
+            rng.bit_generator.state = state
+            rng.uniform(lo, hi, size=(used, 2))
+    return count
 
 
 def _hex_lattice(s: Scenario) -> np.ndarray:
