@@ -272,15 +272,22 @@ def n_components(A):
     ndarray of int, shape (...)
         Component count (1 means connected).
     """
-    from scipy.sparse import csr_matrix
+    from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     A = np.asarray(A) != 0
     n = A.shape[-1]
     flat = A.reshape(-1, n, n)
-    out = np.empty(len(flat), int)
-    for k, a in enumerate(flat):
-        out[k] = connected_components(csr_matrix(a), directed=False, return_labels=False)
-    return out.reshape(A.shape[:-2])
+    steps = len(flat)
+    if not steps or not n:
+        return np.zeros(A.shape[:-2], int)
+    # All steps as one block-diagonal graph (node t n + i): one labelling call.
+    t, i, j = np.nonzero(flat)
+    graph = coo_matrix((np.ones(len(t), bool), (t * n + i, t * n + j)),
+                       shape=(steps * n, steps * n)).tocsr()
+    _, labels = connected_components(graph, directed=False)
+    # A component lies within one step: count each at its step.
+    first_node = np.unique(labels, return_index=True)[1]
+    return np.bincount(first_node // n, minlength=steps).reshape(A.shape[:-2])[()]
 
 
 def ever_disconnected(A):
