@@ -124,7 +124,7 @@ class LocalSafetyFilter:
     def _rows(self, m_i, C_i, m_j, C_j, mask, obstacles):
         """Rows ``A u >= b`` of a step, their kinds, the smallest barrier and drops."""
         m_i, C_i, owner, m_j, C_j, mask = self._inputs(m_i, C_i, m_j, C_j, mask)
-        A, b, kind, min_barrier, n_dropped = self.team._rows(
+        A, b, kind, min_barrier, n_dropped, _flat = self.team._rows(
             m_i, C_i, owner, m_j, C_j, mask, _obstacle_rows(obstacles, self.n_obstacles),
             np.ones(1, bool))
         real = kind[0] >= 0
