@@ -694,3 +694,19 @@ def test_relative_neighborhood_is_the_rng_each_end_agrees_and_it_spans(seed):
     mst, reached = _mst(D, reach)
     assert mst <= edges
     assert len(edges) < 0.5 * sum(D[i, j] <= reach for i in range(30) for j in range(i + 1, 30))
+
+
+def test_the_rows_a_step_applies_hold_at_its_filtered_input():
+    """LocalSafetyFilter._rows (bench_core's exact-vs-OSQP rows) are the rows solve meets."""
+    from wasser_agent.safety import LocalSafetyFilter
+    filt = LocalSafetyFilter(10)
+    m_j = np.array([[0.35, 0.0], [0.3, 0.25], [-0.2, 0.4], [0.0, -0.5]])
+    covs = np.repeat(1e-4 * np.eye(2)[None], len(m_j), axis=0)
+    A, b, kind, h_min, dropped = filt._rows(np.zeros(2), 1e-4 * np.eye(2), m_j, covs,
+                                            np.zeros(len(m_j), bool), None)
+    assert A.shape == (len(b), 2) and len(kind) == len(b) and dropped == 0
+    assert (kind == 0).any() and h_min > 0.0
+    res = filt.solve(np.zeros(2), 1e-4 * np.eye(2), np.array([2.0, 0.0]), m_j, covs)
+    assert res.status == 'solved'
+    assert np.all(A @ res.u >= b - 1e-9)
+    assert np.any(np.abs(A @ res.u - b) <= 1e-9)      # the nominal was cut by a row
