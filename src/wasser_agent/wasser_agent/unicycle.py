@@ -3,7 +3,6 @@
 The laws in :mod:`wasser_agent.laws` output a planar velocity ``u`` for a
 single integrator; the robots are unicycles (Robotarium GRITSbots).
 """
-import math
 
 import numpy as np
 
@@ -96,17 +95,14 @@ def lookahead_to_unicycle(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
     realized : numpy.ndarray, shape (2,)
         The point's velocity these commands give (m/s): ``u`` unless a limit clipped.
     """
-    c, s = math.cos(theta), math.sin(theta)
-    ux, uy = float(u[0]), float(u[1])
-    v = min(max(ux * c + uy * s, -v_max), v_max)
-    omega = min(max((uy * c - ux * s) / lookahead, -omega_max), omega_max)
-    lw = lookahead * omega
-    return v, omega, np.array((v * c - lw * s, v * s + lw * c))
+    v, omega, realized = lookahead_to_unicycle_array(np.reshape(u, (1, 2)), np.reshape(theta, 1),
+                                                     lookahead, v_max, omega_max)
+    return float(v[0]), float(omega[0]), realized[0]
 
 
 def lookahead_to_unicycle_array(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
                                 omega_max=GRITSBOT_OMEGA_MAX):
-    """:func:`lookahead_to_unicycle` of a batch, elementwise (the same operations in order).
+    """:func:`lookahead_to_unicycle` of a batch, elementwise (the kernel's mapping).
 
     Parameters
     ----------
