@@ -23,17 +23,14 @@ from wasser_agent.inputs import chi2_quantile, check_range
 from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, LawGains
 from wasser_agent.barriers import lookahead_step_error, resolve_buffer
 from wasser_agent.safety import SafetyParams, SafetyResult
+from wasser_agent.team_belief import FixRejected
+from wasser_agent.team_kernel import Neighbors, TeamKernel
 from wasser_agent.unicycle import MAPPINGS
 
+__all__ = ['AgentConfig', 'AgentCore', 'Decision', 'FixRejected', 'NeighborBelief', 'OwnBelief',
+           'neighbor_edges']
+
 BELIEF_MODES = ('ekf', 'raw')
-
-
-class FixRejected(ValueError):
-    """A plausibility gate refused a robot's first fix (``reason`` names the gate)."""
-
-    def __init__(self, reason: str):
-        super().__init__(reason)
-        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -223,8 +220,6 @@ class AgentCore:
     """
 
     def __init__(self, robot_id: int, config: AgentConfig):
-        # Imported here: the kernel's modules import this one's neighbours, not it.
-        from wasser_agent.team_kernel import TeamKernel
         self.robot_id = int(robot_id)
         self.config = config
         self.kernel = TeamKernel(config, [self.robot_id])
@@ -352,7 +347,6 @@ def neighbor_edges(neighbors: Sequence[NeighborBelief],
                    keep_clear: Sequence[NeighborBelief] = ()):
     """One robot's :class:`wasser_agent.team_kernel.Neighbors`: its neighbours, then the
     robots it keeps clear of."""
-    from wasser_agent.team_kernel import Neighbors
     every = list(neighbors) + list(keep_clear)
     if not every:
         return Neighbors.empty()

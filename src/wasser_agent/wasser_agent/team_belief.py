@@ -38,7 +38,17 @@ from wasser_agent.inputs import (FIX_COVARIANCE, INNOVATION, OUTSIDE_ARENA, chi2
                                  covariance_in_gate)
 from wasser_agent.unicycle import wrap_angle
 
-__all__ = ['TeamBelief', 'OK', 'REFUSED', 'RESET', 'FIRST_REFUSED', 'INVALID', 'NOT_READY']
+__all__ = ['TeamBelief', 'FixRejected', 'OK', 'REFUSED', 'RESET', 'FIRST_REFUSED', 'INVALID',
+           'NOT_READY']
+
+
+class FixRejected(ValueError):
+    """A plausibility gate refused a robot's first fix (``reason`` names the gate)."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
 
 #: Status of a row of :meth:`TeamBelief.fuse` / :meth:`TeamBelief.predict`.
 OK = 0             # the fix was used (EKF update, or the first fix initialised the filter)
@@ -956,8 +966,6 @@ class TeamBelief:
         idx = self._rows(rows)
         for s, i in zip(np.asarray(status).reshape(-1), idx):
             if s == FIRST_REFUSED:
-                # Imported here: agent_core imports the kernel that imports this module.
-                from wasser_agent.agent_core import FixRejected
                 raise FixRejected(self.rejection[i])
             if s == INVALID:
                 raise ValueError(self.error[i])

@@ -56,7 +56,7 @@ class Neighbors(NamedTuple):
     meeting: np.ndarray       # (E, 2) its meeting-point estimate, eq. (S5) [m]
     has_meeting: np.ndarray   # (E,) bool: ``meeting`` is known
     clear: np.ndarray         # (E,) bool: keep clear only (no current belief)
-    #: (E,) the neighbour's row in this batch when ``cov`` is that row's published
+    #: (E,) the neighbour's index in this batch when ``cov`` is that robot's published
     #: covariance bit for bit (-1: a belief from elsewhere); None: unknown.
     row: Optional[np.ndarray] = None
 
@@ -147,28 +147,28 @@ class TeamKernel:
         """The beliefs N(m_i, C_i) to publish ('raw' mode: the last fixes themselves)."""
         b = self.belief
         z, R = b.last_z.copy(), b.last_R.copy()
+        # TeamBelief's arrays are already copies.
         if self.config.belief == 'raw':
-            return Published(z.copy(), R.copy(), b.heading.copy(), b.heading_var.copy(),
-                             np.zeros(self.n, bool), z, R, b.meeting.copy())
-        return Published(b.mean.copy(), b.cov.copy(), b.heading.copy(), b.heading_var.copy(),
-                         b.clamped.copy(), z, R, b.meeting.copy())
+            return Published(z, R, b.heading, b.heading_var, np.zeros(self.n, bool),
+                             z.copy(), R.copy(), b.meeting.copy())
+        return Published(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R,
+                         b.meeting.copy())
 
     # -- decision --------------------------------------------------------------------
 
-    def decide(self, nb: Neighbors, rows=None) -> TeamDecision:
+    def decide(self, nb: Neighbors, own: Optional[Published] = None) -> TeamDecision:
         """Commands of the robots from their neighbours' beliefs, then the EKF predict.
 
-        ``nb`` lists, for every robot of the batch (``rows`` None) or for the
-        robots ``rows`` (then ``nb.owner`` indexes into ``rows``), the beliefs
-        of the robots it detects this step, as :class:`Neighbors` describes.
+        ``nb`` lists, for every robot of the batch, the beliefs of the robots it
+        detects this step, as :class:`Neighbors` describes; ``own`` is this step's
+        :meth:`published` beliefs when the caller already has them.
         """
         c = self.config
-        rows = np.arange(self.n) if rows is None else np.asarray(rows, np.intp)
-        n = len(rows)
-        own = self.published()
-        m_i, C_i = own.mean[rows], own.cov[rows]
-        th_i, fix_i, R_i = own.heading[rows], own.fix[rows], own.fix_cov[rows]
-        ids = self.ids[rows]
+        n = self.n
+        own = self.published() if own is None else own
+        m_i, C_i = own.mean, own.cov
+        th_i, fix_i, R_i = own.heading, own.fix, own.fix_cov
+        ids = self.ids
         la = c.control_lookahead
         law = ~np.asarray(nb.clear, bool)
         owner = np.asarray(nb.owner, np.intp)
@@ -187,10 +187,10 @@ class TeamKernel:
         else:
             p_i, p_j = q_i, q_j
         d_des = self._d_des[ids[lo], nb_id] if self._d_des is not None else None
-        meeting = team_meeting(self.belief.meeting[rows], lo, nb.meeting[law],
+        meeting = team_meeting(self.belief.meeting, lo, nb.meeting[law],
                                np.asarray(nb.has_meeting, bool)[law],
                                controller=c.controller, C_i=C_i, C_j=C_j)
-        self.belief.meeting[rows] = meeting
+        self.belief.meeting[:] = meeting
         target = self._target
         if c.task == 'rendezvous' and c.law == 'spacing':
             target = meeting + ahead_i   # the meeting point, for the controlled point
@@ -202,7 +202,8 @@ class TeamKernel:
                               d_th=c.d_th, d_des=d_des, target=target, spacing=spacing,
                               lone_spacing=self._spacing_base, slots=slots,
                               obstacles=self._obstacle_margins(C_i), team_size=c.n_robots,
-                              roll_sign=self.roll_sign[rows], j_rows=self._rows_of(nb, law, rows))
+                              roll_sign=self.roll_sign,
+                              j_rows=None if nb.row is None else nb.row[law])
         u_law = result.u
         speed = np.hypot(u_law[:, 0], u_law[:, 1])
         if c.safety:
@@ -228,18 +229,9 @@ class TeamKernel:
                                     k_omega=c.k_omega, v_max=c.v_max, omega_max=c.omega_max,
                                     clip=c.safety and c.clip_speed,
                                     filt=self.filter if c.safety else None)
-        self.belief.predict(v, omega, c.dt, rows)
+        self.belief.predict(v, omega, c.dt)
         return TeamDecision(v, omega, u_law, res, np.asarray(result.n_saturated, int),
                             segment_count(lo, n))
-
-    def _rows_of(self, nb: Neighbors, law, rows) -> Optional[np.ndarray]:
-        """Law edges' neighbour rows among ``rows`` (-1: not stepped here), or None."""
-        if nb.row is None:
-            return None
-        where = np.full(self.n, -1, np.intp)
-        where[rows] = np.arange(len(rows))
-        r = np.asarray(nb.row, np.intp)[law]
-        return np.where(r >= 0, where[np.maximum(r, 0)], -1)
 
     def spacing(self, C_i, owner, C_j, R_i, R_j):
         """Rest lengths s_ij [m] of the 'spacing' law on each edge (:func:`team_spacing`)."""

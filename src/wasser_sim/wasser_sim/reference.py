@@ -90,7 +90,7 @@ def run_reference(scenario: Scenario,
         # the agent (FixRejected, ValueError).
         kernel.belief.raise_for(kernel.fuse(fx.z, fx.R, fx.heading, fx.heading_var))
         beliefs = kernel.published()
-        d = kernel.decide(team_neighbors(beliefs, (sens.i, sens.j)))
+        d = kernel.decide(team_neighbors(beliefs, (sens.i, sens.j)), beliefs)
         r = d.safety
         out['u_nom'][k] = d.u_nom
         out['u'][k] = r.u
