@@ -133,13 +133,9 @@ class LocalSafetyFilter:
     def speed_interval(self, direction, offset=None) -> Tuple[float, float]:
         """Admissible speeds ``v`` of the velocity ``v d + w`` under the last solve's rows.
 
-        A unicycle cannot realize every planar velocity: its centre moves along
-        its heading ``d`` only (``w = 0``), and a look-ahead point whose turn
-        rate is clipped moves at ``v d + w`` with ``w = l omega e_perp`` fixed.
-        Every row ``a^T u >= b`` of the last :meth:`solve` (as applied, i.e.
-        scaled on a recovery step) bounds ``v``; clipping ``v`` into the
-        returned interval makes what the robot actually does satisfy the rows.
-        Returns ``(lo, hi)``; ``lo > hi`` when no ``v`` satisfies every row.
+        :meth:`TeamSafetyFilter.speed_interval` for this robot: ``direction`` is
+        its unit heading ``d``, ``offset`` the fixed part ``w`` [m/s].  Returns
+        ``(lo, hi)``; ``lo > hi`` when no ``v`` satisfies every row.
         """
         d = np.asarray(direction, dtype=float).reshape(1, 2)
         w = None if offset is None else np.asarray(offset, dtype=float).reshape(1, 2)
