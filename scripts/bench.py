@@ -15,8 +15,8 @@ noisy, shared machine compare as ratios:
 2. the reference runner (whole loop in one process): ms per step;
 3. the ROS system in lockstep: steps/s, real-time factor, CPU and memory per
    agent process, sampled from /proc; and (section ``foxglove``) the real-time
-   factor at N = 10 with ``--foxglove`` and a client on every channel, as a ratio
-   to runs without it, alternated in the same invocation;
+   factor at N = 10 with ``--foxglove`` (served by the monitor) and a client on every
+   channel, as a ratio to runs without it, alternated in the same invocation;
 4. real-time mode: latency from a fix being published to the command computed
    from it arriving, measured by a harness node against real agent processes.
 
@@ -674,13 +674,15 @@ def _foxglove_watcher(log_path: str, stop: threading.Event, counts: dict):
                 counts['messages'] = counts.get('messages', 0) + 1
 
 
-class _FoxgloveCpu(threading.Thread):
-    """CPU of the run's Foxglove node (% of one core) over the stepping window, as
-    ProcSampler measures the agents': from ``team connected`` to ``done:``."""
+class _ListenerCpu(threading.Thread):
+    """CPU of one of the run's processes (% of one core; ``module``, by default the
+    monitor, which serves Foxglove) over the stepping window, as ProcSampler measures
+    the agents': from ``team connected`` to ``done:``."""
 
-    def __init__(self, sim_log: str, period: float = 0.2):
+    def __init__(self, sim_log: str, period: float = 0.2,
+                 module: bytes = b'wasser_eval.monitor_node'):
         super().__init__(daemon=True)
-        self.sim_log, self.period = sim_log, period
+        self.sim_log, self.period, self.module = sim_log, period, module
         self.first = self.last = None
         self.stop_event = threading.Event()
 
@@ -692,7 +694,7 @@ class _FoxgloveCpu(threading.Thread):
                     if handle.read().rsplit(')', 1)[1].split()[1] != me:
                         continue
                 with open(f'/proc/{entry}/cmdline', 'rb') as handle:
-                    if b'wasser_eval.foxglove_node' in handle.read():
+                    if self.module in handle.read():
                         return int(entry)
             except (OSError, IndexError):
                 continue
@@ -723,7 +725,8 @@ class _FoxgloveCpu(threading.Thread):
 
 
 def bench_foxglove(table: Table, quick: bool):
-    """N = 10 lockstep with and without ``--foxglove`` (a client watching every channel).
+    """N = 10 lockstep with and without ``--foxglove`` (a client watching every channel),
+    both as ``wasser run --no-record`` runs them: with the monitor, which serves Foxglove.
 
     Runs alternate in pairs whose order flips each time (without, with, with, without,
     ...), so that a drift of the machine's load falls on both sides; medians compare.
@@ -732,20 +735,21 @@ def bench_foxglove(table: Table, quick: bool):
     n, steps = 10, (200 if quick else 600)
     pairs = 1 if quick else 4
     rates = {False: [], True: []}
-    served, node_cpu, pair_ratios = 0, [], []
+    served, node_cpu, pair_ratios = 0, {False: [], True: []}, []
     for k in range(pairs):
         for with_server in ((False, True) if k % 2 == 0 else (True, False)):
             tmp = tempfile.mkdtemp(prefix='wasser-bench-')
             stop, counts = threading.Event(), {}
             watcher = threading.Thread(target=_foxglove_watcher, daemon=True, args=(
-                os.path.join(tmp, 'logs', 'foxglove.log'), stop, counts))
-            cpu = _FoxgloveCpu(os.path.join(tmp, 'logs', 'simulator.log'))
+                os.path.join(tmp, 'logs', 'monitor.log'), stop, counts))
+            cpu = _ListenerCpu(os.path.join(tmp, 'logs', 'simulator.log'))
+            cpu.start()
             if with_server:
                 watcher.start()
-                cpu.start()
             try:
-                team.run_team(scenario_for(n, steps), tmp, record=False, progress=False,
-                              agents_per_process=1, timeout_s=120.0 + 2.0 * steps,
+                team.run_team(scenario_for(n, steps), tmp, record=False, monitor=True,
+                              progress=False, agents_per_process=1,
+                              timeout_s=120.0 + 2.0 * steps,
                               foxglove_port=0 if with_server else None)
                 with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
                     done = _DONE_RATE_RE.findall(handle.read())
@@ -759,12 +763,12 @@ def bench_foxglove(table: Table, quick: bool):
                 print(exc, file=sys.stderr)
             finally:
                 stop.set()
+                cpu.stop_event.set()
+                cpu.join(5.0)
+                node_cpu[with_server].append(cpu.percent())
                 if with_server:
                     watcher.join(5.0)
-                    cpu.stop_event.set()
-                    cpu.join(5.0)
                     served += counts.get('messages', 0)
-                    node_cpu.append(cpu.percent())
                 shutil.rmtree(tmp, ignore_errors=True)
     if not rates[False] or not rates[True]:
         return
@@ -777,8 +781,11 @@ def bench_foxglove(table: Table, quick: bool):
     table.row(f'ROS lockstep N = {n}: with / without, pair by pair (median of '
               f'{len(pair_ratios)})', float(np.median(pair_ratios)) if pair_ratios else math.nan,
               'ratio', '')
-    table.row(f'ROS lockstep N = {n}: CPU of the Foxglove node while stepping (median)',
-              float(np.nanmedian(node_cpu)) if node_cpu else math.nan, '% of core', '')
+    for with_server in (False, True):
+        table.row(f'ROS lockstep N = {n}: CPU of the monitor while stepping, '
+                  f'{"serving" if with_server else "not serving"} Foxglove (median)',
+                  float(np.nanmedian(node_cpu[with_server])) if node_cpu[with_server]
+                  else math.nan, '% of core', '')
 
 
 # -- 3c. discovery at scale ------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Foxglove: a live run served over the Foxglove WebSocket protocol, read by our own client
 (the `websockets` package speaking the protocol, not the SDK's client), and the scene
 drawn into the bag, read back by rosbags and by our readers."""
+import copy
 import json
 import re
 import struct
@@ -109,9 +110,11 @@ def live_run(tmp_path_factory):
             sys.executable, str(ROOT / 'scripts' / 'wasser'), 'run', '--robots', str(N_ROBOTS),
             '--steps', str(STEPS), '--seed', '3', '--out', str(out), '--foxglove', '0',
             '--domain-id', str(reservation.domain_id)], expected_exit=True)
-        port = wait_for_port(out / 'logs' / 'foxglove.log', run.popen, 90)
+        # A recorded run is served by its recorder: no viewer process of its own.
+        port = wait_for_port(out / 'logs' / 'recorder.log', run.popen, 90)
         client = watch(port, run.popen, 180)
         assert run.popen.wait(timeout=120) == 0
+        assert not (out / 'logs' / 'foxglove.log').exists()
         yield out, client
     finally:
         group.stop()
@@ -384,6 +387,107 @@ def test_the_node_decodes_the_team_as_the_messages_say():
     assert whole == partial
     assert all((covs[0][i] == covs[1][i]).all() for i in covs[0]) and covs[0].keys() == \
         covs[1].keys()
+
+
+class _Canvas:
+    """A TeamServer stand-in: every step is due; each drawing is kept."""
+
+    port, published = 0, 0
+
+    def __init__(self):
+        self.drawn = []
+
+    def due(self, t_ns):
+        return True
+
+    def draw(self, settings, state, t_ns, frame, sensing_range):
+        self.drawn.append((t_ns, copy.deepcopy(state)))
+
+
+def test_the_live_view_draws_the_same_team_from_bytes_and_from_messages():
+    """The recorder feeds serialized bytes, the monitor messages: the same drawings."""
+    import random
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+    from wasser_eval.foxglove_live import LiveView
+    from wasser_eval.foxglove_node import RAW_DECODERS
+    from wasser_msgs.msg import Belief, Detections, SafetyStatus
+    rng = random.Random(5)
+    canvases = _Canvas(), _Canvas()
+    views = LiveView(canvases[0], 2, RAW_DECODERS), LiveView(canvases[1], 2)
+    for step in range(3):
+        for i in (1, 0):
+            belief, detections = _filled(Belief(), rng), _filled(Detections(), rng)
+            safety, truth = _filled(SafetyStatus(), rng), _filled(Odometry(), rng)
+            belief.robot_id = detections.robot_id = safety.robot_id = i
+            truth.header.stamp.sec, truth.header.stamp.nanosec = step, 0
+            for view, wire in zip(views, (serialize_message, lambda m: m)):
+                view.feed(f'/robot_{i}/belief', wire(belief))
+                view.feed(f'/robot_{i}/detections', wire(detections))
+                view.feed(f'/robot_{i}/safety_status', wire(safety))
+                view.feed('/wasser/events', wire(belief))            # not a robot's: ignored
+                view.feed(f'/robot_{i}/ground_truth', wire(truth))
+            expected_recoveries = views[1].state.recoveries_total
+    raw, whole = canvases[0].drawn, canvases[1].drawn
+    # A step is drawn once both robots' ground truths of it are in, not before.
+    assert [t for t, _ in raw] == [t for t, _ in whole] == [0, 10**9, 2 * 10**9]
+    for (_, a), (_, b) in zip(raw, whole):
+        covs = (a.covs, b.covs)
+        a.covs = b.covs = {}
+        assert a == b and sorted(a.poses) == [0, 1]
+        assert all((covs[0][i] == covs[1][i]).all() for i in (0, 1))
+    assert whole[-1][1].recoveries_total == expected_recoveries
+
+
+@pytest.mark.timeout(400)
+def test_a_run_without_a_bag_is_served_by_its_monitor(tmp_path):
+    """``--no-record --foxglove``: the monitor serves the scene, and every robot in it
+    stands where the reference runner puts it (the lockstep run equals it)."""
+    import threading
+    import numpy as np
+    from wasser_sim.reference import run_reference
+    from wasser_sim.scenario import load_scenario
+    from wasser_sim.team import run_team
+    scenario = load_scenario(n_robots=3, steps=150, seed=2)
+    out = tmp_path / 'run'
+    got, stop = {}, threading.Event()
+
+    def client():
+        log = out / 'logs' / 'monitor.log'
+        deadline = time.monotonic() + 120
+        while not stop.is_set() and time.monotonic() < deadline:
+            found = _PORT_RE.search(log.read_text(errors='replace')) if log.exists() else None
+            if found:
+                with connect(f'ws://127.0.0.1:{found.group(1)}', subprotocols=[SUBPROTOCOL],
+                             open_timeout=10, max_size=None) as ws:
+                    c = got['client'] = FoxgloveClient(ws)
+                    while len(c.channels) < len(CHANNELS) and c.receive(1.0):
+                        pass
+                    c.subscribe(['/wasser/scene'])
+                    while c.receive(0.5) and not stop.is_set():
+                        pass
+                return
+            time.sleep(0.05)
+    watcher = threading.Thread(target=client, daemon=True)
+    watcher.start()
+    try:
+        run_team(scenario, str(out), record=False, monitor=True, foxglove_port=0,
+                 progress=False, timeout_s=600, command_timeout=60.0,
+                 agent_params={'neighbor_timeout': 60.0})
+    finally:
+        stop.set()
+        watcher.join(10)
+    assert not (out / 'logs' / 'foxglove.log').exists()
+    scenes = got['client'].messages.get('/wasser/scene', [])
+    assert len(scenes) >= 3, f'only {len(scenes)} scenes received'
+    reference = run_reference(scenario).positions
+    dt_ns = round(scenario.dt * 1e9)
+    for log_time, scene in scenes:
+        robots = {e['id']: e for e in scene['entities'] if e['id'].startswith('robot_')}
+        assert sorted(robots) == ['robot_0', 'robot_1', 'robot_2'] and log_time % dt_ns == 0
+        drawn = [[robots[f'robot_{i}']['cylinders'][0]['pose']['position'][c]
+                  for c in 'xy'] for i in range(3)]
+        assert np.max(np.abs(np.array(drawn) - reference[log_time // dt_ns])) <= 1e-9
 
 
 def test_a_step_is_drawn_with_its_own_ground_truths():

@@ -1,9 +1,12 @@
 """Foxglove node: serve a live run to the Foxglove app over its WebSocket protocol.
 
-Node ``foxglove``, started by ``wasser run --foxglove [PORT]``.  It listens to the run
-and, each time every robot's ground truth of a step has arrived, hands the team's latest
-state to :class:`wasser_eval.foxglove_server.TeamServer` (scene, transforms, time series,
-safety table; see :mod:`wasser_eval.foxglove_scene`) at that step's simulation time.
+Node ``foxglove``: a stand-alone viewer of a run, for a run that has no listener to
+host the view (``wasser run --foxglove`` serves from the recorder or the monitor, which
+receive these topics anyway: :func:`declare_live_view`), a bridge run, or a team that
+someone else started.  It feeds a :class:`wasser_eval.foxglove_live.LiveView`, which,
+each time every robot's ground truth of a step has arrived, draws the team's latest
+state (scene, transforms, time series, safety table; :mod:`wasser_eval.foxglove_scene`)
+at that step's simulation time.
 
 =============================  ========================================  ===
 ``/wasser/scenario``           std_msgs/String (YAML, transient local)   in
@@ -33,6 +36,7 @@ The node logs ``serving ... on ws://HOST:PORT`` once it listens.
 """
 import os
 import signal
+from typing import Optional
 
 import rclpy
 import yaml
@@ -46,10 +50,9 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
-from wasser_eval import foxglove_scene as fs
 from wasser_eval.foxglove_cdr import CdrReader, StampReader
+from wasser_eval.foxglove_live import LiveView
 from wasser_eval.foxglove_server import DEFAULT_MAX_RATE, DEFAULT_PORT, TeamServer
-from wasser_eval.markers import MarkerSettings
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
 # What the node reads of each message (wasser_eval.foxglove_scene.on_*: the same names).
@@ -88,6 +91,48 @@ def yield_cpu(nice: int):
                            min(19, os.getpriority(os.PRIO_PROCESS, int(tid)) + nice))
         except OSError:         # a thread that ended meanwhile
             pass
+
+
+#: The stand-alone node's payloads are serialized: how :class:`LiveView` reads them.
+RAW_DECODERS = {
+    'stamp': _STAMP, 'recovery': lambda raw: bool(_RECOVERY.values(raw)[0]),
+    'ground_truth': _TRUTH.message, 'belief': _BELIEF.message,
+    'detections': _DETECTIONS.message, 'safety_status': _SAFETY.message}
+
+
+def declare_live_view(node: Node, scenario: Optional[dict],
+                      decoders=None) -> Optional[LiveView]:
+    """Declare ``foxglove_port`` (default -1: none), ``foxglove_host`` and
+    ``foxglove_max_rate`` on a run's listener (recorder, monitor) and, with a port,
+    start the server and return the :class:`LiveView` the listener is to feed.
+
+    Raises
+    ------
+    ValueError
+        A port is given but the scenario (which says how many robots to wait for, and
+        the arena) is missing or has no ``n_robots``.
+    """
+    p = node.declare_parameter
+    port = p('foxglove_port', -1, ParameterDescriptor(
+        description='serve the run to Foxglove on this TCP port (0: any free one; -1: do not)',
+        integer_range=[IntegerRange(from_value=-1, to_value=65535, step=1)],
+        read_only=True)).value
+    host = p('foxglove_host', '127.0.0.1', ParameterDescriptor(
+        description="address the Foxglove server listens on ('0.0.0.0': any)",
+        read_only=True)).value
+    max_rate = p('foxglove_max_rate', DEFAULT_MAX_RATE, ParameterDescriptor(
+        description='most steps drawn per second of wall time [Hz] (0: every step)',
+        floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1000.0)],
+        read_only=True)).value
+    if port < 0:
+        return None
+    if not scenario or 'n_robots' not in scenario:
+        raise ValueError('foxglove_port needs the scenario (scenario_yaml, with n_robots)')
+    view = LiveView(TeamServer(port=port, host=host, max_rate=max_rate),
+                    int(scenario['n_robots']), decoders)
+    view.configure(scenario)
+    node.get_logger().info(view.banner(host))
+    return view
 
 
 class FoxgloveNode(Node):
@@ -133,90 +178,60 @@ class FoxgloveNode(Node):
                                          enable_rosout=False,
                                          parameter_overrides=[Parameter('use_sim_time',
                                                                         value=False)])
-        self._safety_subs, self._belief_subs, self._detection_subs = {}, {}, {}
-        self._safety_raw = {}       # robot -> latest safety status not yet decoded
-        self.settings = MarkerSettings()
-        self.frame = 'map'
-        self.sensing_range = 1.2
-        self.state = fs.TeamState()
-        self.gate = fs.StepGate(self.n_robots)
-        self._subscribed = set()
+        self._lazy = {}             # (robot, kind) -> subscription taken on demand
         self.server = TeamServer(port=port, host=host, max_rate=max_rate)
+        self.view = None
+        self._host = host
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(String, '/wasser/scenario', self._on_scenario, latched)
         if self.n_robots:
             self._subscribe_robots(self.n_robots)
-        self.get_logger().info(
-            f'serving {self.n_robots or "the scenario"} robots to Foxglove on '
-            f'ws://{host}:{self.server.port} (subprotocol foxglove.sdk.v1)')
+        else:
+            self.get_logger().info(
+                f'serving the scenario\'s robots to Foxglove on ws://{host}:'
+                f'{self.server.port} (subprotocol foxglove.sdk.v1)')
 
     def _on_scenario(self, msg: String):
         try:
             scenario = yaml.safe_load(msg.data)
-            self.settings = MarkerSettings.from_scenario(scenario)
-            self.frame = str(scenario.get('frame', 'map'))
-            self.sensing_range = float(scenario.get('sensing_range', self.sensing_range))
             n = int(scenario.get('n_robots', 10))
+            if self.view is None:
+                self._subscribe_robots(self.n_robots or n)
+            self.view.configure(scenario)
         except (yaml.YAMLError, AttributeError, TypeError, ValueError) as err:
             self.get_logger().error(f'ignoring a scenario that cannot be read: {err}')
-            return
-        if not self.n_robots:
-            self.n_robots = n
-            self.gate = fs.StepGate(n)
-            self._subscribe_robots(n)
 
     def _subscribe_robots(self, n: int):
+        self.view = LiveView(self.server, n, RAW_DECODERS)
+        self.view.before_draw = self._take_pending
         for i in range(n):
-            if i in self._subscribed:
-                continue
             ns = self.robot_ns.format(id=i)
             self.create_subscription(Odometry, f'{ns}/ground_truth',
                                      lambda raw, i=i: self._on_truth(i, raw), self._qos,
                                      raw=True)
             inputs = self._inputs.create_subscription
-            self._safety_subs[i] = inputs(SafetyStatus, f'{ns}/safety_status', _ignore,
-                                          self._qos, raw=True)
-            self._belief_subs[i] = inputs(Belief, f'{ns}/belief', _ignore,
-                                          self._latest_qos, raw=True)
-            self._detection_subs[i] = inputs(Detections, f'{ns}/detections', _ignore,
+            self._lazy[i, 'safety_status'] = inputs(SafetyStatus, f'{ns}/safety_status',
+                                                    _ignore, self._qos, raw=True)
+            self._lazy[i, 'belief'] = inputs(Belief, f'{ns}/belief', _ignore,
                                              self._latest_qos, raw=True)
-            self._subscribed.add(i)
+            self._lazy[i, 'detections'] = inputs(Detections, f'{ns}/detections', _ignore,
+                                                 self._latest_qos, raw=True)
+        if self.n_robots:
+            self.get_logger().info(self.view.banner(self._host))
 
-    def _take_safety(self, i: int):
-        """Count robot ``i``'s waiting safety statuses' recoveries; keep the latest."""
-        taken = _take_all(self._safety_subs[i])
-        if taken:
-            recovered = sum(bool(_RECOVERY.values(raw)[0]) for raw in taken)
-            self.state.recoveries_total += recovered
-            self._safety_raw[i] = taken[-1]
+    def _take(self, i: int, kind: str):
+        for raw in _take_all(self._lazy[i, kind]):
+            getattr(self.view, 'safety' if kind == 'safety_status' else kind)(i, raw)
+
+    def _take_pending(self):
+        for i, kind in self._lazy:
+            self._take(i, kind)
 
     def _on_truth(self, i: int, raw: bytes):
-        if i in self._safety_subs:
-            self._take_safety(i)
-        t_ns = _STAMP(raw)
-        if self.gate.truth(i, t_ns, raw) and self.server.due(t_ns):
-            self._decode_step()
-            self.server.draw(self.settings, self.state, t_ns, self.frame,
-                             self.sensing_range)
-
-    def _decode_step(self):
-        """Bring :attr:`state` to the step just completed: its ground truths, and each
-        robot's latest belief, detections and safety status."""
-        state = self.state
-        for i, raw in self.gate.payloads.items():
-            fs.on_truth(state, i, _TRUTH.message(raw))
-        for i in self._safety_subs:
-            self._take_safety(i)
-        for raw in self._safety_raw.values():
-            fs.on_safety(state, _SAFETY.message(raw), count=False)
-        self._safety_raw.clear()
-        for subs, reader, on in ((self._belief_subs, _BELIEF, fs.on_belief),
-                                 (self._detection_subs, _DETECTIONS, fs.on_detections)):
-            for sub in subs.values():
-                taken = _take_all(sub)
-                if taken:
-                    on(state, reader.message(taken[-1]))
+        # Statuses are counted as their robot's ground truths come (the queue stays short).
+        self._take(i, 'safety_status')
+        self.view.truth(i, raw)
 
 
 def _ignore(_raw):

@@ -16,9 +16,13 @@ truth is in and again on SIGINT/SIGTERM, once what was still queued is taken in.
 ``/robot_<i>/belief``          wasser_msgs/Belief                        in
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in
 ``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   in (counted)
-``/robot_<i>/detections``      wasser_msgs/Detections                    in (ignored)
+``/robot_<i>/detections``      wasser_msgs/Detections                    in (Foxglove)
 ``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (ignored)
 =============================  ========================================  ===
+
+With ``foxglove_port`` >= 0 it also serves the run to Foxglove from these messages
+(:func:`wasser_eval.foxglove_node.declare_live_view`; ``wasser run --no-record
+--foxglove``).
 """
 import signal
 import sys
@@ -41,6 +45,7 @@ from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
+from wasser_eval.foxglove_node import declare_live_view
 from wasser_eval.run_data import RunData
 from wasser_eval.run_summary import fix_rejections, summarize, write_summary
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
@@ -80,6 +85,7 @@ class Monitor(Node):
         self.rejected = [0] * n
         self.fix_rejected = [0] * n
         self.events = []
+        self.view = declare_live_view(self, self.scenario)
         self.written_final = False
         self.last_message = time.monotonic()    # steady time of the latest message [s]
         qos = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE,
@@ -101,7 +107,9 @@ class Monitor(Node):
                 sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m),
                     latched)]
             sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
-            sub(Detections, f'{ns}/detections', lambda m: None, qos)
+            sub(Detections, f'{ns}/detections',
+                (lambda m, i=i: self.view.detections(i, m)) if self.view else (lambda m: None),
+                qos)
             sub(Twist, f'{ns}/cmd_vel', lambda m: None, qos)
         self.get_logger().info(f'watching {n} robots for {steps} steps; summary to '
                                f'{self.output}')
@@ -125,6 +133,8 @@ class Monitor(Node):
         if 0 <= k <= self.steps:
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
             self.poses[k, i] = p.x, p.y, 2.0 * np.arctan2(q.z, q.w)
+            if self.view is not None:
+                self.view.truth(i, msg)
             if k == self.steps and not self.written_final and \
                     np.isfinite(self.poses[k]).all():
                 self.written_final = True
@@ -138,6 +148,8 @@ class Monitor(Node):
             self.covs[k, i] = np.asarray(b.covariance, float).reshape(2, 2)
             self.fixes[k, i] = b.fix_x, b.fix_y
             self.fix_covs[k, i] = np.asarray(b.fix_covariance, float).reshape(2, 2)
+        if self.view is not None:
+            self.view.belief(i, b)
 
     def _on_status(self, i: int, st: SafetyStatus):
         self.last_message = time.monotonic()
@@ -150,6 +162,8 @@ class Monitor(Node):
             self.fallback[k, i] = bool(st.fallback)
             self.min_barrier[k, i] = st.min_barrier
             self.decided[k, i] = True
+        if self.view is not None:
+            self.view.safety(i, st)
 
     def _on_fix(self, i: int):
         self.last_message = time.monotonic()
@@ -218,6 +232,8 @@ def main(args=None):
         if node is not None:
             try:
                 node.write()    # before any DDS teardown, which has been seen to hang
+                if node.view is not None:
+                    node.get_logger().info(f'served {node.view.close()} steps to Foxglove')
             finally:
                 node.destroy_node()
         rclpy.try_shutdown()

@@ -19,6 +19,10 @@ received it, as ``ros2 bag record`` does, also under ``use_sim_time`` (sim time 
 zero before ``/clock`` arrives, and stands still while a lockstep simulator waits).  The
 simulation time of a message is in its header stamp, and ``/clock`` is recorded.
 Discovery and flushing run on steady-clock timers for the same reason.
+
+With ``foxglove_port`` >= 0 it also serves the run to Foxglove from the messages it
+records (:func:`wasser_eval.foxglove_node.declare_live_view`; ``wasser run
+--foxglove``): watching adds no subscription to the run.
 """
 import functools
 import importlib
@@ -30,6 +34,7 @@ from pathlib import Path
 from typing import Dict, List, Set
 
 import rclpy
+import yaml
 from ament_index_python.packages import get_package_share_directory
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
@@ -43,6 +48,7 @@ from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
                                 QosReliability, QosTime)
 
 from wasser_eval.bag import BagError, BagWriter, ensure_type, wasser_typestore
+from wasser_eval.foxglove_node import RAW_DECODERS, declare_live_view
 
 #: Subscription queue depth: deep enough for a burst of a whole team's lockstep step.
 DEPTH = 1000
@@ -88,6 +94,12 @@ class Recorder(Node):
                         'rcl would parse the YAML)',
             read_only=True))
 
+        scenario_yaml = self.get_parameter('scenario_yaml').value
+        scenario = yaml.safe_load(scenario_yaml) if scenario_yaml else None
+        if scenario is not None and not isinstance(scenario, dict):
+            raise ValueError("parameter 'scenario_yaml' is not a YAML mapping")
+        #: Foxglove view fed with what is recorded (None: not served).
+        self.view = declare_live_view(self, scenario, RAW_DECODERS)
         output = self.get_parameter('output').value
         if not output:
             raise ValueError("parameter 'output' (the bag directory) is required")
@@ -100,7 +112,7 @@ class Recorder(Node):
         share = Path(get_package_share_directory('wasser_msgs')) / 'msg'
         self._typestore = wasser_typestore(share)
         self._bag = BagWriter(output, self._typestore,
-                              scenario_yaml=self.get_parameter('scenario_yaml').value,
+                              scenario_yaml=scenario_yaml,
                               custom_data={'wasser.log_time': 'system time of receipt'})
         self._system_clock = Clock(clock_type=ClockType.SYSTEM_TIME)
         self._recorded: Dict[str, _Recorded] = {}
@@ -208,6 +220,8 @@ class Recorder(Node):
 
     def _on_message(self, connection, rawdata: bytes):
         self._bag.write(connection, self._system_clock.now().nanoseconds, rawdata)
+        if self.view is not None:
+            self.view.feed(connection.topic, rawdata)
 
     def close(self) -> Dict[str, int]:
         """Close the bag (summary and metadata.yaml) and log the messages per topic."""
@@ -272,7 +286,7 @@ def main(args=None):
     try:
         try:
             node = Recorder()
-        except (BagError, ValueError) as err:
+        except (BagError, ValueError, yaml.YAMLError) as err:
             get_logger('recorder').fatal(str(err))
             status = 1
         else:
@@ -292,6 +306,8 @@ def main(args=None):
         if node is not None:
             try:
                 node.close()  # before any DDS teardown, which has been seen to hang
+                if node.view is not None:
+                    node.get_logger().info(f'served {node.view.close()} steps to Foxglove')
             finally:
                 node.destroy_node()
         rclpy.try_shutdown()

@@ -169,8 +169,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     (:mod:`wasser_sim.run_registry`) says where the run's processes are while it lives.
     In real-time mode a window of 100 steps below 95 % of 1/dt is warned about.
     ``viz`` starts the marker node with the recorder (``wasser run`` draws the markers
-    into the bag after the run instead, from step 0); ``foxglove_port`` starts
-    :mod:`wasser_eval.foxglove_node`, which serves the run to the Foxglove app there.
+    into the bag after the run instead, from step 0); ``foxglove_port`` serves the run
+    to the Foxglove app there, from the recorder, else the monitor (which receive every
+    robot's topics anyway), else from the stand-alone :mod:`wasser_eval.foxglove_node`.
 
     ``discovery`` says how the processes find each other: ``'simple'``, Fast DDS's
     loopback discovery (no process more, but it was seen to find at most 32
@@ -197,8 +198,11 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     if agents_per_process is None:
         agents_per_process = -(-scenario.n_robots // MAX_AGENT_PROCESSES)
     n_agent_procs = -(-scenario.n_robots // max(1, int(agents_per_process)))
-    others = 1 + (2 if record and viz else 1 if record else 0) + bool(monitor) \
-        + (foxglove_port is not None)
+    # The recorder, else the monitor, serves Foxglove from what it receives anyway; a
+    # run with neither gets the stand-alone viewer.
+    fox = {} if foxglove_port is None else {'foxglove_port': int(foxglove_port)}
+    own_viewer = bool(fox) and not record and not monitor
+    others = 1 + (2 if record and viz else 1 if record else 0) + bool(monitor) + own_viewer
     discovery = resolve_discovery(discovery, n_agent_procs + others, scenario.n_robots)
     # The formation slots from the initial poses the simulator will draw (as the
     # reference runner does), so every process and the bag share them.
@@ -257,17 +261,18 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
             if record:
                 group.python('recorder', 'wasser_eval.recorder_node', '--params-file',
                              _params_file(out_dir, 'recorder', output=bag_dir,
-                                          scenario_yaml=scenario_yaml))
+                                          scenario_yaml=scenario_yaml, **fox))
                 if viz:
                     # Markers for Foxglove/RViz users who open the bag.
                     group.python('viz', 'wasser_eval.viz_node', '-p',
                                  f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
-            if foxglove_port is not None:
+            if own_viewer:
                 group.python('foxglove', 'wasser_eval.foxglove_node', '-p',
                              f'port:={int(foxglove_port)}', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
             if monitor_file:
-                start_monitor(group, out_dir, scenario_yaml, monitor_file)
+                start_monitor(group, out_dir, scenario_yaml, monitor_file,
+                              **({} if record else fox))
             # Step 0 waits for the recorder, else for the monitor, on every topic.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
             sim_argv = ['--params-file', _params_file(
@@ -342,11 +347,13 @@ def _monitor_file(out_dir: str) -> str:
     return path
 
 
-def start_monitor(group: ProcessGroup, out_dir: str, scenario_yaml: str, output: str):
-    """Start the monitor (:mod:`wasser_eval.monitor_node`) that summarizes a run to ``output``."""
+def start_monitor(group: ProcessGroup, out_dir: str, scenario_yaml: str, output: str,
+                  **params):
+    """Start the monitor (:mod:`wasser_eval.monitor_node`) that summarizes a run to
+    ``output``; ``params`` are more of its parameters (``foxglove_port``)."""
     return group.python('monitor', 'wasser_eval.monitor_node', '--params-file',
                         _params_file(out_dir, 'monitor', scenario_yaml=scenario_yaml,
-                                     output=output))
+                                     output=output, **params))
 
 
 def prepare_run_dir(scenario: Scenario, out_dir: str, record: bool,
