@@ -401,6 +401,9 @@ def _search(rows, r, ux, uy, tol, first=False, spd=None, r_spd=None, inner2=-1.0
     kv``, ``lam_j = 0`` for a projection), the ``k`` and ``|A|`` its rows carry.
     """
     every, r_all = (rows + spd, r + r_spd) if spd else (rows, r)
+    # A point outside the inner disc is checked against the polygon first: the
+    # same conjunction, and the rows a rejected intersection fails are mostly there.
+    outer = spd + rows if spd else rows
     best = None
     best_cost = -math.inf
     for rv, (kv, av0, av1, _, _, nv) in zip(r_all, every):
@@ -414,17 +417,18 @@ def _search(rows, r, ux, uy, tol, first=False, spd=None, r_spd=None, inner2=-1.0
         # violates (the only possible partners j, in row order).
         holds = True
         partners = []
-        for row in (rows if d2 <= inner2 else every):
-            rj = row[1] * px + row[2] * py - row[3]
+        for kj, a0, a1, cj, sj, nj in (rows if d2 <= inner2 else every):
+            rj = a0 * px + a1 * py - cj
             if rj < 0.0:
-                partners.append((rj, row))
-                holds = holds and rj >= -(row[4] + tp)
+                partners.append((rj, kj, a0, a1, nj))
+                if holds and not rj >= -(sj + tp):
+                    holds = False
         cost = e * e
         if holds and cost > best_cost:
             best, best_cost = (px, py, kv, nv, e, kv, nv, 0.0), cost
             if first:
                 return best
-        for rj, (kj, a0, a1, _, _, nj) in partners:
+        for rj, kj, a0, a1, nj in partners:
             s = av0 * a1 - av1 * a0
             if not abs(s) > _PARALLEL:
                 continue
@@ -436,8 +440,10 @@ def _search(rows, r, ux, uy, tol, first=False, spd=None, r_spd=None, inner2=-1.0
                 x, y = px + tau * -av1, py + tau * av0
                 x2 = x * x + y * y
                 tx = tol * math.sqrt(x2)
-                if all(b0 * x + b1 * y - cb >= -(sb + tx)
-                       for _, b0, b1, cb, sb, _ in (rows if x2 <= inner2 else every)):
+                for _, b0, b1, cb, sb, _ in (rows if x2 <= inner2 else outer):
+                    if not b0 * x + b1 * y - cb >= -(sb + tx):
+                        break
+                else:
                     best, best_cost = (x, y, kv, nv, lam_v, kj, nj, lam_j), cost
                     if first:
                         return best
@@ -585,23 +591,32 @@ def _certificate(every, r_all, ux, uy, tol, radius):
         if not rv < 0.0:
             continue
         _, av0, av1, _, _, _ = every[v]
+        rel_v = rel[v]
         e = -rv
         px, py = ux + e * av0, uy + e * av1
         for j, (_, a0, a1, cj, _, _) in enumerate(every):
-            if not a0 * px + a1 * py - cj < 0.0:
+            rj = a0 * px + a1 * py - cj
+            if not rj < 0.0:
                 continue
-            lam = _proof((rel[v], rel[j]), radius)
-            if lam is not None and _excluded((rel[v], rel[j]), lam, radius):
-                return (v, j), lam
+            # _proof of a pair needs g = a_v^T a_j < 0.
+            if av0 * a0 + av1 * a1 < 0.0:
+                lam = _proof((rel_v, rel[j]), radius)
+                if lam is not None and _excluded((rel_v, rel[j]), lam, radius):
+                    return (v, j), lam
             s = av0 * a1 - av1 * a0
             if not abs(s) > _PARALLEL:
                 continue
-            tau = -(a0 * px + a1 * py - cj) / s
+            tau = -rj / s
             x, y = px + tau * -av1, py + tau * av0
-            k = min(range(len(every)), key=lambda i: rel[i][0] * x + rel[i][1] * y - rel[i][2])
-            if k in (v, j):
+            # The row most violated at x (the first of the smallest, as min() picks).
+            k, low = 0, rel[0][0] * x + rel[0][1] * y - rel[0][2]
+            for i, (b0, b1, cb) in enumerate(rel):
+                val = b0 * x + b1 * y - cb
+                if val < low:
+                    k, low = i, val
+            if k == v or k == j:
                 continue
-            trio = (rel[v], rel[j], rel[k])
+            trio = (rel_v, rel[j], rel[k])
             lam = _proof(trio, radius)
             if lam is not None and _excluded(trio, lam, radius):
                 return (v, j, k), lam
@@ -629,7 +644,10 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
       from the origin fails some row of ``spd`` by far more than its
       tolerance): the rows that proved the last infeasible test
       (:func:`_certificate`) still exclude the disc ``|u| <= radius`` at this
-      ``t``, so every candidate fails one of them.
+      ``t``, so every candidate fails one of them; where the last feasible
+      candidate fails, new such rows are looked for before the search (a
+      failed test is the likelier outcome then, and its proof costs less than
+      the search that finds nothing).
 
     Returns ``t``, or None when infeasible at t = 0.
     """
@@ -641,6 +659,26 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
     # (:func:`_excluded`), and (index in var, lam) of its scaled rows.
     cert = []
 
+    def certify(every, r_all):
+        """Keep the rows that prove this test infeasible, if some do (:func:`_certificate`)."""
+        found = _certificate(every, r_all, ux, uy, tol, radius)
+        if found is None:
+            return False
+        ks, lam = found
+        wx = wy = f = scale = 0.0
+        items = []
+        for k, lk in zip(ks, lam):
+            wx += lk * every[k][1]
+            wy += lk * every[k][2]
+            if nf <= k < nf + len(var):
+                items.append((k - nf, lk))
+            else:
+                c = _relaxed(every[k], tol, radius)
+                f += lk * c
+                scale += lk * (1.0 + abs(c))
+        cert[:] = [math.hypot(wx, wy), f, scale, items]
+        return True
+
     def feasible(t):
         var_rows, r_var = [], []
         at_u0 = at_fixed
@@ -650,7 +688,8 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
             rk = a0 * ux + a1 * uy - ck
             var_rows.append((k, a0, a1, ck, sk, nk))
             r_var.append(rk)
-            at_u0 = at_u0 and rk >= -(sk + tu)
+            if at_u0 and not rk >= -(sk + tu):
+                at_u0 = False
         if at_u0:
             return True
         if cert:
@@ -664,30 +703,20 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
                 return False
         rows, r = fixed + var_rows, r_fixed + r_var
         every, r_all = rows + spd, r + r_spd
-        if warm and _candidate_holds(every, r_all, *warm, ux, uy, tol, rows, inner2):
-            return True
+        if warm:
+            if _candidate_holds(every, r_all, *warm, ux, uy, tol, rows, inner2):
+                return True
+            # The last feasible candidate fails: most often the test is infeasible,
+            # and a proof of that is cheaper than the search that finds nothing.
+            if radius is not None and certify(every, r_all):
+                return False
         best = _search(rows, r, ux, uy, tol, True, spd, r_spd, inner2)
         if best is not None:
             nr = len(rows)
             warm[:] = [k if k >= 0 else nr - 1 - k for k in (best[2], best[5])]
             return True
-        if radius is not None:
-            found = _certificate(every, r_all, ux, uy, tol, radius)
+        if radius is not None and (warm or not certify(every, r_all)):
             cert[:] = []
-            if found is not None:
-                ks, lam = found
-                wx = wy = f = scale = 0.0
-                items = []
-                for k, lk in zip(ks, lam):
-                    wx += lk * every[k][1]
-                    wy += lk * every[k][2]
-                    if nf <= k < nf + len(var):
-                        items.append((k - nf, lk))
-                    else:
-                        c = _relaxed(every[k], tol, radius)
-                        f += lk * c
-                        scale += lk * (1.0 + abs(c))
-                cert[:] = [math.hypot(wx, wy), f, scale, items]
         return False
 
     if not feasible(0.0):
