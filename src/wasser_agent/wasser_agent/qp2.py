@@ -574,52 +574,73 @@ def _proof(rows, radius):
     return (la, lb, 1.0)
 
 
+def _relaxed_rows(every, tol, radius):
+    """``(a0, a1, c')`` of every row, ``c'`` the offset of :func:`_relaxed`."""
+    slack_r = tol * radius
+    return [(a0, a1, c - (sk + slack_r) - 1e-14 * (1.0 + radius + abs(c)))
+            for _, a0, a1, c, sk, _ in every]
+
+
 def _certificate(every, r_all, ux, uy, tol, radius):
     """Rows of ``every`` (one to three indices, with their ``lam``) that exclude the disc.
 
     Searched among the rows the candidates of :func:`_search` involve: each
-    row alone, each pair ``(v, j)`` of a violated row and a partner, and that
-    pair with the row most violated at its intersection.  None if none does.
+    row alone, then each pair ``(v, j)`` of a violated row and a partner
+    (:func:`_pair_certificate`).  None if none does.
     """
-    slack_r = tol * radius
-    rel = [(a0, a1, c - (sk + slack_r) - 1e-14 * (1.0 + radius + abs(c)))
-           for _, a0, a1, c, sk, _ in every]       # _relaxed of each row
+    rel = _relaxed_rows(every, tol, radius)
     for k, (a0, a1, c) in enumerate(rel):
         if c - math.hypot(a0, a1) * radius > 1e-12 * (1.0 + radius) * (1.0 + abs(c)):
             return (k,), (1.0,)       # _excluded of the row alone
-    for v, rv in enumerate(r_all):
-        if not rv < 0.0:
+    every_j = range(len(every))
+    for v in every_j:
+        found = _pair_certificate(every, r_all, rel, v, every_j, ux, uy, radius)
+        if found is not None:
+            return found
+    return None
+
+
+def _pair_certificate(every, r_all, rel, v, js, ux, uy, radius):
+    """The proof of :func:`_certificate` from row ``v`` and a partner among ``js``, or None.
+
+    Only for ``v`` violated at ``u0`` and partners ``j`` violated at ``p_v``:
+    the pair's own combination (:func:`_proof`), else the pair with the row
+    most violated (relaxed rows ``rel``) at the intersection of their lines.
+    """
+    rv = r_all[v]
+    if not rv < 0.0:
+        return None
+    _, av0, av1, _, _, _ = every[v]
+    rel_v = rel[v]
+    e = -rv
+    px, py = ux + e * av0, uy + e * av1
+    for j in js:
+        _, a0, a1, cj, _, _ = every[j]
+        rj = a0 * px + a1 * py - cj
+        if not rj < 0.0:
             continue
-        _, av0, av1, _, _, _ = every[v]
-        rel_v = rel[v]
-        e = -rv
-        px, py = ux + e * av0, uy + e * av1
-        for j, (_, a0, a1, cj, _, _) in enumerate(every):
-            rj = a0 * px + a1 * py - cj
-            if not rj < 0.0:
-                continue
-            # _proof of a pair needs g = a_v^T a_j < 0.
-            if av0 * a0 + av1 * a1 < 0.0:
-                lam = _proof((rel_v, rel[j]), radius)
-                if lam is not None and _excluded((rel_v, rel[j]), lam, radius):
-                    return (v, j), lam
-            s = av0 * a1 - av1 * a0
-            if not abs(s) > _PARALLEL:
-                continue
-            tau = -rj / s
-            x, y = px + tau * -av1, py + tau * av0
-            # The row most violated at x (the first of the smallest, as min() picks).
-            k, low = 0, rel[0][0] * x + rel[0][1] * y - rel[0][2]
-            for i, (b0, b1, cb) in enumerate(rel):
-                val = b0 * x + b1 * y - cb
-                if val < low:
-                    k, low = i, val
-            if k == v or k == j:
-                continue
-            trio = (rel_v, rel[j], rel[k])
-            lam = _proof(trio, radius)
-            if lam is not None and _excluded(trio, lam, radius):
-                return (v, j, k), lam
+        # _proof of a pair needs g = a_v^T a_j < 0.
+        if av0 * a0 + av1 * a1 < 0.0:
+            lam = _proof((rel_v, rel[j]), radius)
+            if lam is not None and _excluded((rel_v, rel[j]), lam, radius):
+                return (v, j), lam
+        s = av0 * a1 - av1 * a0
+        if not abs(s) > _PARALLEL:
+            continue
+        tau = -rj / s
+        x, y = px + tau * -av1, py + tau * av0
+        # The row most violated at x (the first of the smallest, as min() picks).
+        k, low = 0, rel[0][0] * x + rel[0][1] * y - rel[0][2]
+        for i, (b0, b1, cb) in enumerate(rel):
+            val = b0 * x + b1 * y - cb
+            if val < low:
+                k, low = i, val
+        if k == v or k == j:
+            continue
+        trio = (rel_v, rel[j], rel[k])
+        lam = _proof(trio, radius)
+        if lam is not None and _excluded(trio, lam, radius):
+            return (v, j, k), lam
     return None
 
 
@@ -645,9 +666,10 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
       tolerance): the rows that proved the last infeasible test
       (:func:`_certificate`) still exclude the disc ``|u| <= radius`` at this
       ``t``, so every candidate fails one of them; where the last feasible
-      candidate fails, new such rows are looked for before the search (a
-      failed test is the likelier outcome then, and its proof costs less than
-      the search that finds nothing).
+      candidate fails, the rows of that candidate are tried as such a proof
+      before the search (:func:`_pair_certificate`: a failed test is the
+      likelier outcome then, and the proof costs less than the search that
+      finds nothing).
 
     Returns ``t``, or None when infeasible at t = 0.
     """
@@ -659,9 +681,16 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
     # (:func:`_excluded`), and (index in var, lam) of its scaled rows.
     cert = []
 
-    def certify(every, r_all):
-        """Keep the rows that prove this test infeasible, if some do (:func:`_certificate`)."""
-        found = _certificate(every, r_all, ux, uy, tol, radius)
+    def certify(every, r_all, hint=None):
+        """Keep the rows that prove this test infeasible, if some do (:func:`_certificate`).
+
+        ``hint``: only those of the candidate ``(v, j)`` (indices of ``every``).
+        """
+        if hint is None:
+            found = _certificate(every, r_all, ux, uy, tol, radius)
+        else:
+            found = _pair_certificate(every, r_all, _relaxed_rows(every, tol, radius), hint[0],
+                                      hint[1:], ux, uy, radius)
         if found is None:
             return False
         ks, lam = found
@@ -707,15 +736,15 @@ def _bisect_rows(fixed, r_fixed, at_fixed, var, ux, uy, tu, tol, steps,
             if _candidate_holds(every, r_all, *warm, ux, uy, tol, rows, inner2):
                 return True
             # The last feasible candidate fails: most often the test is infeasible,
-            # and a proof of that is cheaper than the search that finds nothing.
-            if radius is not None and certify(every, r_all):
+            # and the rows of that candidate prove it at less than a search's cost.
+            if radius is not None and certify(every, r_all, warm):
                 return False
         best = _search(rows, r, ux, uy, tol, True, spd, r_spd, inner2)
         if best is not None:
             nr = len(rows)
             warm[:] = [k if k >= 0 else nr - 1 - k for k in (best[2], best[5])]
             return True
-        if radius is not None and (warm or not certify(every, r_all)):
+        if radius is not None and not certify(every, r_all):
             cert[:] = []
         return False
 
