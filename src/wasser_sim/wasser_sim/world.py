@@ -99,8 +99,8 @@ def _place(pts, rng, lo, hi, sep, reach, clear, max_tries) -> int:
     is between ``sep`` and ``reach`` away and it is ``clear`` of the obstacles,
     until every robot is placed or ``max_tries`` candidates were drawn.  The
     candidates are drawn and measured against the robots placed so far a block at
-    a time, then decided one by one (measured also against the block's accepted
-    ones); the generator is left exactly where drawing them one by one leaves it.
+    a time, then decided one by one (each one accepted measured against the rest of
+    the block); the generator is left exactly where drawing them one by one leaves it.
     """
     n, count, tries = len(pts), 1, 0
     while count < n and tries < max_tries:
@@ -108,19 +108,19 @@ def _place(pts, rng, lo, hi, sep, reach, clear, max_tries) -> int:
         block = rng.uniform(lo, hi, size=(min(_PLACE_BLOCK, max_tries - tries), 2))
         diff = pts[None, :count, :] - block[:, None, :]
         d_min = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]).min(axis=1)
+        dist = d_min.tolist()
         used = 0
-        first = count
-        for b, cand in enumerate(block):
+        for b in range(len(block)):
             if count >= n:
                 break
             used = b + 1
-            d = d_min[b]
-            if count > first:
-                new = pts[first:count] - cand
-                d = min(d, float(np.sqrt(new[:, 0] * new[:, 0] + new[:, 1] * new[:, 1]).min()))
-            if sep <= d <= reach and clear(cand):
-                pts[count] = cand
+            if sep <= dist[b] <= reach and clear(block[b]):
+                pts[count] = block[b]
                 count += 1
+                # The rest of the block measured against the robot just placed.
+                new = block[b] - block[b + 1:]
+                dist[b + 1:] = np.minimum(d_min[b + 1:], np.sqrt(
+                    new[:, 0] * new[:, 0] + new[:, 1] * new[:, 1]), out=d_min[b + 1:]).tolist()
         tries += used
         if used < len(block):
             # Give back the candidates never looked at: the stream goes on as if drawn
