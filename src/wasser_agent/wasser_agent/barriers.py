@@ -367,6 +367,8 @@ def relative_neighborhood(p_i, p_j, candidate) -> np.ndarray:
 
 #: Candidates nearest the robot that :func:`relative_neighborhood_edges` tests first.
 _RNG_NEAR = 3
+#: Pairs up to which :func:`relative_neighborhood_edges` tests them all at once.
+_RNG_ONE_PASS = 1024
 
 
 def _witnessed(j, k_lo, k_hi, base, d_i, qx, qy) -> np.ndarray:
@@ -439,6 +441,11 @@ def relative_neighborhood_edges(p_i, owner, p_j, candidate) -> np.ndarray:
     qx, qy = q[order, 0], q[order, 1]
     start = np.concatenate(([0], np.cumsum(np.bincount(o, minlength=len(p_i)))))
     rank = np.arange(len(idx)) - start[o]
+    if np.add.reduce(rank) <= _RNG_ONE_PASS:
+        # Few pairs: every one in one pass costs less than two passes.
+        keep[idx] = ~_witnessed(np.arange(len(idx)), np.zeros(len(idx), np.intp), rank,
+                                start[o], d_i, qx, qy)
+        return keep
     # A long edge of a packed team almost always has a witness among the robot's few
     # nearest candidates: test those first, and the rest only for the edges left.
     near = np.minimum(rank, _RNG_NEAR)
