@@ -194,6 +194,9 @@ class World:
         else:
             self.poses = random_initial_poses(scenario, self.rng)
         self.step_index = 0
+        # Standard deviations of the process noise of x, y and the heading.
+        self._noise_std = np.array([scenario.process_noise, scenario.process_noise,
+                                    scenario.process_heading_noise])
 
     @property
     def n(self) -> int:
@@ -228,7 +231,8 @@ class World:
         if s.noise_scale is not None or s.noise_axis_ratio is not None:
             std = np.maximum(std * noise_scales(s)[:, None], MIN_FIX_STD)
         c, si = np.cos(phi), np.sin(phi)
-        rot = np.stack([np.stack([c, -si], -1), np.stack([si, c], -1)], -2)   # (n, 2, 2)
+        rot = np.empty((n, 2, 2))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -si, si, c
         scaled = rot * std[:, None, :]                                        # Rot diag(std)
         R = scaled @ np.swapaxes(scaled, -1, -2)
         R = 0.5 * (R + np.swapaxes(R, -1, -2))
@@ -253,12 +257,10 @@ class World:
         omega = np.asarray(omega, float).reshape(n)
         v = np.where(np.isfinite(v), np.clip(v, -s.v_max, s.v_max), 0.0)
         omega = np.where(np.isfinite(omega), np.clip(omega, -s.omega_max, s.omega_max), 0.0)
-        noise = self.rng.standard_normal((n, 3)) * np.array(
-            [s.process_noise, s.process_noise, s.process_heading_noise])
-        th = self.poses[:, 2]
-        self.poses = np.column_stack([
-            self.poses[:, 0] + v * np.cos(th) * s.dt + noise[:, 0],
-            self.poses[:, 1] + v * np.sin(th) * s.dt + noise[:, 1],
-            wrap_angle(th + omega * s.dt + noise[:, 2]),
-        ])
+        noise = self.rng.standard_normal((n, 3)) * self._noise_std
+        old, th = self.poses, self.poses[:, 2]
+        self.poses = np.empty((n, 3))
+        self.poses[:, 0] = old[:, 0] + v * np.cos(th) * s.dt + noise[:, 0]
+        self.poses[:, 1] = old[:, 1] + v * np.sin(th) * s.dt + noise[:, 1]
+        self.poses[:, 2] = wrap_angle(th + omega * s.dt + noise[:, 2])
         self.step_index += 1
