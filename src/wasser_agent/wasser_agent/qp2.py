@@ -423,9 +423,9 @@ def _search(rows, r, ux, uy, tol, first=False, spd=None, r_spd=None, inner2=-1.0
                 partners.append((rj, kj, a0, a1, nj))
                 if holds and not rj >= -(sj + tp):
                     holds = False
-        cost = e * e
-        if holds and cost > best_cost:
-            best, best_cost = (px, py, kv, nv, e, kv, nv, 0.0), cost
+        ee = e * e
+        if holds and ee > best_cost:
+            best, best_cost = (px, py, kv, nv, e, kv, nv, 0.0), ee
             if first:
                 return best
         for rj, kj, a0, a1, nj in partners:
@@ -433,10 +433,12 @@ def _search(rows, r, ux, uy, tol, first=False, spd=None, r_spd=None, inner2=-1.0
             if not abs(s) > _PARALLEL:
                 continue
             tau = -rj / s
+            cost = ee + tau * tau
+            if not cost > best_cost:
+                continue
             lam_j = tau / s
             lam_v = e - (av0 * a0 + av1 * a1) * lam_j
-            cost = e * e + tau * tau
-            if lam_v >= -tol and cost > best_cost:
+            if lam_v >= -tol:
                 x, y = px + tau * -av1, py + tau * av0
                 x2 = x * x + y * y
                 tx = tol * math.sqrt(x2)
