@@ -37,7 +37,7 @@ def pairs_within(points, radius: float):
     if not radius > 0.0:
         raise ValueError(f'radius must be > 0, not {radius!r}')
     empty = np.zeros(0, np.intp)
-    if n < 2 or not np.all(np.isfinite(p)):
+    if n < 2 or not np.isfinite(p).all():
         if n >= 2:
             raise ValueError('points must be finite')
         return empty, empty, np.zeros(0)
@@ -46,9 +46,10 @@ def pairs_within(points, radius: float):
         diff = p[:, None, :] - p[None, :, :]
         dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
         near = dist <= radius
-        np.fill_diagonal(near, False)
-        i, j = np.nonzero(near)
-        return i, j, dist[i, j]
+        near.flat[::n + 1] = False                 # the diagonal
+        flat = np.flatnonzero(near)
+        i, j = np.divmod(flat, n)
+        return i, j, dist.take(flat)
     cell = np.floor((p - p.min(axis=0)) / radius).astype(np.int64)
     width = int(cell[:, 1].max()) + 3            # keys of row-neighbours never collide
     key = (cell[:, 0] + 1) * width + (cell[:, 1] + 1)
