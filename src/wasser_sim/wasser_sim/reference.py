@@ -78,10 +78,14 @@ def run_reference(scenario: Scenario,
         ('covs', (T, n, 2, 2)), ('headings', (T, n)), ('u_nom', (T, n, 2)), ('u', (T, n, 2)),
         ('cmd', (T, n, 2)), ('min_barrier', (T, n)), ('active', (T, n, 5)),
         ('saturated', (T, n)), ('solve_time_us', (T, n)))}
-    adjacency = np.zeros((T, n, n), bool)
     fallback = np.zeros((T, n), bool)
     poses = np.zeros((T + 1, n, 3))
     poses[0] = world.poses
+    fixes, fix_covs, means, covs, headings, u_nom, u, cmd = (out[name] for name in (
+        'fixes', 'fix_covs', 'means', 'covs', 'headings', 'u_nom', 'u', 'cmd'))
+    min_barrier, active, saturated, solve_time_us = (out[name] for name in (
+        'min_barrier', 'active', 'saturated', 'solve_time_us'))
+    detected = []                # each step's sensing pairs: the adjacency is set at the end
     t0 = time.perf_counter()
     for k in range(T):
         fx = world.fixes()
@@ -92,22 +96,27 @@ def run_reference(scenario: Scenario,
         beliefs = kernel.published()
         d = kernel.decide(team_neighbors(beliefs, (sens.i, sens.j)), beliefs)
         r = d.safety
-        out['u_nom'][k] = d.u_nom
-        out['u'][k] = r.u
-        out['min_barrier'][k] = r.min_barrier
-        out['active'][k] = r.active
-        out['saturated'][k] = d.n_saturated
-        out['solve_time_us'][k] = r.solve_time_us
+        u_nom[k] = d.u_nom
+        u[k] = r.u
+        min_barrier[k] = r.min_barrier
+        active[k] = r.active
+        saturated[k] = d.n_saturated
+        solve_time_us[k] = r.solve_time_us
         fallback[k] = r.fallback
-        out['fixes'][k], out['fix_covs'][k] = fx.z, fx.R
-        out['means'][k] = beliefs.mean
-        out['covs'][k] = beliefs.cov
-        out['headings'][k] = beliefs.heading
-        out['cmd'][k, :, 0], out['cmd'][k, :, 1] = d.v, d.omega
-        adjacency[k, sens.i, sens.j] = True
+        fixes[k], fix_covs[k] = fx.z, fx.R
+        means[k] = beliefs.mean
+        covs[k] = beliefs.cov
+        headings[k] = beliefs.heading
+        cmd[k, :, 0], cmd[k, :, 1] = d.v, d.omega
+        detected.append(sens.i * n + sens.j)
         world.apply(d.v, d.omega)
         poses[k + 1] = world.poses
         if progress is not None:
             progress(k + 1, T)
+    adjacency = np.zeros((T, n * n), bool)
+    if T:
+        step = np.repeat(np.arange(T), [len(x) for x in detected])
+        adjacency[step, np.concatenate(detected)] = True
+    adjacency = adjacency.reshape(T, n, n)
     return Trajectory(s, poses, adjacency=adjacency, fallback=fallback,
                       wall_s=time.perf_counter() - t0, **out)
