@@ -94,8 +94,10 @@ class TeamDecision(NamedTuple):
 
 
 def _unit(headings) -> np.ndarray:
-    th = np.asarray(headings, float)
-    return np.stack((np.cos(th), np.sin(th)), axis=-1).reshape(-1, 2)
+    th = np.asarray(headings, float).reshape(-1)
+    out = np.empty((len(th), 2))
+    out[:, 0], out[:, 1] = np.cos(th), np.sin(th)
+    return out
 
 
 class TeamKernel:
@@ -170,7 +172,9 @@ class TeamKernel:
         th_i, fix_i, R_i = own.heading, own.fix, own.fix_cov
         ids = self.ids
         la = c.control_lookahead
-        law = ~np.asarray(nb.clear, bool)
+        clear = np.asarray(nb.clear, bool)
+        # The law's edges: all of them (the arrays themselves) unless some are keep-clear.
+        law = ~clear if clear.any() else slice(None)
         owner = np.asarray(nb.owner, np.intp)
         lo = owner[law]
         nb_id = np.asarray(nb.robot_id, np.intp)[law]
