@@ -255,7 +255,7 @@ class TeamKernel:
             return None
         reach = c.sensing_range - c.connectivity_margin - 2.0 * c.control_lookahead
         gap = q_j - q_i[owner]
-        keep = np.linalg.norm(gap, axis=1) <= reach
+        keep = np.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1]) <= reach   # |gap|
         if d_des is not None and c.law == 'spacing':
             # A formation keeps only the edges its shape has: holding on to every
             # edge of the start would forbid a large circle (slots metres apart).
