@@ -119,7 +119,51 @@ def report(out, regimes, tasks):
                     cells.append(f'{mean:+.3f} [{half:.3f}] ({p:.2g})' if len(diff) else '-')
                 lines.append(f'| {label} | ' + ' | '.join(means) + ' | ' + ' | '.join(cells)
                              + ' |')
+            lines.append('\n' + verdict(rows, task, even=not REGIMES[name][1]))
     return '\n'.join(lines)
+
+
+#: The metrics of issue 16's "better on at least two" (lower is better for each).
+WIN_METRICS = ('disagreement_all_pairs_final', 'settling_time_s', 'path_length',
+               'recovery_steps_per_robot')
+
+
+def verdict(rows, task, even=False):
+    """Issue 16's done-when for one regime and task, as a sentence.
+
+    Against the best baseline of each metric (by mean): a win is a lower mean with
+    Wilcoxon p < 0.01; a loss is a 95 % interval of the paired difference entirely on
+    the worse side.  Uneven regimes pass with at least two wins among WIN_METRICS, no
+    loss and no collision; the even regime passes with no loss.
+    """
+    wins, losses = [], []
+    collisions = sum(float(r['collisions']) for r in rows if r['task'] == task
+                     and r['controller'] == 'uncertainty' and r.get('collisions') is not None)
+    for metric, label, lower in METRICS:
+        if metric == 'collisions':
+            continue
+        means = {}
+        for b in BASELINES:
+            v = [float(r[metric]) for r in rows if r['task'] == task and r['controller'] == b
+                 and r.get(metric) is not None]
+            if v:
+                means[b] = np.mean(v)
+        if not means:
+            continue
+        best = (min if lower else max)(means, key=means.get)
+        diff, _ = paired(rows, task, metric, best)
+        mean, half, p = summary(diff if lower else -diff)
+        if not len(diff):
+            continue
+        if metric in WIN_METRICS and mean < 0 and p < 0.01:
+            wins.append(f'{label} (vs {best}, p = {p:.2g})')
+        elif math.isfinite(half) and mean - half > 0:
+            losses.append(f'{label} (vs {best}: {mean:+.3f} ± {half:.3f})')
+    ok = not losses and collisions == 0 and (even or len(wins) >= 2)
+    need = 'no loss' if even else 'at least two wins, no loss'
+    return (f'Verdict ({need}, no collision): **{"met" if ok else "not met"}**. '
+            f'Wins: {"; ".join(wins) or "none"}. Losses beyond the 95 % interval: '
+            f'{"; ".join(losses) or "none"}. Collisions: {collisions:.0f}.')
 
 
 def main(argv=None):

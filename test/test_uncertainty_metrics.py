@@ -75,3 +75,50 @@ def test_recovery_steps_count_the_robots_filter_recoveries():
     calm = score_run(from_trajectory(run_reference(s.replace(
         initial_poses=[[1.2, 0.0, math.pi], [0.6, 0.0, 0.0]]))))
     assert calm['recovery_steps_max'] == 0 and calm['recovery_steps_per_robot'] == 0.0
+
+
+def _eval_script():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / 'scripts' / 'uncertainty_eval.py'
+    spec = importlib.util.spec_from_file_location('uncertainty_eval', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _rows(effect, seeds=20):
+    """Sweep rows: every baseline alike (seed noise), the new law off by ``effect``."""
+    rng = np.random.default_rng(4)
+    rows = []
+    for seed in range(seeds):
+        base = {'disagreement_all_pairs_final': 29 + rng.normal(0, 0.5),
+                'settling_time_s': 5.4 + rng.normal(0, 0.3), 'path_length': 13 + rng.normal(0, 1),
+                'recovery_steps_per_robot': 2 + abs(rng.normal(0, 1)), 'lambda2_min': 0.7,
+                'collisions': 0}
+        for controller in ('wasserstein', 'distance', 'gps', 'uncertainty'):
+            row = dict(base, task='rendezvous', controller=controller, seed=seed)
+            if controller == 'uncertainty':
+                for key, delta in effect.items():
+                    row[key] = base[key] + delta + rng.normal(0, 0.01)
+            else:
+                row = {k: (v + rng.normal(0, 0.01) if isinstance(v, float) else v)
+                       for k, v in row.items()}
+            rows.append(row)
+    return rows
+
+
+def test_the_evaluation_verdict_is_met_only_by_a_law_that_wins_without_losing():
+    ue = _eval_script()
+    better = {'path_length': -2.0, 'recovery_steps_per_robot': -1.0}
+    assert '**met**' in ue.verdict(_rows(better), 'rendezvous')
+    # One win is not enough; a loss beyond the interval fails even with two wins.
+    assert '**not met**' in ue.verdict(_rows({'path_length': -2.0}), 'rendezvous')
+    worse = dict(better, settling_time_s=+0.8)
+    text = ue.verdict(_rows(worse), 'rendezvous')
+    assert '**not met**' in text and 'time to converge' in text.split('Losses')[1]
+    # The even setting asks only for no loss; a collision fails every regime.
+    assert '**met**' in ue.verdict(_rows({}), 'rendezvous', even=True)
+    crash = _rows(better)
+    crash[3]['collisions'] = 1
+    assert '**not met**' in ue.verdict(crash, 'rendezvous')
