@@ -521,19 +521,21 @@ def test_search_skips_the_polygon_only_where_it_cannot_matter():
 
 
 def test_bisection_shortcuts_decide_as_a_solve_per_step():
-    """qp2._bisect_rows with the polygon apart, warm candidates and certificates = the
-    bisection that solves the QP at every rate (solve_qp2(...).feasible)."""
+    """qp2._bisect_rows with the polygon apart, warm candidates and certificates (those
+    from the failed warm candidate's rows included) = the bisection that solves the QP
+    at every rate (solve_qp2(...).feasible)."""
     rng = np.random.default_rng(22)
     radius = V_MAX * (1.0 + 1e-5)
-    proofs, found = 0, qp2._certificate
+    proofs, hinted, found = 0, 0, qp2._pair_certificate
 
-    def counting(*args):
-        nonlocal proofs
-        out = found(*args)
+    def counting(every, r_all, rel, v, js, *args):
+        nonlocal proofs, hinted
+        out = found(every, r_all, rel, v, js, *args)
         proofs += out is not None
+        hinted += out is not None and len(js) == 1
         return out
 
-    qp2._certificate = counting
+    qp2._pair_certificate = counting
     try:
         for _ in range(1500):
             A, b, u0 = _with_polygon(rng)
@@ -565,5 +567,5 @@ def test_bisection_shortcuts_decide_as_a_solve_per_step():
                         hi = mid
             assert got == lo
     finally:
-        qp2._certificate = found
-    assert proofs > 200
+        qp2._pair_certificate = found
+    assert proofs > 200 and hinted > 300, (proofs, hinted)
