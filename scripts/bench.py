@@ -634,6 +634,54 @@ def bench_ros(table: Table, quick: bool, full: bool, ref_ms: dict):
     return out
 
 
+# -- 3a. packing: agents sharing processes, beliefs in process ---------------------------
+
+
+def _lockstep_rate(n: int, steps: int, agents_per_process: int, agent_params=None) -> float:
+    """Steps/s of one lockstep run without a bag (the simulator's own ``done:`` figure)."""
+    from wasser_sim import team
+    tmp = tempfile.mkdtemp(prefix='wasser-bench-')
+    try:
+        team.run_team(scenario_for(n, steps), tmp, record=False, progress=False,
+                      agents_per_process=agents_per_process, agent_params=agent_params,
+                      timeout_s=300.0 + 2.0 * steps)
+        with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
+            done = _DONE_RATE_RE.findall(handle.read())
+        return float(done[-1][2]) if done else math.nan
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def bench_packing(table: Table, quick: bool, full: bool):
+    """Lockstep real-time factor by packing: one agent per process, all in one process
+    with their beliefs handed over in process (team_node's default), and all in one
+    process through DDS (``local_beliefs:=false``).  The variants alternate, twice
+    (once with --quick); medians."""
+    plan = {10: 200 if quick else 400}
+    if full:
+        plan[50] = 60 if quick else 150
+    repeats = 1 if quick else 2
+    for n, steps in plan.items():
+        variants = {'all in one process, beliefs in process': (n, None),
+                    'all in one process, beliefs through DDS': (n, {'local_beliefs': False})}
+        if n <= 10:
+            variants = {'one agent per process': (1, None), **variants}
+        rates = {name: [] for name in variants}
+        for k in range(repeats):
+            for name, (per, params) in (list(variants.items()) if k % 2 == 0
+                                        else list(variants.items())[::-1]):
+                try:
+                    rates[name].append(_lockstep_rate(n, steps, per, params))
+                except Exception as exc:  # a failed run is reported, the benchmark goes on
+                    print(f'packing N = {n}, {name}: {exc}', file=sys.stderr)
+                print(f'packing N = {n}, {name}: {rates[name][-1:]}', file=sys.stderr)
+        base = float(np.median(rates[next(iter(variants))] or [math.nan]))
+        for name, got in rates.items():
+            rate = float(np.median(got)) if got else math.nan
+            table.row(f'ROS lockstep N = {n}, {name} ({steps} steps, median of {len(got)})',
+                      rate * DT, 'x real time', f'{rate / base:.2f}')
+
+
 # -- 3b. ROS lockstep with the Foxglove server watched --------------------------------------
 
 _FOXGLOVE_PORT_RE = re.compile(rb'on ws://127\.0\.0\.1:(\d+) ')
@@ -1042,9 +1090,9 @@ def main():
     parser.add_argument('--full', action='store_true', help='also the ROS system at N = 50')
     parser.add_argument('--profile', action='store_true',
                         help='also print cProfile of run_reference at N = 50, 20 steps')
-    parser.add_argument('--only', default='safety,reference,ros,foxglove,latency',
+    parser.add_argument('--only', default='safety,reference,ros,packing,foxglove,latency',
                         help='comma-separated sections to run (also: discovery, not run '
-                             'by default; N = 100 with --full)')
+                             'by default; N = 100 with --full; packing at N = 50 with --full)')
     parser.add_argument('--safety-sizes', type=_sizes, default=SAFETY_SIZES,
                         help='comma-separated team sizes of the safety section '
                              f'(default {",".join(map(str, SAFETY_SIZES))})')
@@ -1082,6 +1130,9 @@ def main():
     if 'ros' in only:
         table.section('ROS system, lockstep (no recording)', 'ratio')
         bench_ros(table, args.quick, args.full, ref_ms)
+    if 'packing' in only:
+        table.section('ROS system, lockstep, by packing (no recording)', 'ratio to the first')
+        bench_packing(table, args.quick, args.full)
     if 'foxglove' in only:
         table.section('ROS system, lockstep, with the Foxglove server (wasser run --foxglove)',
                       'ratio')

@@ -102,5 +102,11 @@ def test_agents_sharing_processes_give_the_same_run(tmp_path):
                       agents_per_process=2)
     logs = sorted(p.name for p in (tmp_path / 'run' / 'logs').iterdir())
     assert 'robots_0-1.log' in logs and 'robots_2-3.log' in logs
-    assert np.max(np.abs(from_bag(result.bag).positions
-                         - run_reference(scenario).positions)) <= 1e-9
+    # The pair in a process hands its beliefs over in process, not through DDS ...
+    text = (tmp_path / 'run' / 'logs' / 'robots_2-3.log').read_text()
+    assert 'robot 2: ' in text and 'beliefs of robots [3] in process' in text
+    assert 'beliefs of robots [2] in process' in text
+    # ... and still publishes them: the bag holds every robot's, the reference's own.
+    recorded, reference = from_bag(result.bag), run_reference(scenario)
+    assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9
+    assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12

@@ -5,7 +5,9 @@ Runs under the robot's namespace (``__ns:=/robot_3``). Topics, relative to it:
 =====================  ==================================  =========================
 ``fix``                geometry_msgs/PoseWithCovarianceStamped  in: localization fix
 ``detections``         wasser_msgs/Detections              in: range sensor
-``/robot_<j>/belief``  wasser_msgs/Belief                  in: teammates' beliefs
+``/robot_<j>/belief``  wasser_msgs/Belief                  in: teammates' beliefs (those
+                                                           in the same process: in
+                                                           process, :mod:`team_node`)
 ``belief``             wasser_msgs/Belief                  out: own belief
 ``cmd_vel``            geometry_msgs/Twist                 out: unicycle command
 ``safety_status``      wasser_msgs/SafetyStatus            out: filter report, step k
@@ -173,8 +175,10 @@ def _cov2(flat6x6, i0=0):
 class AgentNode(Node):
     """One robot's agent; see the module docstring for its topics."""
 
-    def __init__(self, robot_id=None, namespace=None):
-        # robot_id / namespace: when several agents share one process (team_node).
+    def __init__(self, robot_id=None, namespace=None, local_ids=()):
+        # robot_id / namespace: when several agents share one process (team_node);
+        # local_ids: the teammates in that process, whose beliefs it hands over in
+        # process (receive_belief) instead of through DDS.
         overrides = [Parameter('robot_id', value=int(robot_id))] if robot_id is not None else []
         super().__init__('agent', namespace=namespace, parameter_overrides=overrides)
         self.robot_id = self.declare_parameter('robot_id', 0, ParameterDescriptor(
@@ -218,10 +222,14 @@ class AgentNode(Node):
         self.pub_status = self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
         self.create_subscription(PoseWithCovarianceStamped, 'fix', self._on_fix, qos)
         self.create_subscription(Detections, 'detections', self._on_detections, qos)
+        self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
         for j in range(self.config.n_robots):
-            if j != self.robot_id:
+            if j != self.robot_id and j not in self.local_ids:
                 self.create_subscription(Belief, self.belief_topic.format(id=j),
                                          lambda m, j=j: self._receive_belief(j, m), qos)
+        #: Called with (robot id, Belief) after each own belief is published: how a
+        #: team_node hands it to the agents beside this one.
+        self.share_belief = None
         self._fixes = {}          # stamp ns -> fix message (lockstep pairing)
         self._detections = {}     # stamp ns -> Detections
         self._beliefs = {}        # robot id -> {step: CheckedBelief}
@@ -246,7 +254,9 @@ class AgentNode(Node):
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '
-            f"{'lockstep' if self.lockstep else 'real time'}")
+            f"{'lockstep' if self.lockstep else 'real time'}"
+            + (f'; beliefs of robots {sorted(self.local_ids)} in process'
+               if self.local_ids else ''))
 
     # -- inputs -----------------------------------------------------------------
 
@@ -283,6 +293,10 @@ class AgentNode(Node):
         if now - self._reject_logged.get(reason, -math.inf) >= REJECT_LOG_PERIOD_S:
             self._reject_logged[reason] = now
             self.get_logger().warning(f'rejected input: {reason} ({count} so far)')
+
+    def receive_belief(self, topic_id: int, msg: Belief):
+        """Teammate ``topic_id``'s belief, handed over in process (``local_ids``)."""
+        self._receive_belief(topic_id, msg)
 
     def _receive_belief(self, topic_id: int, msg: Belief):
         if self.belief_loss > 0.0 and self._fault_rng.random() < self.belief_loss:
@@ -415,6 +429,8 @@ class AgentNode(Node):
         out.meeting_point = [float(own.meeting[0]), float(own.meeting[1])]
         self._own_stamp = msg.header.stamp
         self.pub_belief.publish(out)
+        if self.share_belief is not None:
+            self.share_belief(self.robot_id, out)
         return True
 
     def _neighbors(self, step, det):

@@ -70,6 +70,11 @@ class SimulatorNode(Node):
         self.record_node = p('record_node', '', ParameterDescriptor(
             description='name of the recorder node that must listen to every topic '
                         'before step 0 (empty: none)', read_only=True)).value
+        groups = p('belief_groups', [-1], ParameterDescriptor(
+            description="process of each robot's agent, where agents share processes "
+                        "(team_node hands co-located agents each other's beliefs in "
+                        'process: they do not subscribe to them); [-1]: one each',
+            read_only=True)).value
         self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
             description='give up when the team is not connected after this [s]')).value
         estop_topic = p('estop_topic', '/wasser/estop', ParameterDescriptor(
@@ -85,6 +90,12 @@ class SimulatorNode(Node):
         self.frame_id = s.frame
         self.world = World(s)
         self.n = s.n_robots
+        if list(groups) == [-1]:
+            groups = list(range(self.n))
+        if len(groups) != self.n:
+            raise ValueError(f"parameter 'belief_groups' has {len(groups)} entries for "
+                             f'{self.n} robots')
+        self.belief_groups = [int(g) for g in groups]
         self.dt_ns = int(round(s.dt * 1e9))
         self.done = Future()
 
@@ -161,7 +172,9 @@ class SimulatorNode(Node):
                 wanted = rec if topic == 'ground_truth' else {agent(i)} | rec
                 if not reached(pub, f'{ns}/{topic}', wanted):
                     return False
-            mates = {agent(j) for j in range(self.n) if j != i}
+            # Agents in robot i's process take its belief in process, not from DDS.
+            g = self.belief_groups
+            mates = {agent(j) for j in range(self.n) if g[j] != g[i]}
             if not mates | rec <= self._endpoints(f'{ns}/belief'):
                 return False
             if agent(i) not in self._endpoints(f'{ns}/safety_status', publishers=True):

@@ -275,6 +275,10 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                               **({} if record else fox))
             # Step 0 waits for the recorder, else for the monitor, on every topic.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
+            k = max(1, int(agents_per_process))
+            if k > 1:
+                # team_node's agents take each other's beliefs in process (start_agents).
+                sim_extra['belief_groups'] = [i // k for i in range(scenario.n_robots)]
             sim_argv = ['--params-file', _params_file(
                 out_dir, 'simulator', scenario_yaml=scenario_yaml, mode=mode,
                 command_timeout=command_timeout, record_node=waits_for, **sim_extra)]
