@@ -458,8 +458,10 @@ def _children():
                 cmd = handle.read()
         except (OSError, IndexError, ValueError):
             continue
-        if b'wasser_agent.agent_node' in cmd:
+        if b'wasser_agent.agent_node' in cmd or b'wasser_agent.team_node' in cmd:
             out.append((int(entry), 'agent'))
+        elif b'wasser_agent.belief_relay_node' in cmd:
+            out.append((int(entry), 'relay'))
         elif b'wasser_sim.sim_node' in cmd:
             out.append((int(entry), 'sim'))
     return out
@@ -637,49 +639,67 @@ def bench_ros(table: Table, quick: bool, full: bool, ref_ms: dict):
 # -- 3a. packing: agents sharing processes, beliefs in process ---------------------------
 
 
-def _lockstep_rate(n: int, steps: int, agents_per_process: int, agent_params=None) -> float:
-    """Steps/s of one lockstep run without a bag (the simulator's own ``done:`` figure)."""
+def _lockstep_run(n: int, steps: int, agents_per_process: int, relay: bool = False,
+                  agent_params=None):
+    """One lockstep run without a bag: (steps/s as the simulator logs it, agents' CPU
+    per robot per step [ms], the relay's CPU [% of a core])."""
     from wasser_sim import team
     tmp = tempfile.mkdtemp(prefix='wasser-bench-')
+    sampler = ProcSampler(os.path.join(tmp, 'logs', 'simulator.log'))
+    sampler.start()
     try:
         team.run_team(scenario_for(n, steps), tmp, record=False, progress=False,
                       agents_per_process=agents_per_process, agent_params=agent_params,
-                      timeout_s=300.0 + 2.0 * steps)
+                      belief_relay=relay, timeout_s=300.0 + 2.0 * steps)
+        sampler.stop_event.set()
+        sampler.join()
         with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
             done = _DONE_RATE_RE.findall(handle.read())
-        return float(done[-1][2]) if done else math.nan
+        rate = float(done[-1][2]) if done else math.nan
+        total = sampler.stats('agent')[3]
+        return rate, total / n / rate * 1e3, sampler.stats('relay')[0]
     finally:
+        sampler.stop_event.set()
         shutil.rmtree(tmp, ignore_errors=True)
 
 
 def bench_packing(table: Table, quick: bool, full: bool):
-    """Lockstep real-time factor by packing: one agent per process, all in one process
-    with their beliefs handed over in process (team_node's default), and all in one
-    process through DDS (``local_beliefs:=false``).  The variants alternate, twice
-    (once with --quick); medians."""
+    """Lockstep real-time factor and agents' CPU per robot per step by how beliefs
+    travel: one agent per process (each takes N - 1 belief topics), one agent per
+    process with the belief relay (one message a step), all agents in one process with
+    their beliefs handed over in process (team_node's default) or through DDS
+    (``local_beliefs:=false``).  The variants alternate, twice (once with --quick);
+    medians."""
     plan = {10: 200 if quick else 400}
     if full:
         plan[50] = 60 if quick else 150
     repeats = 1 if quick else 2
     for n, steps in plan.items():
-        variants = {'all in one process, beliefs in process': (n, None),
-                    'all in one process, beliefs through DDS': (n, {'local_beliefs': False})}
+        variants = {'one agent per process, beliefs from the relay': (1, True, None),
+                    'all in one process, beliefs in process': (n, False, None),
+                    'all in one process, beliefs through DDS': (n, False,
+                                                                {'local_beliefs': False})}
         if n <= 10:
-            variants = {'one agent per process': (1, None), **variants}
-        rates = {name: [] for name in variants}
+            variants = {'one agent per process': (1, False, None), **variants}
+        got = {name: [] for name in variants}
         for k in range(repeats):
-            for name, (per, params) in (list(variants.items()) if k % 2 == 0
-                                        else list(variants.items())[::-1]):
+            for name, (per, relay, params) in (list(variants.items()) if k % 2 == 0
+                                               else list(variants.items())[::-1]):
                 try:
-                    rates[name].append(_lockstep_rate(n, steps, per, params))
+                    got[name].append(_lockstep_run(n, steps, per, relay, params))
                 except Exception as exc:  # a failed run is reported, the benchmark goes on
                     print(f'packing N = {n}, {name}: {exc}', file=sys.stderr)
-                print(f'packing N = {n}, {name}: {rates[name][-1:]}', file=sys.stderr)
-        base = float(np.median(rates[next(iter(variants))] or [math.nan]))
-        for name, got in rates.items():
-            rate = float(np.median(got)) if got else math.nan
-            table.row(f'ROS lockstep N = {n}, {name} ({steps} steps, median of {len(got)})',
+                print(f'packing N = {n}, {name}: {got[name][-1:]}', file=sys.stderr)
+        first = got[next(iter(variants))]
+        base = float(np.median([r[0] for r in first])) if first else math.nan
+        for name, runs in got.items():
+            rate, cpu, relay_cpu = (np.median(np.array(runs), axis=0) if runs
+                                    else (math.nan,) * 3)
+            table.row(f'ROS lockstep N = {n}, {name} ({steps} steps, median of {len(runs)})',
                       rate * DT, 'x real time', f'{rate / base:.2f}')
+            table.row(f'ROS lockstep N = {n}, {name}: agents\' CPU per robot per step'
+                      + (f' (relay {relay_cpu:.0f} % of a core)' if np.isfinite(relay_cpu)
+                         else ''), cpu, 'ms', '')
 
 
 # -- 3b. ROS lockstep with the Foxglove server watched --------------------------------------

@@ -32,3 +32,13 @@ def test_bad_scenario_is_refused_before_anything_starts(name, tmp_path):
     assert len(lines) == 1 and repr(field) in lines[0], res.stderr
     assert 'Traceback' not in res.stderr
     assert not (out / 'logs').exists(), 'a process was started'
+
+
+def test_the_belief_relay_is_refused_outside_lockstep(tmp_path):
+    out = tmp_path / 'run'
+    res = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'wasser'), 'run',
+                          '--mode', 'realtime', '--belief-relay', '--out', str(out)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert '--belief-relay' in res.stderr and 'Traceback' not in res.stderr
+    assert not (out / 'logs').exists(), 'a process was started'

@@ -110,3 +110,21 @@ def test_agents_sharing_processes_give_the_same_run(tmp_path):
     recorded, reference = from_bag(result.bag), run_reference(scenario)
     assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9
     assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12
+
+
+def test_a_run_with_the_belief_relay_gives_the_same_run(tmp_path):
+    """Agents that take their teammates' beliefs from the relay's one message a step
+    decide exactly as the reference runner, and the bag still holds every belief."""
+    scenario = load_scenario(n_robots=4, steps=60, seed=6)
+    result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
+                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0},
+                      belief_relay=True)
+    logs = tmp_path / 'run' / 'logs'
+    assert "teammates' beliefs from /wasser/team_beliefs" in (logs / 'robot_2.log').read_text()
+    recorded, reference = from_bag(result.bag), run_reference(scenario)
+    assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9
+    assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12
+    relayed = read_bag(result.bag).topic_messages('/wasser/team_beliefs')
+    steps = [m.msg.step for m in relayed]
+    assert steps == list(range(60)), 'every step relayed once, in order'
+    assert all([b.robot_id for b in m.msg.beliefs] == [0, 1, 2, 3] for m in relayed)

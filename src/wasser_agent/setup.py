@@ -25,6 +25,7 @@ setup(
             'agent = wasser_agent.agent_node:main',
             'agent_team = wasser_agent.team_node:main',
             'belief_check = wasser_agent.belief_check_node:main',
+            'belief_relay = wasser_agent.belief_relay_node:main',
         ],
     },
 )

@@ -9,6 +9,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Belief.msg"
   "msg/Detections.msg"
   "msg/SafetyStatus.msg"
+  "msg/TeamBeliefs.msg"
   DEPENDENCIES std_msgs
 )
 

@@ -7,7 +7,9 @@ Runs under the robot's namespace (``__ns:=/robot_3``). Topics, relative to it:
 ``detections``         wasser_msgs/Detections              in: range sensor
 ``/robot_<j>/belief``  wasser_msgs/Belief                  in: teammates' beliefs (those
                                                            in the same process: in
-                                                           process, :mod:`team_node`)
+                                                           process, :mod:`team_node`;
+                                                           with ``team_beliefs_topic``:
+                                                           from the belief relay)
 ``belief``             wasser_msgs/Belief                  out: own belief
 ``cmd_vel``            geometry_msgs/Twist                 out: unicycle command
 ``safety_status``      wasser_msgs/SafetyStatus            out: filter report, step k
@@ -35,13 +37,14 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
+from wasser_agent.belief_relay_node import team_beliefs_qos
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, FixRejected, NeighborBelief
 from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, check_belief, check_fix,
                                  check_quaternion, check_stamp, clean_detections,
                                  detection_ranges, inflate_for_age)
 from wasser_agent.stamps import planar_yaw, stamp_ns
-from wasser_msgs.msg import Belief, Detections, SafetyStatus
+from wasser_msgs.msg import Belief, Detections, SafetyStatus, TeamBeliefs
 
 #: Descriptions and ranges of the AgentConfig parameters (units in brackets).
 PARAMETER_DOCS = {
@@ -199,6 +202,10 @@ class AgentNode(Node):
         self.belief_topic = self.declare_parameter(
             'neighbor_belief_topic', '/robot_{id}/belief', ParameterDescriptor(
                 description='topic of teammate {id} belief', read_only=True)).value
+        team_topic = self.declare_parameter('team_beliefs_topic', '', ParameterDescriptor(
+            description='take the teammates\' beliefs from this wasser_msgs/TeamBeliefs '
+                        'topic (the belief relay, lockstep) instead of their own topics; '
+                        "'': their own topics", read_only=True)).value
         # Communication-fault injection in the receive path (tests and experiments).
         self.belief_loss = self.declare_parameter('belief_loss', 0.0, ParameterDescriptor(
             description='drop this fraction of received teammate beliefs (fault injection)',
@@ -223,10 +230,14 @@ class AgentNode(Node):
         self.create_subscription(PoseWithCovarianceStamped, 'fix', self._on_fix, qos)
         self.create_subscription(Detections, 'detections', self._on_detections, qos)
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
-        for j in range(self.config.n_robots):
-            if j != self.robot_id and j not in self.local_ids:
-                self.create_subscription(Belief, self.belief_topic.format(id=j),
-                                         lambda m, j=j: self._receive_belief(j, m), qos)
+        if team_topic:
+            self.create_subscription(TeamBeliefs, team_topic, self._on_team_beliefs,
+                                     team_beliefs_qos())
+        else:
+            for j in range(self.config.n_robots):
+                if j != self.robot_id and j not in self.local_ids:
+                    self.create_subscription(Belief, self.belief_topic.format(id=j),
+                                             lambda m, j=j: self._receive_belief(j, m), qos)
         #: Called with (robot id, Belief) after each own belief is published: how a
         #: team_node hands it to the agents beside this one.
         self.share_belief = None
@@ -256,7 +267,8 @@ class AgentNode(Node):
             f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '
             f"{'lockstep' if self.lockstep else 'real time'}"
             + (f'; beliefs of robots {sorted(self.local_ids)} in process'
-               if self.local_ids else ''))
+               if self.local_ids else '')
+            + (f"; teammates' beliefs from {team_topic}" if team_topic else ''))
 
     # -- inputs -----------------------------------------------------------------
 
@@ -293,6 +305,13 @@ class AgentNode(Node):
         if now - self._reject_logged.get(reason, -math.inf) >= REJECT_LOG_PERIOD_S:
             self._reject_logged[reason] = now
             self.get_logger().warning(f'rejected input: {reason} ({count} so far)')
+
+    def _on_team_beliefs(self, msg: TeamBeliefs):
+        # The relay forwards a belief only from its robot's own topic.
+        for belief in msg.beliefs:
+            j = int(belief.robot_id)
+            if j != self.robot_id and j not in self.local_ids:
+                self._receive_belief(j, belief)
 
     def receive_belief(self, topic_id: int, msg: Belief):
         """Teammate ``topic_id``'s belief, handed over in process (``local_ids``)."""

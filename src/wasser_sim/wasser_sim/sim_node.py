@@ -75,6 +75,14 @@ class SimulatorNode(Node):
                         "(team_node hands co-located agents each other's beliefs in "
                         'process: they do not subscribe to them); [-1]: one each',
             read_only=True)).value
+        self.belief_relay = p('belief_relay', '', ParameterDescriptor(
+            description='name of the belief relay node that gathers the beliefs for the '
+                        "agents (they subscribe to its team_beliefs_topic, not to each "
+                        "other's); empty: none", read_only=True)).value
+        self.team_beliefs_topic = p('team_beliefs_topic', '/wasser/team_beliefs',
+                                    ParameterDescriptor(
+                                        description="the belief relay's output topic",
+                                        read_only=True)).value
         self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
             description='give up when the team is not connected after this [s]')).value
         estop_topic = p('estop_topic', '/wasser/estop', ParameterDescriptor(
@@ -165,6 +173,9 @@ class SimulatorNode(Node):
                     and publisher.get_subscription_count() >= len(wanted))
         if rec and not reached(self.pub_clock, '/clock', rec):
             return False
+        if self.belief_relay and not ({agent(j) for j in range(self.n)}
+                                      <= self._endpoints(self.team_beliefs_topic)):
+            return False
         for i in range(self.n):
             ns = f'/robot_{i}'
             for topic, pub in (('fix', self.pub_fix[i]), ('detections', self.pub_det[i]),
@@ -172,9 +183,11 @@ class SimulatorNode(Node):
                 wanted = rec if topic == 'ground_truth' else {agent(i)} | rec
                 if not reached(pub, f'{ns}/{topic}', wanted):
                     return False
-            # Agents in robot i's process take its belief in process, not from DDS.
+            # Agents in robot i's process take its belief in process, not from DDS; with
+            # a relay, only the relay subscribes to it.
             g = self.belief_groups
-            mates = {agent(j) for j in range(self.n) if g[j] != g[i]}
+            mates = ({('/', self.belief_relay)} if self.belief_relay else
+                     {agent(j) for j in range(self.n) if g[j] != g[i]})
             if not mates | rec <= self._endpoints(f'{ns}/belief'):
                 return False
             if agent(i) not in self._endpoints(f'{ns}/safety_status', publishers=True):

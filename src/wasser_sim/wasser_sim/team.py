@@ -23,6 +23,9 @@ from wasser_sim.scenario import Scenario, agent_config, with_formation_slots
 from wasser_sim.world import World
 
 _STEP_RE = re.compile(rb'step (\d+)/(\d+)')
+#: The belief relay's topic (wasser_agent.belief_relay_node.TEAM_BELIEFS_TOPIC; not
+#: imported, so that starting a run does not load rclpy here).
+TEAM_BELIEFS_TOPIC = '/wasser/team_beliefs'
 #: Most agent processes a run starts by default (see run_team's agents_per_process).
 MAX_AGENT_PROCESSES = 24
 #: Most processes a run leaves to loopback simple discovery (``discovery='auto'``):
@@ -149,7 +152,8 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
              agent_params: Optional[dict] = None,
              agents_per_process: Optional[int] = None, monitor: bool = False,
              viz: bool = True, foxglove_port: Optional[int] = None,
-             discovery: str = 'auto', t_command: Optional[float] = None) -> RunResult:
+             discovery: str = 'auto', t_command: Optional[float] = None,
+             belief_relay: bool = False) -> RunResult:
     """Run ``scenario`` through the ROS system and return where the bag is.
 
     With ``tolerate_agent_faults`` an agent that dies is reported in
@@ -172,6 +176,10 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     into the bag after the run instead, from step 0); ``foxglove_port`` serves the run
     to the Foxglove app there, from the recorder, else the monitor (which receive every
     robot's topics anyway), else from the stand-alone :mod:`wasser_eval.foxglove_node`.
+
+    ``belief_relay`` (lockstep) starts :mod:`wasser_agent.belief_relay_node`, and the
+    agents take their teammates' beliefs from its one message a step instead of from
+    N - 1 topics.
 
     ``discovery`` says how the processes find each other: ``'simple'``, Fast DDS's
     loopback discovery (no process more, but it was seen to find at most 32
@@ -202,7 +210,12 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     # run with neither gets the stand-alone viewer.
     fox = {} if foxglove_port is None else {'foxglove_port': int(foxglove_port)}
     own_viewer = bool(fox) and not record and not monitor
-    others = 1 + (2 if record and viz else 1 if record else 0) + bool(monitor) + own_viewer
+    if belief_relay and mode != 'lockstep':
+        raise ValueError('the belief relay gathers lockstep steps: mode must be lockstep')
+    if belief_relay:
+        agent_params = {**(agent_params or {}), 'team_beliefs_topic': TEAM_BELIEFS_TOPIC}
+    others = 1 + (2 if record and viz else 1 if record else 0) + bool(monitor) + own_viewer \
+        + belief_relay
     discovery = resolve_discovery(discovery, n_agent_procs + others, scenario.n_robots)
     # The formation slots from the initial poses the simulator will draw (as the
     # reference runner does), so every process and the bag share them.
@@ -275,6 +288,10 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                               **({} if record else fox))
             # Step 0 waits for the recorder, else for the monitor, on every topic.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
+            if belief_relay:
+                group.python('belief_relay', 'wasser_agent.belief_relay_node', '-p',
+                             f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
+                sim_extra['belief_relay'] = 'belief_relay'
             k = max(1, int(agents_per_process))
             if k > 1:
                 # team_node's agents take each other's beliefs in process (start_agents).
