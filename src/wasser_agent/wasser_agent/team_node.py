@@ -7,7 +7,7 @@ exactly those of K separate ``agent_node`` processes, except that the agents of 
 process hand each other their beliefs in process (``local_beliefs``, default true):
 each still publishes its belief (for the bag and the robots elsewhere), but none
 subscribes to the others', so a step costs K (K - 1) DDS deliveries and callbacks
-fewer (docs/performance.md, "Beliefs in process").
+fewer (docs/performance.md, "How beliefs travel").
 
     python -m wasser_agent.team_node --ros-args --params-file agents.yaml \\
         -p robot_ids:=[0,1,2,3] -p lockstep:=true -p use_sim_time:=true
