@@ -32,6 +32,12 @@ def _identity(msg):
     return msg
 
 
+def serving_banner(what: str, host: str, port: int) -> str:
+    """``serving WHAT to Foxglove on ws://HOST:PORT ...``: the line a server's host logs
+    once it listens (``wasser run`` and the tests read the port from it)."""
+    return f'serving {what} to Foxglove on ws://{host}:{port} (subprotocol foxglove.sdk.v1)'
+
+
 class LiveView:
     """Draw a live team on ``server`` from the messages fed to it (module docstring).
 
@@ -71,8 +77,7 @@ class LiveView:
 
     def banner(self, host: str) -> str:
         """The line a host logs once the server listens (scripts read the port from it)."""
-        return (f'serving {self.n} robots to Foxglove on ws://{host}:{self.server.port} '
-                f'(subprotocol foxglove.sdk.v1)')
+        return serving_banner(f'{self.n} robots', host, self.server.port)
 
     # -- inputs ---------------------------------------------------------------------------
 
@@ -82,33 +87,22 @@ class LiveView:
         if self.gate.truth(i, t_ns, payload) and self.server.due(t_ns):
             self._draw(t_ns)
 
-    def safety(self, i: int, payload):
-        """Robot ``i``'s safety status: every one counts its recovery; the latest is shown."""
-        self.state.recoveries_total += bool(self._recovery(payload))
-        self._latest['safety_status'][i] = payload
-
-    def belief(self, i: int, payload):
-        """Robot ``i``'s belief (the latest is shown)."""
-        self._latest['belief'][i] = payload
-
-    def detections(self, i: int, payload):
-        """Robot ``i``'s detections (the latest is shown)."""
-        self._latest['detections'][i] = payload
+    def put(self, i: int, kind: str, payload):
+        """Robot ``i``'s message of ``kind`` (a robot topic's last name): a ground truth
+        may draw its step; every safety status counts its recovery; of the others and
+        of the statuses, the latest is shown."""
+        if kind == 'ground_truth':
+            self.truth(i, payload)
+            return
+        if kind == 'safety_status':
+            self.state.recoveries_total += bool(self._recovery(payload))
+        self._latest[kind][i] = payload
 
     def feed(self, topic: str, payload):
         """A message of ``topic``; topics other than a robot's four are ignored."""
         found = ROBOT_TOPIC.match(topic)
-        if found is None:
-            return
-        i, kind = int(found.group(1)), found.group(2)
-        if i >= self.n:
-            return
-        if kind == 'ground_truth':
-            self.truth(i, payload)
-        elif kind == 'safety_status':
-            self.safety(i, payload)
-        else:
-            self._latest[kind][i] = payload
+        if found is not None and int(found.group(1)) < self.n:
+            self.put(int(found.group(1)), found.group(2), payload)
 
     # -- drawing --------------------------------------------------------------------------
 

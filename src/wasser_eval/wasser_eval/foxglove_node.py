@@ -51,7 +51,7 @@ from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_eval.foxglove_cdr import CdrReader, StampReader
-from wasser_eval.foxglove_live import LiveView
+from wasser_eval.foxglove_live import LiveView, serving_banner
 from wasser_eval.foxglove_server import DEFAULT_MAX_RATE, DEFAULT_PORT, TeamServer
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
@@ -100,11 +100,13 @@ RAW_DECODERS = {
     'detections': _DETECTIONS.message, 'safety_status': _SAFETY.message}
 
 
-def declare_live_view(node: Node, scenario: Optional[dict],
-                      decoders=None) -> Optional[LiveView]:
+def declare_live_view(node: Node, scenario, decoders=None) -> Optional[LiveView]:
     """Declare ``foxglove_port`` (default -1: none), ``foxglove_host`` and
     ``foxglove_max_rate`` on a run's listener (recorder, monitor) and, with a port,
     start the server and return the :class:`LiveView` the listener is to feed.
+
+    ``scenario`` is the run's scenario, a mapping or its YAML text (read only when a
+    port is given), or None.
 
     Raises
     ------
@@ -126,7 +128,9 @@ def declare_live_view(node: Node, scenario: Optional[dict],
         read_only=True)).value
     if port < 0:
         return None
-    if not scenario or 'n_robots' not in scenario:
+    if isinstance(scenario, str):
+        scenario = yaml.safe_load(scenario) if scenario else None
+    if not isinstance(scenario, dict) or 'n_robots' not in scenario:
         raise ValueError('foxglove_port needs the scenario (scenario_yaml, with n_robots)')
     view = LiveView(TeamServer(port=port, host=host, max_rate=max_rate),
                     int(scenario['n_robots']), decoders)
@@ -188,9 +192,8 @@ class FoxgloveNode(Node):
         if self.n_robots:
             self._subscribe_robots(self.n_robots)
         else:
-            self.get_logger().info(
-                f'serving the scenario\'s robots to Foxglove on ws://{host}:'
-                f'{self.server.port} (subprotocol foxglove.sdk.v1)')
+            self.get_logger().info(serving_banner("the scenario's robots", host,
+                                                  self.server.port))
 
     def _on_scenario(self, msg: String):
         try:
@@ -222,7 +225,7 @@ class FoxgloveNode(Node):
 
     def _take(self, i: int, kind: str):
         for raw in _take_all(self._lazy[i, kind]):
-            getattr(self.view, 'safety' if kind == 'safety_status' else kind)(i, raw)
+            self.view.put(i, kind, raw)
 
     def _take_pending(self):
         for i, kind in self._lazy:

@@ -107,9 +107,8 @@ class Monitor(Node):
                 sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m),
                     latched)]
             sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
-            sub(Detections, f'{ns}/detections',
-                (lambda m, i=i: self.view.detections(i, m)) if self.view else (lambda m: None),
-                qos)
+            shown = (lambda m, i=i: self.view.put(i, 'detections', m)) if self.view else None
+            sub(Detections, f'{ns}/detections', shown or (lambda m: None), qos)
             sub(Twist, f'{ns}/cmd_vel', lambda m: None, qos)
         self.get_logger().info(f'watching {n} robots for {steps} steps; summary to '
                                f'{self.output}')
@@ -149,7 +148,7 @@ class Monitor(Node):
             self.fixes[k, i] = b.fix_x, b.fix_y
             self.fix_covs[k, i] = np.asarray(b.fix_covariance, float).reshape(2, 2)
         if self.view is not None:
-            self.view.belief(i, b)
+            self.view.put(i, 'belief', b)
 
     def _on_status(self, i: int, st: SafetyStatus):
         self.last_message = time.monotonic()
@@ -163,7 +162,7 @@ class Monitor(Node):
             self.min_barrier[k, i] = st.min_barrier
             self.decided[k, i] = True
         if self.view is not None:
-            self.view.safety(i, st)
+            self.view.put(i, 'safety_status', st)
 
     def _on_fix(self, i: int):
         self.last_message = time.monotonic()

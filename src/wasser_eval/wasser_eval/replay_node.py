@@ -68,7 +68,6 @@ DEPTH = 1000
 #: Longest single wait between two messages, so that a shutdown is seen quickly [s].
 _SLICE_S = 0.1
 #: The robots' topics that the Foxglove server draws from.
-_ROBOT_TOPIC = re.compile(r'/robot_(\d+)/(ground_truth|belief|detections|safety_status)')
 
 
 # ------------------------------------------------------------------ the plan (no ROS)
@@ -249,38 +248,28 @@ class Replayer(Node):
             f'{self.bag} at {self.rate:g}x{" in a loop" if self.loop else ""}')
 
     def _start_foxglove(self):
+        from wasser_eval.foxglove_live import serving_banner
         from wasser_eval.foxglove_server import TeamServer
-        from wasser_eval.markers import MarkerSettings
-        scenario = read_bag(self.bag, topic_regex='(?!)').scenario or {}
+        self.fox_scenario = read_bag(self.bag, topic_regex='(?!)').scenario or {}
         self.fox = TeamServer(port=self.foxglove_port)
-        self.fox_settings = MarkerSettings.from_scenario(scenario)
-        self.fox_frame = str(scenario.get('frame', 'map'))
-        self.fox_range = float(scenario.get('sensing_range', 1.2))
-        self.fox_n = int(scenario.get('n_robots', 0))
-        self.get_logger().info(f'serving {self.fox_n} robots to Foxglove on '
-                               f'ws://127.0.0.1:{self.fox.port} (subprotocol '
-                               'foxglove.sdk.v1); the replay starts when a client watches')
+        n = int(self.fox_scenario.get('n_robots', 0))
+        self.get_logger().info(serving_banner(f'{n} robots', '127.0.0.1', self.fox.port)
+                               + '; the replay starts when a client watches')
 
-    def _serve(self, reader, connection, rawdata, state, gate):
-        """Feed one replayed message to the Foxglove server (robots' inputs only)."""
-        found = _ROBOT_TOPIC.fullmatch(connection.topic)
-        if found is None:
-            return
-        from wasser_eval import foxglove_scene as fs
-        msg = reader.deserialize(rawdata, connection.msgtype)
-        kind = found.group(2)
-        if kind == 'ground_truth':
-            i = int(found.group(1))
-            t_ns = fs.stamp_of(msg)
-            if gate.truth(i, t_ns, msg):
-                # Exactly that step's poses: a bag recorded under load may hold a
-                # robot's next truth before another robot's truth of this step.
-                for j, truth in gate.payloads.items():
-                    fs.on_truth(state, j, truth)
-                self.fox.publish(self.fox_settings, state, t_ns, self.fox_frame,
-                                 self.fox_range)
-        elif kind in fs.ON_INPUT:
-            fs.ON_INPUT[kind](state, msg)
+    def _live_view(self):
+        """A fresh :class:`wasser_eval.foxglove_live.LiveView` of the bag's team (each pass)."""
+        from wasser_eval.foxglove_live import LiveView
+        view = LiveView(self.fox, int(self.fox_scenario.get('n_robots', 0)))
+        view.configure(self.fox_scenario)
+        return view
+
+    def _serve(self, reader, connection, rawdata, view):
+        """Feed one replayed message to the Foxglove view (robots' inputs only)."""
+        from wasser_eval.foxglove_live import ROBOT_TOPIC
+        if ROBOT_TOPIC.match(connection.topic) is not None:
+            # The view draws each step with exactly that step's poses: a bag recorded
+            # under load may hold a robot's next truth before another's of this step.
+            view.feed(connection.topic, reader.deserialize(rawdata, connection.msgtype))
 
     # ------------------------------------------------------------------ phases
 
@@ -318,9 +307,7 @@ class Replayer(Node):
                 conns = [c for c in reader.connections if c.topic in connections_wanted]
                 start = time.monotonic()
                 first: Optional[int] = None
-                if self.fox is not None:
-                    from wasser_eval import foxglove_scene as fs
-                    state, gate = fs.TeamState(), fs.StepGate(self.fox_n)
+                view = self._live_view() if self.fox is not None else None
                 for connection, log_time, rawdata in reader.messages(connections=conns):
                     if first is None:
                         first = log_time
@@ -335,8 +322,8 @@ class Replayer(Node):
                     self.max_lateness = max(self.max_lateness, time.monotonic() - due)
                     self.publishers_by_topic[connection.topic].publish(bytes(rawdata))
                     published += 1
-                    if self.fox is not None:
-                        self._serve(reader, connection, rawdata, state, gate)
+                    if view is not None:
+                        self._serve(reader, connection, rawdata, view)
             if not self.loop or first is None:
                 break
         return published
