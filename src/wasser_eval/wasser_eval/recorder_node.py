@@ -95,11 +95,8 @@ class Recorder(Node):
             read_only=True))
 
         scenario_yaml = self.get_parameter('scenario_yaml').value
-        scenario = yaml.safe_load(scenario_yaml) if scenario_yaml else None
-        if scenario is not None and not isinstance(scenario, dict):
-            raise ValueError("parameter 'scenario_yaml' is not a YAML mapping")
         #: Foxglove view fed with what is recorded (None: not served).
-        self.view = declare_live_view(self, scenario, RAW_DECODERS)
+        self.view = declare_live_view(self, scenario_yaml, RAW_DECODERS)
         output = self.get_parameter('output').value
         if not output:
             raise ValueError("parameter 'output' (the bag directory) is required")
