@@ -124,7 +124,10 @@ def test_a_run_with_the_belief_relay_gives_the_same_run(tmp_path):
     recorded, reference = from_bag(result.bag), run_reference(scenario)
     assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9
     assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12
-    relayed = read_bag(result.bag).topic_messages('/wasser/team_beliefs')
+    from wasser_agent.belief_relay_node import TEAM_BELIEFS_TOPIC
+    from wasser_sim.team import TEAM_BELIEFS_TOPIC as RUN_TOPIC
+    assert RUN_TOPIC == TEAM_BELIEFS_TOPIC, 'run_team and the relay name one topic'
+    relayed = read_bag(result.bag).topic_messages(TEAM_BELIEFS_TOPIC)
     steps = [m.msg.step for m in relayed]
     assert steps == list(range(60)), 'every step relayed once, in order'
     assert all([b.robot_id for b in m.msg.beliefs] == [0, 1, 2, 3] for m in relayed)

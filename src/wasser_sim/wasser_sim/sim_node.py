@@ -42,6 +42,7 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, String
 
+from wasser_agent.belief_relay_node import TEAM_BELIEFS_TOPIC
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
@@ -79,7 +80,7 @@ class SimulatorNode(Node):
             description='name of the belief relay node that gathers the beliefs for the '
                         "agents (they subscribe to its team_beliefs_topic, not to each "
                         "other's); empty: none", read_only=True)).value
-        self.team_beliefs_topic = p('team_beliefs_topic', '/wasser/team_beliefs',
+        self.team_beliefs_topic = p('team_beliefs_topic', TEAM_BELIEFS_TOPIC,
                                     ParameterDescriptor(
                                         description="the belief relay's output topic",
                                         read_only=True)).value
