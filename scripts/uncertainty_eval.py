@@ -152,9 +152,9 @@ def verdict(rows, task, even=False):
             continue
         best = (min if lower else max)(means, key=means.get)
         diff, _ = paired(rows, task, metric, best)
-        mean, half, p = summary(diff if lower else -diff)
         if not len(diff):
             continue
+        mean, half, p = summary(diff if lower else -diff)
         if metric in WIN_METRICS and mean < 0 and p < 0.01:
             wins.append(f'{label} (vs {best}, p = {p:.2g})')
         elif math.isfinite(half) and mean - half > 0:
