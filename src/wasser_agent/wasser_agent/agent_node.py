@@ -161,12 +161,9 @@ def _record_qos(depth: int = 50) -> QoSProfile:
     can see the agent's publisher (and the simulator start step 0) before the agent's
     publisher has seen the recorder, and a volatile sample published in between is
     never sent to it.  Transient local keeps the last ``depth`` samples and delivers
-    them once matched, so the bag has every step from 0 on.  Teammates subscribe to
-    the belief the same way: a volatile teammate lost a step-0 belief published before
-    the publisher had matched it, and waited out its neighbor_timeout (a loaded run:
-    three robots waited 60 s at step 0).  Volatile subscribers (visualisers)
-    match it too and get no history.  ``cmd_vel`` stays volatile: a robot base that
-    connects late must not act on a stale command.
+    them once matched, so the bag has every step from 0 on.  Volatile subscribers
+    (teammates, visualisers) match it too and get no history.  ``cmd_vel`` stays
+    volatile: a robot base that connects late must not act on a stale command.
     """
     return QoSProfile(depth=depth, reliability=QoSReliabilityPolicy.RELIABLE,
                       history=QoSHistoryPolicy.KEEP_LAST,
@@ -240,8 +237,7 @@ class AgentNode(Node):
             for j in range(self.config.n_robots):
                 if j != self.robot_id and j not in self.local_ids:
                     self.create_subscription(Belief, self.belief_topic.format(id=j),
-                                             lambda m, j=j: self._receive_belief(j, m),
-                                             _record_qos())
+                                             lambda m, j=j: self._receive_belief(j, m), qos)
         #: Called with (robot id, Belief) after each own belief is published: how a
         #: team_node hands it to the agents beside this one.
         self.share_belief = None
