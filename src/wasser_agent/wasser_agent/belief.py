@@ -14,9 +14,8 @@ Pure maths: no ROS import, no randomness.
 """
 
 import math
+import functools
 from typing import NamedTuple
-
-from filterpy.kalman import ExtendedKalmanFilter
 
 import numpy as np
 
@@ -98,50 +97,69 @@ def _check_spd(M, name):
         raise ValueError(f'{name} must be positive definite') from None
 
 
-class UnicycleEKF(ExtendedKalmanFilter):
-    """filterpy EKF with the unicycle motion model of eq. (1).
+@functools.lru_cache(maxsize=None)
+def unicycle_ekf_class():
+    """:class:`UnicycleEKF`, built on first use.
 
-    filterpy's ``predict()`` propagates ``F x + B u``; here ``predict_x`` is
-    replaced by the nonlinear unicycle step and ``F`` is reset to its
-    Jacobian at the prior state before every prediction, so that
-    ``P <- F P F^T + Q`` is the EKF covariance prediction.
-
-    The control is ``u = (v [m/s], omega [rad/s])``; the step length is the
-    attribute ``dt`` [s], set by :meth:`predict`.
+    filterpy imports scipy.stats (about 0.6 s of CPU): an agent, whose filter is
+    the batched :class:`wasser_agent.team_belief.TeamBelief`, never pays for it;
+    this filterpy filter is the reference that one is tested against.
     """
+    from filterpy.kalman import ExtendedKalmanFilter
 
-    def __init__(self):
-        super().__init__(dim_x=3, dim_z=2, dim_u=2)
-        self.dt = 0.0
+    class UnicycleEKF(ExtendedKalmanFilter):
+        """filterpy EKF with the unicycle motion model of eq. (1).
 
-    def predict_x(self, u=0):
-        """Propagate the state mean by eq. (1) with the current ``dt``.
+        filterpy's ``predict()`` propagates ``F x + B u``; here ``predict_x`` is
+        replaced by the nonlinear unicycle step and ``F`` is reset to its
+        Jacobian at the prior state before every prediction, so that
+        ``P <- F P F^T + Q`` is the EKF covariance prediction.
 
-        Parameters
-        ----------
-        u : array_like, shape (2,)
-            ``(v [m/s], omega [rad/s])``.
+        The control is ``u = (v [m/s], omega [rad/s])``; the step length is the
+        attribute ``dt`` [s], set by :meth:`predict`.
         """
-        v, omega = np.asarray(u, dtype=float).reshape(2)
-        self.x = unicycle_step(self.x.reshape(3), v, omega, self.dt).reshape(3, 1)
 
-    def predict(self, u=0, dt=None):
-        """EKF prediction over one step of length ``dt``.
+        def __init__(self):
+            super().__init__(dim_x=3, dim_z=2, dim_u=2)
+            self.dt = 0.0
 
-        Parameters
-        ----------
-        u : array_like, shape (2,)
-            ``(v [m/s], omega [rad/s])``.
-        dt : float, optional
-            Step length [s]; defaults to the current ``self.dt``.
-        """
-        if dt is not None:
-            self.dt = float(dt)
-        v = float(np.asarray(u, dtype=float).reshape(2)[0])
-        # Linearise at the prior mean, before predict_x moves it.
-        self.F = unicycle_jacobian(self.x, v, self.dt)
-        super().predict(u)
-        self.P = 0.5 * (self.P + self.P.T)
+        def predict_x(self, u=0):
+            """Propagate the state mean by eq. (1) with the current ``dt``.
+
+            Parameters
+            ----------
+            u : array_like, shape (2,)
+                ``(v [m/s], omega [rad/s])``.
+            """
+            v, omega = np.asarray(u, dtype=float).reshape(2)
+            self.x = unicycle_step(self.x.reshape(3), v, omega, self.dt).reshape(3, 1)
+
+        def predict(self, u=0, dt=None):
+            """EKF prediction over one step of length ``dt``.
+
+            Parameters
+            ----------
+            u : array_like, shape (2,)
+                ``(v [m/s], omega [rad/s])``.
+            dt : float, optional
+                Step length [s]; defaults to the current ``self.dt``.
+            """
+            if dt is not None:
+                self.dt = float(dt)
+            v = float(np.asarray(u, dtype=float).reshape(2)[0])
+            # Linearise at the prior mean, before predict_x moves it.
+            self.F = unicycle_jacobian(self.x, v, self.dt)
+            super().predict(u)
+            self.P = 0.5 * (self.P + self.P.T)
+
+    return UnicycleEKF
+
+
+def __getattr__(name):
+    # ``from wasser_agent.belief import UnicycleEKF`` still works, lazily.
+    if name == 'UnicycleEKF':
+        return unicycle_ekf_class()
+    raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
 
 
 class Belief(NamedTuple):
@@ -224,7 +242,7 @@ class BeliefEstimator:
         self.n_clamped = 0
         self.n_above_c_max = 0
         self._above = False
-        self.ekf = UnicycleEKF()
+        self.ekf = unicycle_ekf_class()()
         self.ekf.x = x0.copy().reshape(3, 1)
         self.ekf.x[2, 0] = wrap_angle(self.ekf.x[2, 0])
         self.ekf.P = 0.5 * (P0 + P0.T)
