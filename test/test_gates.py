@@ -220,6 +220,74 @@ def test_huge_covariances_are_refused_without_a_numpy_warning(big):
         assert reason is None and checked.clamped              # above c_max: kept, flagged
 
 
+def _fuzzed_beliefs(rng, n):
+    """Beliefs of robots 0..4 with every kind of fault the gates name, and clean ones."""
+    from wasser_msgs.msg import Belief
+    out = []
+    for _ in range(n):
+        b = Belief()
+        b.header.frame_id = 'map' if rng.random() > 0.1 else 'odom'
+        b.robot_id = int(rng.integers(0, 5))
+        b.header.stamp.sec, b.header.stamp.nanosec = 3, int(rng.integers(0, 10 ** 9))
+        b.x, b.y, b.fix_x, b.fix_y = rng.normal(0.0, 0.5, 4)
+        b.heading = float(rng.uniform(-3, 3))
+        b.meeting_point = list(rng.normal(0.0, 0.5, 2))
+        a = 10.0 ** rng.uniform(-13, 1.5, 2)
+        off = rng.uniform(-1.0, 1.0) * math.sqrt(a[0] * a[1])
+        cov = [a[0], off, off, a[1]]
+        fix_cov = [1e-4, 0.0, 0.0, 1e-4]
+        fault = rng.integers(0, 12)
+        if fault == 0:
+            b.x = math.nan
+        elif fault == 1:
+            b.heading = math.inf
+        elif fault == 2:
+            b.meeting_point = [0.0, math.nan]
+        elif fault == 3:
+            cov[1] += 1e-3                       # asymmetric
+        elif fault == 4:
+            cov = [-1e-4, 0.0, 0.0, 1e-4]
+        elif fault == 5:
+            fix_cov = [1e-4, 2e-4, 2e-4, 1e-4]   # not positive definite
+        elif fault == 6:
+            fix_cov = [math.inf, 0.0, 0.0, 1e-4]
+        elif fault == 7:
+            cov = [0.0, 0.0, 0.0, 0.0]
+        b.covariance = [float(v) for v in cov]
+        b.fix_covariance = [float(v) for v in fix_cov]
+        out.append(b)
+    return out
+
+
+def test_the_column_form_belief_check_is_the_per_belief_check():
+    """check_belief_rows (the relay's TeamBeliefs, all at once) gives each belief the
+    reason, covariance and flag check_belief gives it alone, faults of every kind
+    included; and the relay's packing round-trips every field."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from wasser_agent.belief_relay_node import pack_team_beliefs, unpack_team_beliefs
+    from wasser_agent.inputs import check_belief_rows
+    from wasser_msgs.msg import TeamBeliefs
+    rng = np.random.default_rng(7)
+    beliefs = _fuzzed_beliefs(rng, 400)
+    msg = deserialize_message(serialize_message(pack_team_beliefs(9, beliefs)), TeamBeliefs)
+    back = unpack_team_beliefs(msg)
+    for b, u in zip(beliefs, back):
+        b.step = 9
+        assert serialize_message(b) == serialize_message(u)
+    reasons, cov, clamped = check_belief_rows(
+        msg.robot_id, msg.frame_id, msg.x, msg.y, msg.covariance, msg.heading, msg.fix_x,
+        msg.fix_y, msg.fix_covariance, msg.meeting_point, 2, 4, 'map', 1e-6, 0.01, 1e3)
+    kinds = set()
+    for i, b in enumerate(beliefs):
+        checked, reason = check_belief(b, int(b.robot_id), 2, 4, 'map', 1e-6, 0.01, 1e3)
+        assert reasons[i] == reason, i
+        kinds.add(reason)
+        if reason is None:
+            assert np.array_equal(cov[i], checked.cov) and clamped[i] == checked.clamped
+    assert len(kinds) >= 10, kinds      # every check was exercised
+    assert any(clamped[i] and reasons[i] is None for i in range(len(beliefs)))
+
+
 # -- the range gate ------------------------------------------------------------------------
 
 def test_the_range_bound_is_the_stated_formula():

@@ -130,4 +130,4 @@ def test_a_run_with_the_belief_relay_gives_the_same_run(tmp_path):
     relayed = read_bag(result.bag).topic_messages(TEAM_BELIEFS_TOPIC)
     steps = [m.msg.step for m in relayed]
     assert steps == list(range(60)), 'every step relayed once, in order'
-    assert all([b.robot_id for b in m.msg.beliefs] == [0, 1, 2, 3] for m in relayed)
+    assert all(list(m.msg.robot_id) == [0, 1, 2, 3] for m in relayed)

@@ -37,12 +37,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
-from wasser_agent.belief_relay_node import team_beliefs_qos
+from wasser_agent.belief_relay_node import team_beliefs_qos, unpack_team_beliefs
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, FixRejected, NeighborBelief
-from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, check_belief, check_fix,
-                                 check_quaternion, check_stamp, clean_detections,
-                                 detection_ranges, inflate_for_age)
+from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, CheckedBelief, check_belief,
+                                 check_belief_rows, check_fix, check_quaternion,
+                                 check_stamp, clean_detections, detection_ranges,
+                                 inflate_for_age)
 from wasser_agent.stamps import planar_yaw, stamp_ns
 from wasser_msgs.msg import Belief, Detections, SafetyStatus, TeamBeliefs
 
@@ -307,11 +308,62 @@ class AgentNode(Node):
             self.get_logger().warning(f'rejected input: {reason} ({count} so far)')
 
     def _on_team_beliefs(self, msg: TeamBeliefs):
-        # The relay forwards a belief only from its robot's own topic.
-        for belief in msg.beliefs:
-            j = int(belief.robot_id)
-            if j != self.robot_id and j not in self.local_ids:
-                self._receive_belief(j, belief)
+        # The relay forwards a belief only from its robot's own topic: each entry is
+        # checked as if it had come on that topic, all of them at once.
+        n = len(msg.robot_id)
+        lengths = {len(msg.frame_id), len(msg.stamp_sec), len(msg.stamp_nanosec), len(msg.x),
+                   len(msg.y), len(msg.heading), len(msg.heading_variance),
+                   len(msg.covariance_clamped), len(msg.fix_x), len(msg.fix_y),
+                   len(msg.covariance) // 4, len(msg.fix_covariance) // 4,
+                   len(msg.meeting_point) // 2}
+        if lengths != {n} or len(msg.covariance) % 4 or len(msg.fix_covariance) % 4 \
+                or len(msg.meeting_point) % 2:
+            self._reject('malformed team beliefs')
+            return
+        if self.belief_loss > 0.0 or self.belief_delay > 0.0:
+            # Fault injection acts on each belief as it would on its own topic.
+            for belief in unpack_team_beliefs(msg):
+                j = int(belief.robot_id)
+                if j != self.robot_id and j not in self.local_ids:
+                    self._receive_belief(j, belief)
+            return
+        ids = np.asarray(msg.robot_id, np.int64)
+        keep = np.flatnonzero([int(j) != self.robot_id and int(j) not in self.local_ids
+                               for j in ids.tolist()])
+        if len(keep) == 0:
+            return
+        c = self.config
+
+        def col(values, width=1):
+            a = np.asarray(values, float)
+            return a[keep] if width == 1 else a.reshape(n, width)[keep]
+        x, y, fx, fy = col(msg.x), col(msg.y), col(msg.fix_x), col(msg.fix_y)
+        heading, meeting = col(msg.heading), col(msg.meeting_point, 2)
+        cov4, fix4 = col(msg.covariance, 4), col(msg.fix_covariance, 4)
+        frames = [msg.frame_id[i] for i in keep.tolist()]
+        reasons, cov, clamped = check_belief_rows(
+            ids[keep], frames, x, y, cov4, heading, fx, fy, fix4, meeting, self.robot_id,
+            c.n_robots, self.frame_id, c.c_min, c.c_max, c.covariance_gate_factor)
+        mean = np.column_stack([x, y])
+        fix = np.column_stack([fx, fy])
+        fix_cov = fix4.reshape(-1, 2, 2)
+        now = self.get_clock().now().nanoseconds
+        sec, nsec = msg.stamp_sec, msg.stamp_nanosec
+        step = int(msg.step)
+        for r, i in enumerate(keep.tolist()):
+            reason = reasons[r]
+            rid = int(ids[i])
+            stamp = int(sec[i]) * 1_000_000_000 + int(nsec[i])
+            if reason is None:
+                last = self._latest.get(rid)
+                reason = check_stamp(stamp, last[0] if last else None, now)
+            if reason is not None:
+                self._reject(reason)
+                continue
+            self._accept_belief(rid, stamp, step, CheckedBelief(
+                mean[r], cov[r], fix[r], fix_cov[r], bool(clamped[r]), float(heading[r]),
+                meeting[r]))
+        self._try_finish_step()
 
     def receive_belief(self, topic_id: int, msg: Belief):
         """Teammate ``topic_id``'s belief, handed over in process (``local_ids``)."""
@@ -345,15 +397,18 @@ class AgentNode(Node):
         if reason is not None:
             self._reject(reason)
             return
-        rid = topic_id
+        self._accept_belief(topic_id, stamp, int(msg.step), checked)
+        if self.lockstep:
+            self._try_finish_step()
+
+    def _accept_belief(self, rid: int, stamp: int, step: int, checked: CheckedBelief):
         self._silent_ids.discard(rid)
-        self._latest[rid] = (stamp, int(msg.step), checked)
+        self._latest[rid] = (stamp, step, checked)
         if self.lockstep:
             per = self._beliefs.setdefault(rid, {})
-            per[int(msg.step)] = checked
-            for old in [k for k in per if k < int(msg.step) - 5]:
+            per[step] = checked
+            for old in [k for k in per if k < step - 5]:
                 del per[old]
-            self._try_finish_step()
 
     # -- lockstep ---------------------------------------------------------------
 

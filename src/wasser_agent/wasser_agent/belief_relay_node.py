@@ -102,12 +102,61 @@ class BeliefRelay(Node):
         got = self._steps.pop(step)
         self._first.pop(step, None)
         self._sent = max(self._sent, step)
-        out = TeamBeliefs()
-        beliefs = [got[j] for j in sorted(got)]
-        out.header = beliefs[0].header
-        out.step = step
-        out.beliefs = beliefs
-        self.pub.publish(out)
+        self.pub.publish(pack_team_beliefs(step, [got[j] for j in sorted(got)]))
+
+
+def pack_team_beliefs(step: int, beliefs) -> TeamBeliefs:
+    """The TeamBeliefs of ``beliefs`` (wasser_msgs/Belief, ascending robot id) at ``step``.
+
+    Entry i of each array is field by field ``beliefs[i]``; the header is the first one's.
+    """
+    out = TeamBeliefs()
+    out.header = beliefs[0].header
+    out.step = step
+    out.robot_id = [b.robot_id for b in beliefs]
+    out.frame_id = [b.header.frame_id for b in beliefs]
+    out.stamp_sec = [b.header.stamp.sec for b in beliefs]
+    out.stamp_nanosec = [b.header.stamp.nanosec for b in beliefs]
+    out.x = [b.x for b in beliefs]
+    out.y = [b.y for b in beliefs]
+    out.covariance = [v for b in beliefs for v in b.covariance]
+    out.heading = [b.heading for b in beliefs]
+    out.heading_variance = [b.heading_variance for b in beliefs]
+    out.covariance_clamped = [b.covariance_clamped for b in beliefs]
+    out.fix_x = [b.fix_x for b in beliefs]
+    out.fix_y = [b.fix_y for b in beliefs]
+    out.fix_covariance = [v for b in beliefs for v in b.fix_covariance]
+    out.meeting_point = [v for b in beliefs for v in b.meeting_point]
+    return out
+
+
+def unpack_team_beliefs(msg: TeamBeliefs) -> list:
+    """The wasser_msgs/Belief of each entry of ``msg``: :func:`pack_team_beliefs` undone.
+
+    Raises
+    ------
+    ValueError
+        When the arrays do not hold one entry per robot id.
+    """
+    n = len(msg.robot_id)
+    if (len(msg.covariance), len(msg.fix_covariance), len(msg.meeting_point)) != \
+            (4 * n, 4 * n, 2 * n):
+        raise ValueError('team beliefs: arrays of unequal lengths')
+    out = []
+    for i in range(n):
+        b = Belief()
+        b.header.frame_id = msg.frame_id[i]
+        b.header.stamp.sec, b.header.stamp.nanosec = msg.stamp_sec[i], msg.stamp_nanosec[i]
+        b.robot_id, b.step = msg.robot_id[i], msg.step
+        b.x, b.y = msg.x[i], msg.y[i]
+        b.covariance = list(msg.covariance[4 * i:4 * i + 4])
+        b.heading, b.heading_variance = msg.heading[i], msg.heading_variance[i]
+        b.covariance_clamped = msg.covariance_clamped[i]
+        b.fix_x, b.fix_y = msg.fix_x[i], msg.fix_y[i]
+        b.fix_covariance = list(msg.fix_covariance[4 * i:4 * i + 4])
+        b.meeting_point = list(msg.meeting_point[2 * i:2 * i + 2])
+        out.append(b)
+    return out
 
 
 def main(args=None):

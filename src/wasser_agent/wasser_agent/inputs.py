@@ -110,6 +110,74 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
                          fix_cov, clamped, float(msg.heading), meeting), None
 
 
+def _covariance_reasons(c: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """:func:`check_covariance` of each row of ``c`` (n, 4): reason per row, '' if usable."""
+    out = np.full(len(c), '', dtype=object)
+    with np.errstate(all='ignore'):
+        a, b, b2, d = c.T
+        s = np.max(np.abs(c), axis=1)
+        s1 = np.where(s > 0.0, s, 1.0)
+        not_pd = (a <= 0.0) | (d <= 0.0) | ((a / s1) * (d / s1) - (b / s1) * (b2 / s1) <= 0.0)
+        asym = np.abs(b - b2) > tol * np.maximum(1.0, np.maximum(np.abs(b), np.abs(b2)))
+    out[not_pd] = 'covariance not positive definite'
+    out[asym] = 'asymmetric covariance'
+    out[~np.all(np.isfinite(c), axis=1)] = 'non-finite covariance'
+    return out
+
+
+def _eigenvalue_rows(c: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`eigenvalues_2x2` of each row of ``c`` (n, 4), bit for bit (``math.hypot``)."""
+    a, b, b2, d = c.T
+    half = 0.5 * a + 0.5 * d
+    rad = np.array([math.hypot(p, q) for p, q in
+                    zip((0.5 * a - 0.5 * d).tolist(), (0.5 * b + 0.5 * b2).tolist())])
+    return half - rad, half + rad
+
+
+def check_belief_rows(robot_id, frame_id: Sequence[str], x, y, cov, heading, fix_x, fix_y,
+                      fix_cov, meeting, own_id: int, n_robots: int, frame: str,
+                      c_min: float, c_max: float, cov_factor: float = math.inf
+                      ) -> Tuple[list, np.ndarray, np.ndarray]:
+    """:func:`check_belief` of n beliefs in column form, each from its own robot's topic.
+
+    Arrays over the beliefs: ``robot_id``, ``x``, ``y``, ``heading``, ``fix_x``,
+    ``fix_y`` (n,), ``cov``, ``fix_cov`` (n, 4) row-major, ``meeting`` (n, 2).
+    Returns ``(reasons, cov, clamped)``: per belief the reason :func:`check_belief`
+    gives (the same precedence) or None, the (n, 2, 2) covariances with those below
+    c_min lifted, and the ``clamped`` flags (meaningful where the reason is None).
+    """
+    rid = np.asarray(robot_id, np.int64)
+    n = len(rid)
+    cov = np.asarray(cov, float).reshape(n, 4)
+    fix_cov = np.asarray(fix_cov, float).reshape(n, 4)
+    meeting = np.asarray(meeting, float).reshape(n, 2)
+    values = np.column_stack([np.asarray(v, float) for v in (x, y, fix_x, fix_y)]) \
+        if n else np.zeros((0, 4))
+    reasons = np.full(n, '', dtype=object)
+    # From the last check to the first, so the first failing one is what stays.
+    with np.errstate(all='ignore'):
+        lo, hi = _eigenvalue_rows(cov)
+        flo, fhi = _eigenvalue_rows(fix_cov)
+        in_gate = ((lo >= c_min / cov_factor) & (hi <= cov_factor * c_max)
+                   & (flo >= c_min / cov_factor) & (fhi <= cov_factor * c_max))
+    reasons[~in_gate] = BELIEF_COVARIANCE
+    fix_reason = _covariance_reasons(fix_cov)
+    reasons[fix_reason != ''] = fix_reason[fix_reason != '']
+    cov_reason = _covariance_reasons(cov)
+    reasons[cov_reason != ''] = cov_reason[cov_reason != '']
+    reasons[~np.all(np.isfinite(meeting), axis=1)] = 'non-finite meeting point'
+    reasons[~np.isfinite(np.asarray(heading, float))] = 'non-finite heading'
+    reasons[~np.all(np.isfinite(values), axis=1)] = 'non-finite mean'
+    reasons[np.array([f != frame for f in frame_id], bool)] = 'wrong frame'
+    reasons[rid >= n_robots] = 'unknown robot id'
+    reasons[rid == own_id] = 'another publisher uses this robot id'
+    clamped = (lo < c_min) | (hi > c_max)
+    cov2 = cov.reshape(n, 2, 2).copy()
+    for i in np.flatnonzero((lo < c_min) & (reasons == '')):
+        cov2[i], _ = clamp_eigenvalues(cov2[i], c_min, math.inf)
+    return [r or None for r in reasons.tolist()], cov2, clamped
+
+
 def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[float],
               heading: float) -> Optional[str]:
     """Reason a PoseWithCovarianceStamped fix is unusable, or None."""
