@@ -16,9 +16,12 @@ truth is in and again on SIGINT/SIGTERM, once what was still queued is taken in.
 ``/robot_<i>/belief``          wasser_msgs/Belief                        in
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in
 ``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   in (counted)
-``/robot_<i>/detections``      wasser_msgs/Detections                    in (Foxglove)
-``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (ignored)
+``/robot_<i>/detections``      wasser_msgs/Detections                    in (Foxglove only)
 =============================  ========================================  ===
+
+It does not take ``cmd_vel`` (the status carries the command) nor, unless it serves
+Foxglove, the detections: every reader costs each publisher a delivery a step.  The
+simulator waits for it on :func:`watched_topics` only (its ``record_topics``).
 
 With ``foxglove_port`` >= 0 it also serves the run to Foxglove from these messages
 (:func:`wasser_eval.foxglove_node.declare_live_view`; ``wasser run --no-record
@@ -31,7 +34,7 @@ import time
 import numpy as np
 import rclpy
 import yaml
-from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -56,6 +59,12 @@ DEPTH = 1000
 DRAIN_QUIET_S = 0.3
 #: ... but no longer than this [s] (the run's grace period is 5 s).
 DRAIN_MAX_S = 2.0
+
+
+def watched_topics(foxglove: bool) -> list:
+    """The robots' topics (relative to their namespace) the monitor takes."""
+    return ['fix', 'ground_truth', 'belief', 'safety_status'] + (
+        ['detections'] if foxglove else [])
 
 
 class Monitor(Node):
@@ -107,9 +116,9 @@ class Monitor(Node):
                 sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m),
                     latched)]
             sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
-            shown = (lambda m, i=i: self.view.put(i, 'detections', m)) if self.view else None
-            sub(Detections, f'{ns}/detections', shown or (lambda m: None), qos)
-            sub(Twist, f'{ns}/cmd_vel', lambda m: None, qos)
+            if self.view is not None:
+                sub(Detections, f'{ns}/detections',
+                    lambda m, i=i: self.view.put(i, 'detections', m), qos)
         self.get_logger().info(f'watching {n} robots for {steps} steps; summary to '
                                f'{self.output}')
         # The simulator starts step 0 once this node listens to /clock: subscribe there

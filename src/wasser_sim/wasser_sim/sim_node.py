@@ -51,6 +51,9 @@ from wasser_sim.world import World
 
 #: Variance reported for the pose dimensions a planar fix does not measure [m^2, rad^2].
 UNMEASURED_VARIANCE = 1e6
+#: The robots' topics a recorder listens to; the simulator waits for its record node on
+#: those of them named by ``record_topics`` before step 0.
+RECORD_TOPICS = ('fix', 'detections', 'ground_truth', 'belief', 'safety_status', 'cmd_vel')
 
 
 class SimulatorNode(Node):
@@ -71,6 +74,12 @@ class SimulatorNode(Node):
         self.record_node = p('record_node', '', ParameterDescriptor(
             description='name of the recorder node that must listen to every topic '
                         'before step 0 (empty: none)', read_only=True)).value
+        self.record_topics = frozenset(p('record_topics', list(RECORD_TOPICS), ParameterDescriptor(
+            description="the robots' topics the record node must listen to before step 0 "
+                        '(a monitor needs fewer than a recorder)', read_only=True)).value)
+        if not self.record_topics <= set(RECORD_TOPICS):
+            raise ValueError(f"parameter 'record_topics': {sorted(self.record_topics)} "
+                             f'names topics outside {list(RECORD_TOPICS)}')
         groups = p('belief_groups', [-1], ParameterDescriptor(
             description="process of each robot's agent, where agents share processes "
                         "(team_node hands co-located agents each other's beliefs in "
@@ -124,8 +133,24 @@ class SimulatorNode(Node):
             self.pub_gt.append(self.create_publisher(Odometry, f'{ns}/ground_truth', reliable))
             self.create_subscription(SafetyStatus, f'{ns}/safety_status',
                                      lambda m, i=i: self._on_status(i, m), reliable)
-            self.create_subscription(Twist, f'{ns}/cmd_vel',
-                                     lambda m, i=i: self._on_cmd_vel(i, m), reliable)
+            if self.mode == 'realtime':
+                # Lockstep takes each command from the status that names its step.
+                self.create_subscription(Twist, f'{ns}/cmd_vel',
+                                         lambda m, i=i: self._on_cmd_vel(i, m), reliable)
+        # One message of each kind per robot, refilled every step (rclpy serializes at
+        # publish): building 30 messages a step from scratch was a third of its cost.
+        self._fix_msg = [PoseWithCovarianceStamped() for _ in range(self.n)]
+        self._det_msg = [Detections() for _ in range(self.n)]
+        self._odom_msg = [Odometry() for _ in range(self.n)]
+        for i in range(self.n):
+            self._fix_msg[i].header.frame_id = self.frame_id
+            self._det_msg[i].header.frame_id = self.frame_id
+            self._det_msg[i].robot_id = i
+            self._det_msg[i].sensing_range = float(self.scenario.sensing_range)
+            self._odom_msg[i].header.frame_id = self.frame_id
+            self._odom_msg[i].child_frame_id = f'robot_{i}/base_link'
+        self._cov = [0.0] * 36
+        self._cov[14] = self._cov[21] = self._cov[28] = UNMEASURED_VARIANCE
         if estop_topic:
             # The bridge's QoS, so that `wasser estop` reaches either backend alike.
             self.create_subscription(Bool, estop_topic, self._on_estop, QoSProfile(
@@ -181,7 +206,8 @@ class SimulatorNode(Node):
             ns = f'/robot_{i}'
             for topic, pub in (('fix', self.pub_fix[i]), ('detections', self.pub_det[i]),
                                ('ground_truth', self.pub_gt[i])):
-                wanted = rec if topic == 'ground_truth' else {agent(i)} | rec
+                wanted = self._rec_on(topic, rec) | (set() if topic == 'ground_truth'
+                                                     else {agent(i)})
                 if not reached(pub, f'{ns}/{topic}', wanted):
                     return False
             # Agents in robot i's process take its belief in process, not from DDS; with
@@ -189,14 +215,17 @@ class SimulatorNode(Node):
             g = self.belief_groups
             mates = ({('/', self.belief_relay)} if self.belief_relay else
                      {agent(j) for j in range(self.n) if g[j] != g[i]})
-            if not mates | rec <= self._endpoints(f'{ns}/belief'):
+            if not mates | self._rec_on('belief', rec) <= self._endpoints(f'{ns}/belief'):
                 return False
             if agent(i) not in self._endpoints(f'{ns}/safety_status', publishers=True):
                 return False
             for topic in ('safety_status', 'cmd_vel'):
-                if not rec <= self._endpoints(f'{ns}/{topic}'):
+                if not self._rec_on(topic, rec) <= self._endpoints(f'{ns}/{topic}'):
                     return False
         return True
+
+    def _rec_on(self, topic: str, rec: set) -> set:
+        return rec if topic in self.record_topics else set()
 
     def _wait_for_team(self):
         if self._team_connected():
@@ -223,22 +252,20 @@ class SimulatorNode(Node):
         self.pub_clock.publish(Clock(clock=stamp))
         fx = self.world.fixes()
         sens = self.world.sensing()
+        cov = self._cov
+        step = self.step
         for i in range(self.n):
-            fix = PoseWithCovarianceStamped()
-            fix.header.stamp, fix.header.frame_id = stamp, self.frame_id
+            fix = self._fix_msg[i]
+            fix.header.stamp = stamp
             pose = fix.pose.pose
             pose.position.x, pose.position.y = float(fx.z[i, 0]), float(fx.z[i, 1])
             pose.orientation.z, pose.orientation.w = yaw_quaternion(float(fx.heading[i]))
-            cov = [0.0] * 36
             cov[0], cov[1] = float(fx.R[i, 0, 0]), float(fx.R[i, 0, 1])
             cov[6], cov[7] = float(fx.R[i, 1, 0]), float(fx.R[i, 1, 1])
-            cov[14] = cov[21] = cov[28] = UNMEASURED_VARIANCE
             cov[35] = float(fx.heading_var[i])
             fix.pose.covariance = cov
-            det = Detections()
-            det.header.stamp, det.header.frame_id = stamp, self.frame_id
-            det.robot_id, det.step = i, self.step
-            det.sensing_range = float(self.scenario.sensing_range)
+            det = self._det_msg[i]
+            det.header.stamp, det.step = stamp, step
             ids, ranges = sens.detected(i)
             det.ids = ids.tolist()
             det.ranges = ranges.tolist()
@@ -248,9 +275,8 @@ class SimulatorNode(Node):
         self.t_step = time.monotonic()
 
     def _odometry(self, i, stamp) -> Odometry:
-        odom = Odometry()
-        odom.header.stamp, odom.header.frame_id = stamp, self.frame_id
-        odom.child_frame_id = f'robot_{i}/base_link'
+        odom = self._odom_msg[i]
+        odom.header.stamp = stamp
         x, y, th = self.world.poses[i]
         odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
         odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = yaw_quaternion(float(th))

@@ -286,8 +286,10 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
             if monitor_file:
                 start_monitor(group, out_dir, scenario_yaml, monitor_file,
                               **({} if record else fox))
-            # Step 0 waits for the recorder, else for the monitor, on every topic.
+            # Step 0 waits for the recorder, else for the monitor, on every topic it takes.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
+            if waits_for == 'monitor':
+                sim_extra['record_topics'] = monitor_topics(bool(fox))
             if belief_relay:
                 group.python('belief_relay', 'wasser_agent.belief_relay_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
@@ -366,6 +368,12 @@ def _monitor_file(out_dir: str) -> str:
     if os.path.exists(path):
         os.unlink(path)
     return path
+
+
+def monitor_topics(foxglove: bool) -> List[str]:
+    """``wasser_eval.monitor_node.watched_topics`` (not imported: it needs rclpy)."""
+    return ['fix', 'ground_truth', 'belief', 'safety_status'] + (
+        ['detections'] if foxglove else [])
 
 
 def start_monitor(group: ProcessGroup, out_dir: str, scenario_yaml: str, output: str,
