@@ -5,6 +5,7 @@ ROS domain, loopback only, and every process is ended by PID (run_team's Process
 """
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -106,6 +107,9 @@ def test_agents_sharing_processes_give_the_same_run(tmp_path):
     text = (tmp_path / 'run' / 'logs' / 'robots_2-3.log').read_text()
     assert 'robot 2: ' in text and 'beliefs of robots [3] in process' in text
     assert 'beliefs of robots [2] in process' in text
+    # The pair's estimators and filters are rows of one kernel: mostly decided in one call.
+    calls = re.search(r'agents \[2, 3\]: (\d+) decisions in (\d+) kernel calls', text)
+    assert calls and int(calls[1]) == 120 and int(calls[2]) < 100, text[-2000:]
     # ... and still publishes them: the bag holds every robot's, the reference's own.
     recorded, reference = from_bag(result.bag), run_reference(scenario)
     assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9

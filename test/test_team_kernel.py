@@ -3,7 +3,8 @@ decisions it makes stepped with its whole team (the reference runner)."""
 import numpy as np
 import pytest
 
-from wasser_agent.agent_core import AgentCore, NeighborBelief
+from wasser_agent.agent_core import AgentCore, NeighborBelief, decide_together
+from wasser_agent.team_kernel import TeamKernel
 from wasser_sim.reference import run_reference
 from wasser_sim.scenario import agent_config, load_scenario, with_formation_slots
 from wasser_sim.world import World
@@ -11,12 +12,24 @@ from wasser_sim.world import World
 OBSTACLES = [[0.0, 0.3, 0.15], [0.6, -0.2, 0.12]]
 
 
-def run_alone(scenario):
-    """The reference loop with one AgentCore per robot, as the agent nodes run it."""
+def run_alone(scenario, shared=False, seed=0):
+    """The reference loop with one AgentCore per robot, as the agent nodes run it.
+
+    ``shared``: the cores are rows of one kernel, as the agents of one process
+    (team_node), and decide in random groups, a group in one kernel call."""
     world = World(scenario)
     s = with_formation_slots(scenario, world.poses)
     config = agent_config(s)
-    agents = [AgentCore(i, config) for i in range(s.n_robots)]
+    n = s.n_robots
+    rng = np.random.default_rng(seed)
+    if shared:
+        # Rows in a shuffled order: a process's robots need not be 0..K-1 in order.
+        perm = rng.permutation(n)
+        kernel = TeamKernel(config, perm)
+        rows = np.argsort(perm)
+        agents = [AgentCore(i, config, kernel, int(rows[i])) for i in range(n)]
+    else:
+        agents = [AgentCore(i, config) for i in range(n)]
     poses = [world.poses.copy()]
     for _ in range(s.steps):
         fx = world.fixes()
@@ -24,13 +37,24 @@ def run_alone(scenario):
         beliefs = [a.on_fix(fx.z[i], fx.R[i], fx.heading[i], fx.heading_var[i])
                    for i, a in enumerate(agents)]
         cmd = np.zeros((s.n_robots, 2))
+        inputs = []
         for i, agent in enumerate(agents):
             ids, _ = sens.detected(i)
-            nbrs = [NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
-                                   beliefs[j].fix_cov, beliefs[j].heading, beliefs[j].meeting)
-                    for j in ids]
-            d = agent.decide(nbrs)
-            cmd[i] = d.v, d.omega
+            inputs.append(([NeighborBelief(j, beliefs[j].mean, beliefs[j].cov, beliefs[j].fix,
+                                           beliefs[j].fix_cov, beliefs[j].heading,
+                                           beliefs[j].meeting) for j in ids], ()))
+        if shared:
+            # Groups of random sizes in random order, each decided in one call.
+            order = rng.permutation(n)
+            cuts = np.sort(rng.choice(np.arange(1, n), size=rng.integers(0, n), replace=False))
+            for group in np.split(order, cuts):
+                for i, d in zip(group, decide_together([agents[i] for i in group],
+                                                       [inputs[i] for i in group])):
+                    cmd[i] = d.v, d.omega
+        else:
+            for i, agent in enumerate(agents):
+                d = agent.decide(*inputs[i])
+                cmd[i] = d.v, d.omega
         world.apply(cmd[:, 0], cmd[:, 1])
         poses.append(world.poses.copy())
     return np.array(poses)
@@ -49,6 +73,8 @@ def test_a_robot_alone_decides_as_in_its_team(changes):
     s = load_scenario(n_robots=7, steps=120, seed=3, **changes)
     team = run_reference(s)
     assert np.array_equal(run_alone(s), team.poses)
+    # So do the agents of one process sharing a kernel, decided in any groups.
+    assert np.array_equal(run_alone(s, shared=True, seed=len(changes)), team.poses)
     # The run did something: the robots moved, and the filter was active.
     assert np.abs(team.poses[-1, :, :2] - team.poses[0, :, :2]).max() > 0.05
     assert team.active.sum() > 0

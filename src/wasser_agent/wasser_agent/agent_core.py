@@ -28,7 +28,7 @@ from wasser_agent.team_kernel import Neighbors, TeamKernel
 from wasser_agent.unicycle import MAPPINGS
 
 __all__ = ['AgentConfig', 'AgentCore', 'Decision', 'FixRejected', 'NeighborBelief', 'OwnBelief',
-           'neighbor_edges']
+           'decide_together', 'neighbor_edges']
 
 BELIEF_MODES = ('ekf', 'raw')
 
@@ -217,12 +217,25 @@ class AgentCore:
         This robot's id, 0 <= robot_id < n_robots (its circle-formation slot).
     config : AgentConfig
         Controller, task, gains, margins and limits.
+    kernel : TeamKernel, optional
+        A kernel shared by the agents of one process, this robot its row ``row``
+        (:func:`decide_together` then decides them in one call); default its own.
+    row : int
+        This robot's row in ``kernel``.
     """
 
-    def __init__(self, robot_id: int, config: AgentConfig):
+    def __init__(self, robot_id: int, config: AgentConfig,
+                 kernel: Optional[TeamKernel] = None, row: int = 0):
         self.robot_id = int(robot_id)
         self.config = config
-        self.kernel = TeamKernel(config, [self.robot_id])
+        if kernel is None:
+            kernel, row = TeamKernel(config, [self.robot_id]), 0
+        elif not 0 <= row < kernel.n or int(kernel.ids[row]) != self.robot_id:
+            raise ValueError(f'row {row} of the shared kernel is not robot {self.robot_id}')
+        self.kernel = kernel
+        self.row = int(row)
+        # The kernel's rows argument: None (all, the fast path) when it is this robot's own.
+        self._rows = None if kernel.n == 1 else [self.row]
         self.range_gate_q3 = chi2_quantile(config.gate_false_alarm, 3)
         self._consistent = {}                      # robot id -> last range-consistent mean
 
@@ -231,12 +244,12 @@ class AgentCore:
     @property
     def fix_rejection(self) -> Optional[str]:
         """Why the last fix was refused (a gate's reason), or None."""
-        return self.kernel.belief.rejection[0]
+        return self.kernel.belief.rejection[self.row]
 
     @property
     def estimator_resets(self) -> int:
         """Re-initialisations after ``gate_reset_after`` consecutive innovation rejections."""
-        return int(self.kernel.belief.resets[0])
+        return int(self.kernel.belief.resets[self.row])
 
     @property
     def nis_gate(self) -> float:
@@ -246,11 +259,11 @@ class AgentCore:
     @property
     def estimator(self) -> Optional['EstimatorState']:
         """The estimator's state (None before the first fix)."""
-        b = self.kernel.belief
-        if not b.ready[0]:
+        b, r = self.kernel.belief, self.row
+        if not b.ready[r]:
             return None
-        return EstimatorState(b.x[0].copy(), b.P[0].copy(), int(b.n_clamped[0]),
-                              int(b.n_above_c_max[0]))
+        return EstimatorState(b.x[r].copy(), b.P[r].copy(), int(b.n_clamped[r]),
+                              int(b.n_above_c_max[r]))
 
     # -- steps ---------------------------------------------------------------------------
 
@@ -277,8 +290,8 @@ class AgentCore:
         z = np.asarray(z, float).reshape(1, 2)
         R = np.asarray(R, float).reshape(1, 2, 2)
         status = self.kernel.fuse(z, R, np.array([float(heading)]),
-                                  np.array([float(heading_var)]))
-        self.kernel.belief.raise_for(status)
+                                  np.array([float(heading_var)]), self._rows)
+        self.kernel.belief.raise_for(status, self._rows)
         return self.belief()
 
     def refuse_fix(self, reason: str) -> OwnBelief:
@@ -286,11 +299,12 @@ class AgentCore:
 
         Raises FixRejected before the first fix, when there is no prediction to keep.
         """
-        self.kernel.belief.raise_for(self.kernel.belief.refuse(None, reason))
+        self.kernel.belief.raise_for(self.kernel.belief.refuse(self._rows, reason),
+                                     self._rows)
         return self.belief()
 
     def screen_neighbor(self, nb: 'NeighborBelief', measured_range: Optional[float],
-                        slack: float = 0.0):
+                        slack: float = 0.0, own: Optional[OwnBelief] = None):
         """Cross-check a neighbour's claimed mean against this robot's range to it.
 
         The claim passes when | ||m_j - m_i|| - r_ij | stays within
@@ -302,15 +316,17 @@ class AgentCore:
         if none), with Assumption 1's largest covariance c_max I, for
         :meth:`decide`'s ``keep_clear`` (the safety filter's collision rows only).
 
+        ``own``: this step's :meth:`belief`, when the caller screens several neighbours.
+
         Returns
         -------
         (NeighborBelief, reason)
             ``(nb, None)`` when consistent or no range was measured, else
             ``(obstacle, RANGE_MISMATCH)``.
         """
-        if measured_range is None or not self.kernel.belief.ready[0]:
+        if measured_range is None or not self.kernel.belief.ready[self.row]:
             return nb, None
-        own = self.belief()
+        own = self.belief() if own is None else own
         reason = check_range(own.mean, own.cov, nb.mean, nb.cov, measured_range,
                              self.config.range_noise, self.range_gate_q3, slack)
         if reason is None:
@@ -325,7 +341,7 @@ class AgentCore:
 
     def belief(self) -> OwnBelief:
         """The belief N(m_i, C_i) to publish ('raw' mode: the last fix itself)."""
-        p = self.kernel.published()
+        p = self.kernel.published(self._rows)
         return OwnBelief(p.mean[0], p.cov[0], float(p.heading[0]), float(p.heading_var[0]),
                          bool(p.clamped[0]), p.fix[0], p.fix_cov[0], p.meeting[0])
 
@@ -338,9 +354,34 @@ class AgentCore:
         ``keep_clear`` are detected robots without a current belief (silent,
         stale): left out of the law, kept in the safety filter's collision rows.
         """
-        d = self.kernel.decide(neighbor_edges(neighbors, keep_clear))
-        return Decision(float(d.v[0]), float(d.omega[0]), d.u_nom[0], d.safety.robot(0),
-                        int(d.n_saturated[0]), int(d.n_neighbors[0]))
+        return decide_together([self], [(neighbors, keep_clear)])[0]
+
+
+def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
+    """:meth:`AgentCore.decide` of agents sharing one kernel, in one kernel call.
+
+    ``inputs[k]`` = (neighbors, keep_clear) of ``cores[k]``; the cores must be
+    distinct rows of one kernel.  Each decision is the one its core would make alone.
+    """
+    kernel = cores[0].kernel
+    order = sorted(range(len(cores)), key=lambda k: cores[k].row)
+    rows = [cores[k].row for k in order]
+    if any(cores[k].kernel is not kernel for k in order) or len(set(rows)) < len(rows):
+        raise ValueError('decide_together: the cores must be distinct rows of one kernel')
+    parts = [neighbor_edges(*inputs[k]) for k in order]
+    if len(parts) == 1:
+        nb = parts[0]
+    else:
+        owners = [np.full(len(p.owner), b, np.intp) for b, p in enumerate(parts)]
+        nb = Neighbors(np.concatenate(owners),
+                       *(np.concatenate([getattr(p, f) for p in parts])
+                         for f in Neighbors._fields[1:-1]))
+    d = kernel.decide(nb, rows=None if kernel.n == len(rows) == 1 else rows)
+    out = [None] * len(cores)
+    for b, k in enumerate(order):
+        out[k] = Decision(float(d.v[b]), float(d.omega[b]), d.u_nom[b], d.safety.robot(b),
+                          int(d.n_saturated[b]), int(d.n_neighbors[b]))
+    return out
 
 
 def neighbor_edges(neighbors: Sequence[NeighborBelief],

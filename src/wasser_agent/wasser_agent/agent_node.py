@@ -179,10 +179,11 @@ def _cov2(flat6x6, i0=0):
 class AgentNode(Node):
     """One robot's agent; see the module docstring for its topics."""
 
-    def __init__(self, robot_id=None, namespace=None, local_ids=()):
+    def __init__(self, robot_id=None, namespace=None, local_ids=(), make_core=None):
         # robot_id / namespace: when several agents share one process (team_node);
         # local_ids: the teammates in that process, whose beliefs it hands over in
-        # process (receive_belief) instead of through DDS.
+        # process (receive_belief) instead of through DDS; make_core(robot_id, config):
+        # this agent's AgentCore, a row of a kernel the process shares.
         overrides = [Parameter('robot_id', value=int(robot_id))] if robot_id is not None else []
         super().__init__('agent', namespace=namespace, parameter_overrides=overrides)
         self.robot_id = self.declare_parameter('robot_id', 0, ParameterDescriptor(
@@ -222,23 +223,29 @@ class AgentNode(Node):
         self.dropped = 0
         self.config = config_from_parameters(self)
         self.frame_id = self.config.frame   # the scenario's, like every config field
-        self.core = AgentCore(self.robot_id, self.config)
+        self.core = (make_core(self.robot_id, self.config) if make_core is not None
+                     else AgentCore(self.robot_id, self.config))
+        #: Set by a team_node: takes this agent's decision inputs and decides several
+        #: agents in one kernel call (submit, then settle after each callback).
+        self.batch = None
 
         qos = _state_qos()
         self.pub_belief = self.create_publisher(Belief, 'belief', _record_qos())
         self.pub_cmd = self.create_publisher(Twist, 'cmd_vel', qos)
         self.pub_status = self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
-        self.create_subscription(PoseWithCovarianceStamped, 'fix', self._on_fix, qos)
-        self.create_subscription(Detections, 'detections', self._on_detections, qos)
+        entry = self._entry
+        self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix), qos)
+        self.create_subscription(Detections, 'detections', entry(self._on_detections), qos)
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
         if team_topic:
-            self.create_subscription(TeamBeliefs, team_topic, self._on_team_beliefs,
+            self.create_subscription(TeamBeliefs, team_topic, entry(self._on_team_beliefs),
                                      team_beliefs_qos())
         else:
             for j in range(self.config.n_robots):
                 if j != self.robot_id and j not in self.local_ids:
                     self.create_subscription(Belief, self.belief_topic.format(id=j),
-                                             lambda m, j=j: self._receive_belief(j, m), qos)
+                                             entry(lambda m, j=j: self._receive_belief(j, m)),
+                                             qos)
         #: Called with (robot id, Belief) after each own belief is published: how a
         #: team_node hands it to the agents beside this one.
         self.share_belief = None
@@ -246,7 +253,7 @@ class AgentNode(Node):
         self._detections = {}     # stamp ns -> Detections
         self._beliefs = {}        # robot id -> {step: CheckedBelief}
         self._latest = {}         # robot id -> (stamp ns, step, CheckedBelief)
-        self._pending = None      # (step, Detections) awaiting its neighbours' beliefs
+        self._pending = None      # (step, Detections, ids still to send their belief)
         self._step_rt = 0
         self._latest_detections = None
         self._wall_start = 0.0
@@ -259,10 +266,10 @@ class AgentNode(Node):
         self._stopped_for_silence = False
         # Steady clock: with use_sim_time a dead simulator stops /clock, and a
         # sim-time timer would then never notice that the fixes stopped.
-        self.create_timer(0.05, self._check_timeout,
+        self.create_timer(0.05, entry(self._check_timeout),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         if self.belief_delay > 0.0:
-            self.create_timer(0.005, self._deliver_delayed,
+            self.create_timer(0.005, entry(self._deliver_delayed),
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '
@@ -270,6 +277,15 @@ class AgentNode(Node):
             + (f'; beliefs of robots {sorted(self.local_ids)} in process'
                if self.local_ids else '')
             + (f"; teammates' beliefs from {team_topic}" if team_topic else ''))
+
+    def _entry(self, callback):
+        """``callback`` as the executor calls it: then, in a team_node, the agents'
+        decisions submitted meanwhile are decided together (``batch.settle``)."""
+        def run(*args):
+            callback(*args)
+            if self.batch is not None:
+                self.batch.settle()
+        return run
 
     # -- inputs -----------------------------------------------------------------
 
@@ -284,8 +300,12 @@ class AgentNode(Node):
             self._fixes[stamp_ns(msg.header.stamp)] = msg
             self._try_start_step()
             return
-        if self._fuse(msg, self._step_rt):
+        belief = self._fuse(msg, self._step_rt, publish=False)
+        if belief is not None:
+            # The command first: nothing a teammate does waits for this belief (each
+            # acts on the latest it has), and every publish before it is latency.
             self._decide(self._step_rt, self._latest_detections)
+            self._publish_belief(belief)
             self._step_rt += 1
 
     def _on_detections(self, msg: Detections):
@@ -365,18 +385,23 @@ class AgentNode(Node):
                 meeting[r]))
         self._try_finish_step()
 
-    def receive_belief(self, topic_id: int, msg: Belief):
-        """Teammate ``topic_id``'s belief, handed over in process (``local_ids``)."""
-        self._receive_belief(topic_id, msg)
+    def receive_belief(self, topic_id: int, msg: Belief, pre=None):
+        """Teammate ``topic_id``'s belief, handed over in process (``local_ids``).
 
-    def _receive_belief(self, topic_id: int, msg: Belief):
+        ``pre``: what :meth:`check_belief` gives it here, (checked, reason), when the
+        sender's process checked it once for all its agents (every check but the
+        stamp's comes out the same for each of them: a teammate's id is never theirs).
+        """
+        self._receive_belief(topic_id, msg, pre)
+
+    def _receive_belief(self, topic_id: int, msg: Belief, pre=None):
         if self.belief_loss > 0.0 and self._fault_rng.random() < self.belief_loss:
             self.dropped += 1
             return
         if self.belief_delay > 0.0:
             self._delayed.append((_wall() + self.belief_delay, topic_id, msg))
             return
-        self._on_belief(topic_id, msg)
+        self._on_belief(topic_id, msg, pre)
 
     def _deliver_delayed(self):
         now = _wall()
@@ -384,11 +409,14 @@ class AgentNode(Node):
             _, topic_id, msg = self._delayed.popleft()
             self._on_belief(topic_id, msg)
 
-    def _on_belief(self, topic_id: int, msg: Belief):
+    def check_belief(self, msg: Belief, topic_id: int):
+        """:func:`check_belief` of a teammate's belief with this agent's settings."""
         c = self.config
-        checked, reason = check_belief(msg, topic_id, self.robot_id, c.n_robots,
-                                       self.frame_id, c.c_min, c.c_max,
-                                       c.covariance_gate_factor)
+        return check_belief(msg, topic_id, self.robot_id, c.n_robots, self.frame_id, c.c_min,
+                            c.c_max, c.covariance_gate_factor)
+
+    def _on_belief(self, topic_id: int, msg: Belief, pre=None):
+        checked, reason = pre if pre is not None else self.check_belief(msg, topic_id)
         stamp = stamp_ns(msg.header.stamp)
         if reason is None:
             last = self._latest.get(topic_id)
@@ -409,6 +437,8 @@ class AgentNode(Node):
             per[step] = checked
             for old in [k for k in per if k < step - 5]:
                 del per[old]
+            if self._pending is not None and self._pending[0] == step:
+                self._pending[2].discard(rid)
 
     # -- lockstep ---------------------------------------------------------------
 
@@ -422,20 +452,24 @@ class AgentNode(Node):
         fix, det = self._fixes.pop(stamp), self._detections.pop(stamp)
         for old in [s for s in self._fixes if s < stamp]:
             del self._fixes[old]
-        if self._fuse(fix, int(det.step)):
-            self._pending = (int(det.step), det)
+        if self._fuse(fix, int(det.step)) is not None:
+            step = int(det.step)
+            ids, _ = clean_detections(det.ids, self.robot_id, self.config.n_robots)
+            # The detected robots whose step-k belief is still to come (_accept_belief
+            # takes each out as it arrives): a step is ready once the only ones left
+            # are silent.
+            waiting = {j for j in ids if step not in self._beliefs.get(j, {})}
+            self._pending = (step, det, waiting)
             self._wall_start = _wall()
             self._try_finish_step()
 
     def _try_finish_step(self, force=False):
         if self._pending is None:
             return
-        step, det = self._pending
-        ids, _ = clean_detections(det.ids, self.robot_id, self.config.n_robots)
-        missing = [j for j in ids if step not in self._beliefs.get(j, {})
-                   and j not in self._silent_ids]
-        if missing and not force:
+        step, det, waiting = self._pending
+        if waiting and not force and not (self._silent_ids and waiting <= self._silent_ids):
             return
+        missing = sorted(waiting - self._silent_ids)
         if missing:
             # Not waited for again until it publishes: a dead teammate must not cost
             # every later step a timeout.
@@ -459,7 +493,9 @@ class AgentNode(Node):
 
     # -- the step ---------------------------------------------------------------
 
-    def _fuse(self, msg: PoseWithCovarianceStamped, step: int) -> bool:
+    def _fuse(self, msg: PoseWithCovarianceStamped, step: int, publish: bool = True):
+        """Fuse ``msg``; the Belief to publish (published unless ``publish`` is false),
+        or None when the fix was not used and the step cannot go on."""
         p = msg.pose.pose
         z = (p.position.x, p.position.y)
         R = _cov2(msg.pose.covariance)
@@ -474,10 +510,10 @@ class AgentNode(Node):
                 own = self.core.on_fix(z, R, heading, heading_var)
         except FixRejected as exc:
             self._reject(exc.reason)
-            return False
+            return None
         except ValueError as exc:
             self._reject(f'fix: {exc}')
-            return False
+            return None
         if self.core.fix_rejection is not None:
             # A refused fix is a missed measurement: the step goes on with the prediction.
             self._reject(self.core.fix_rejection)
@@ -502,10 +538,14 @@ class AgentNode(Node):
         out.fix_covariance = own.fix_cov.reshape(4).tolist()
         out.meeting_point = [float(own.meeting[0]), float(own.meeting[1])]
         self._own_stamp = msg.header.stamp
+        if publish:
+            self._publish_belief(out)
+        return out
+
+    def _publish_belief(self, out: Belief):
         self.pub_belief.publish(out)
         if self.share_belief is not None:
             self.share_belief(self.robot_id, out)
-        return True
 
     def _neighbors(self, step, det):
         """Beliefs for the law, and silent neighbours the safety filter keeps clear of.
@@ -528,6 +568,7 @@ class AgentNode(Node):
         own_lag = abs(stamp_ns(self._own_stamp) - t_det)
         fresh, silent = [], []
         now = self.get_clock().now().nanoseconds
+        own = self.core.belief() if ids else None    # what every range is checked against
         for j in ids:
             last = self._latest.get(j)
             if self.lockstep:
@@ -551,7 +592,7 @@ class AgentNode(Node):
             # Both robots may have moved at v_max between the stamps of the beliefs
             # and of the range.
             slack = c.v_max * (lag + own_lag) * 1e-9
-            nb, reason = self.core.screen_neighbor(nb, ranges.get(j), slack)
+            nb, reason = self.core.screen_neighbor(nb, ranges.get(j), slack, own)
             if reason is not None:
                 self._reject(reason)
                 silent.append(nb)
@@ -562,8 +603,15 @@ class AgentNode(Node):
         return fresh, silent
 
     def _decide(self, step, det):
-        fresh, silent = self._neighbors(step, det)
-        d = self.core.decide(fresh, keep_clear=silent)
+        inputs = self._neighbors(step, det)
+        if self.batch is not None:
+            self.batch.submit(self, step, inputs)
+        else:
+            self.act(step, self.core.decide(*inputs))
+
+    def act(self, step: int, d):
+        """Publish step ``step``'s decision ``d`` (:class:`AgentCore.decide`'s):
+        the command, clamped and zeroed by the fix watchdog, and the status."""
         v, omega = d.v, d.omega
         c = self.config
         if not (math.isfinite(v) and math.isfinite(omega)):

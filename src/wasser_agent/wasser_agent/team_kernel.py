@@ -145,32 +145,46 @@ class TeamKernel:
         """Fuse this step's fixes of robots ``rows`` (default all); see :meth:`TeamBelief.fuse`."""
         return self.belief.fuse(z, R, heading, heading_var, rows)
 
-    def published(self) -> Published:
-        """The beliefs N(m_i, C_i) to publish ('raw' mode: the last fixes themselves)."""
+    def published(self, rows=None) -> Published:
+        """The beliefs N(m_i, C_i) to publish ('raw' mode: the last fixes themselves),
+        of robots ``rows`` (indices in the batch; default all)."""
         b = self.belief
         z, R = b.last_z.copy(), b.last_R.copy()
         # TeamBelief's arrays are already copies.
         if self.config.belief == 'raw':
-            return Published(z, R, b.heading, b.heading_var, np.zeros(self.n, bool),
-                             z.copy(), R.copy(), b.meeting.copy())
-        return Published(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R,
-                         b.meeting.copy())
+            p = Published(z, R, b.heading, b.heading_var, np.zeros(self.n, bool),
+                          z.copy(), R.copy(), b.meeting.copy())
+        else:
+            p = Published(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R,
+                          b.meeting.copy())
+        if rows is None:
+            return p
+        sel = np.asarray(rows, np.intp).reshape(-1)
+        return Published(*(a[sel] for a in p))
 
     # -- decision --------------------------------------------------------------------
 
-    def decide(self, nb: Neighbors, own: Optional[Published] = None) -> TeamDecision:
+    def decide(self, nb: Neighbors, own: Optional[Published] = None,
+               rows=None) -> TeamDecision:
         """Commands of the robots from their neighbours' beliefs, then the EKF predict.
 
         ``nb`` lists, for every robot of the batch, the beliefs of the robots it
         detects this step, as :class:`Neighbors` describes; ``own`` is this step's
-        :meth:`published` beliefs when the caller already has them.
+        :meth:`published` beliefs when the caller already has them.  With ``rows``
+        (ascending indices in the batch) only those robots decide and predict: the
+        decision's arrays and ``nb.owner`` index into ``rows``, and each robot's
+        numbers are those it gets stepped with the whole batch or alone.
         """
         c = self.config
-        n = self.n
-        own = self.published() if own is None else own
+        sel = None if rows is None else np.asarray(rows, np.intp).reshape(-1)
+        n = self.n if sel is None else len(sel)
+        if own is None:
+            own = self.published(sel)
         m_i, C_i = own.mean, own.cov
         th_i, fix_i, R_i = own.heading, own.fix, own.fix_cov
-        ids = self.ids
+        ids = self.ids if sel is None else self.ids[sel]
+        roll_sign = self.roll_sign if sel is None else self.roll_sign[sel]
+        prior_meeting = self.belief.meeting if sel is None else self.belief.meeting[sel]
         la = c.control_lookahead
         clear = np.asarray(nb.clear, bool)
         # The law's edges: all of them (the arrays themselves) unless some are keep-clear.
@@ -191,10 +205,13 @@ class TeamKernel:
         else:
             p_i, p_j = q_i, q_j
         d_des = self._d_des[ids[lo], nb_id] if self._d_des is not None else None
-        meeting = team_meeting(self.belief.meeting, lo, nb.meeting[law],
+        meeting = team_meeting(prior_meeting, lo, nb.meeting[law],
                                np.asarray(nb.has_meeting, bool)[law],
                                controller=c.controller, C_i=C_i, C_j=C_j)
-        self.belief.meeting[:] = meeting
+        if sel is None:
+            self.belief.meeting[:] = meeting
+        else:
+            self.belief.meeting[sel] = meeting
         target = self._target
         if c.task == 'rendezvous' and c.law == 'spacing':
             target = meeting + ahead_i   # the meeting point, for the controlled point
@@ -206,7 +223,7 @@ class TeamKernel:
                               d_th=c.d_th, d_des=d_des, target=target, spacing=spacing,
                               lone_spacing=self._spacing_base, slots=slots,
                               obstacles=self._obstacle_margins(C_i), team_size=c.n_robots,
-                              roll_sign=self.roll_sign,
+                              roll_sign=roll_sign,
                               j_rows=None if nb.row is None else nb.row[law])
         u_law = result.u
         speed = np.hypot(u_law[:, 0], u_law[:, 1])
@@ -233,7 +250,7 @@ class TeamKernel:
                                     k_omega=c.k_omega, v_max=c.v_max, omega_max=c.omega_max,
                                     clip=c.safety and c.clip_speed,
                                     filt=self.filter if c.safety else None)
-        self.belief.predict(v, omega, c.dt)
+        self.belief.predict(v, omega, c.dt, sel)
         return TeamDecision(v, omega, u_law, res, np.asarray(result.n_saturated, int),
                             segment_count(lo, n))
 
