@@ -88,8 +88,11 @@ class BridgeNode(Node):
                         'the start positions (empty: none)', read_only=True)).value
         self.expected_subscribers = p('expected_subscribers', 1, ParameterDescriptor(
             description='subscribers each robot topic needs before step 0 '
-                        '(agent, plus recorder)',
+                        '(agent, plus recorder, plus monitor)',
             integer_range=[IntegerRange(from_value=1, to_value=100)])).value
+        self.unwatched_topics = frozenset(p('unwatched_topics', [''], ParameterDescriptor(
+            description="the robots' topics one of the extra subscribers (a monitor) does "
+                        "not take: they need one fewer; [''] none", read_only=True)).value) - {''}
         self.start_timeout = p('start_timeout', 60.0, ParameterDescriptor(
             description='give up when the team is not connected after this [s]',
             floating_point_range=[FloatingPointRange(from_value=0.1, to_value=1e6)])).value
@@ -317,7 +320,10 @@ class BridgeNode(Node):
 
     def _missing(self):
         """What the team still lacks before step 0, one line per missing piece."""
-        need, extra = self.expected_subscribers, self.expected_subscribers - 1
+        extra = self.expected_subscribers - 1
+
+        def listeners(topic):
+            return extra - (topic in self.unwatched_topics)
         now = time.monotonic()
         out = []
         for i, spec in enumerate(self.config.robots):
@@ -332,13 +338,13 @@ class BridgeNode(Node):
                 out.append(f'robot {i}: nothing subscribes to {spec.command_topic} as '
                            f'{spec.command_type} (wrong topic or type? base driver down?)')
             ns = f'/robot_{i}'
-            if self.pub_fix[i].get_subscription_count() < need or \
-                    self.pub_det[i].get_subscription_count() < need or \
+            if self.pub_fix[i].get_subscription_count() < 1 + listeners('fix') or \
+                    self.pub_det[i].get_subscription_count() < 1 + listeners('detections') or \
                     self.count_publishers(f'{ns}/cmd_vel') < 1 or \
-                    self.count_subscribers(f'{ns}/belief') < self.n - 1 + extra or \
-                    self.count_subscribers(f'{ns}/safety_status') < extra or \
-                    self.count_subscribers(f'{ns}/cmd_vel') < 1 + extra or \
-                    self.pub_gt[i].get_subscription_count() < extra:
+                    self.count_subscribers(f'{ns}/belief') < self.n - 1 + listeners('belief') or \
+                    self.count_subscribers(f'{ns}/safety_status') < listeners('safety_status') or \
+                    self.count_subscribers(f'{ns}/cmd_vel') < 1 + listeners('cmd_vel') or \
+                    self.pub_gt[i].get_subscription_count() < listeners('ground_truth'):
                 out.append(f'robot {i}: agent {ns} (or the recorder) not connected yet')
         return out
 

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from wasser_sim.bridge import BridgeConfig, bridge_scenario, load_robots_file, recorded_topics
-from wasser_sim.launch import DomainReservation, Managed, ProcessGroup, ros_env
+from wasser_sim.launch import (RECORD_TOPICS, DomainReservation, Managed, ProcessGroup,
+                               monitor_topics, ros_env)
 from wasser_sim.run_registry import RunRecord
 from wasser_sim.scenario import Scenario
 from wasser_sim.team import (_DONE_RE, RunError, RunResult, StepLog, _monitor_file,
@@ -117,6 +118,8 @@ def start_bridge_team(group: ProcessGroup, run: BridgeRun, *,
         _params_file(run.out_dir, 'bridge', robots_file=run.robots_file,
                      scenario_yaml=run.scenario_yaml, steps=run.scenario.steps,
                      expected_subscribers=1 + (run.bag is not None) + bool(monitor_file),
+                     unwatched_topics=sorted(set(RECORD_TOPICS) - set(monitor_topics(False)))
+                     if monitor_file else [''],
                      start_timeout=float(start_timeout)),
         expected_exit=True)
     return started

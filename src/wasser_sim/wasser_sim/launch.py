@@ -24,6 +24,9 @@ from typing import Callable, Dict, List, Optional, Tuple
 
 #: Fast DDS maps a domain id to UDP ports; ids above 232 overflow the port range.
 MAX_DOMAIN_ID = 232
+#: The robots' topics (relative to their namespaces) a recorder takes; the simulator and
+#: the bridge wait for the run's listeners on them before step 0.
+RECORD_TOPICS = ('fix', 'detections', 'ground_truth', 'belief', 'safety_status', 'cmd_vel')
 _LOCK_DIR = os.path.join(tempfile.gettempdir(), 'wasser-domains')
 
 
@@ -492,3 +495,10 @@ def agent_parameters_yaml(config_values: dict) -> str:
             value = [float(v) for v in value]
         params[key] = value
     return yaml.safe_dump({'/**': {'ros__parameters': params}}, sort_keys=True)
+
+
+def monitor_topics(foxglove: bool) -> List[str]:
+    """The robots' topics the monitor takes (``wasser_eval.monitor_node.watched_topics``,
+    not imported here: it needs rclpy)."""
+    return ['fix', 'ground_truth', 'belief', 'safety_status'] + (
+        ['detections'] if foxglove else [])

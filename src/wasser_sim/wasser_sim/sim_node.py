@@ -46,14 +46,12 @@ from wasser_agent.belief_relay_node import TEAM_BELIEFS_TOPIC
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
+from wasser_sim.launch import RECORD_TOPICS
 from wasser_sim.scenario import load_scenario, scenario_from_dict
 from wasser_sim.world import World
 
 #: Variance reported for the pose dimensions a planar fix does not measure [m^2, rad^2].
 UNMEASURED_VARIANCE = 1e6
-#: The robots' topics a recorder listens to; the simulator waits for its record node on
-#: those of them named by ``record_topics`` before step 0.
-RECORD_TOPICS = ('fix', 'detections', 'ground_truth', 'belief', 'safety_status', 'cmd_vel')
 
 
 class SimulatorNode(Node):

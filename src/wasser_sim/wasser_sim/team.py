@@ -16,8 +16,8 @@ import yaml
 
 from wasser_agent.agent_core import AgentConfig
 from wasser_sim.launch import (DomainReservation, ProcessGroup, agent_parameters_yaml,
-                               discovery_port, ros_env, with_discovery_server,
-                               write_discovery_profiles)
+                               discovery_port, monitor_topics, ros_env,
+                               with_discovery_server, write_discovery_profiles)
 from wasser_sim.run_registry import RunRecord
 from wasser_sim.scenario import Scenario, agent_config, with_formation_slots
 from wasser_sim.world import World
@@ -368,12 +368,6 @@ def _monitor_file(out_dir: str) -> str:
     if os.path.exists(path):
         os.unlink(path)
     return path
-
-
-def monitor_topics(foxglove: bool) -> List[str]:
-    """``wasser_eval.monitor_node.watched_topics`` (not imported: it needs rclpy)."""
-    return ['fix', 'ground_truth', 'belief', 'safety_status'] + (
-        ['detections'] if foxglove else [])
 
 
 def start_monitor(group: ProcessGroup, out_dir: str, scenario_yaml: str, output: str,
