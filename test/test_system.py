@@ -108,9 +108,29 @@ def test_agents_sharing_processes_give_the_same_run(tmp_path):
     assert 'robot 2: ' in text and 'beliefs of robots [3] in process' in text
     assert 'beliefs of robots [2] in process' in text
     # The pair's estimators and filters are rows of one kernel: mostly decided in one call.
-    calls = re.search(r'agents \[2, 3\]: (\d+) decisions in (\d+) kernel calls', text)
-    assert calls and int(calls[1]) == 120 and int(calls[2]) < 100, text[-2000:]
+    calls = re.search(r'agents \[2, 3\]: (\d+) decisions in (\d+) kernel calls, '
+                      r'(\d+) fixes fused in (\d+)', text)
+    assert calls and int(calls[1]) == int(calls[3]) == 120, text[-2000:]
+    assert int(calls[2]) < 100 and int(calls[4]) < 100, text[-2000:]
     # ... and still publishes them: the bag holds every robot's, the reference's own.
+    recorded, reference = from_bag(result.bag), run_reference(scenario)
+    assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9
+    assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12
+
+
+def test_a_whole_team_in_one_process_gives_the_same_run(tmp_path):
+    """All agents in one process: fixes fused and steps decided a kernel call each, the
+    beliefs published after the commands; the bag still holds every belief, and the
+    run is the reference's."""
+    scenario = load_scenario(n_robots=5, steps=60, seed=8, task='formation')
+    result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
+                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0},
+                      agents_per_process=5)
+    text = (tmp_path / 'run' / 'logs' / 'robots_0-4.log').read_text()
+    assert 'agents [0, 1, 2, 3, 4]: 300 decisions in 60 kernel calls, 300 fixes fused in 60' \
+        in text, text[-2000:]
+    bag = read_bag(result.bag)
+    assert all(len(bag.topic_messages(f'/robot_{i}/belief')) == 60 for i in range(5))
     recorded, reference = from_bag(result.bag), run_reference(scenario)
     assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9
     assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12

@@ -3,7 +3,7 @@ decisions it makes stepped with its whole team (the reference runner)."""
 import numpy as np
 import pytest
 
-from wasser_agent.agent_core import AgentCore, NeighborBelief, decide_together
+from wasser_agent.agent_core import AgentCore, NeighborBelief, decide_together, fuse_together
 from wasser_agent.team_kernel import TeamKernel
 from wasser_sim.reference import run_reference
 from wasser_sim.scenario import agent_config, load_scenario, with_formation_slots
@@ -12,11 +12,17 @@ from wasser_sim.world import World
 OBSTACLES = [[0.0, 0.3, 0.15], [0.6, -0.2, 0.12]]
 
 
+def _groups(rng, n):
+    """0..n-1 shuffled and cut into groups of random sizes."""
+    cuts = np.sort(rng.choice(np.arange(1, n), size=rng.integers(0, n), replace=False))
+    return np.split(rng.permutation(n), cuts)
+
+
 def run_alone(scenario, shared=False, seed=0):
     """The reference loop with one AgentCore per robot, as the agent nodes run it.
 
     ``shared``: the cores are rows of one kernel, as the agents of one process
-    (team_node), and decide in random groups, a group in one kernel call."""
+    (team_node), and fuse and decide in random groups, a group in one kernel call."""
     world = World(scenario)
     s = with_formation_slots(scenario, world.poses)
     config = agent_config(s)
@@ -34,8 +40,16 @@ def run_alone(scenario, shared=False, seed=0):
     for _ in range(s.steps):
         fx = world.fixes()
         sens = world.sensing()
-        beliefs = [a.on_fix(fx.z[i], fx.R[i], fx.heading[i], fx.heading_var[i])
-                   for i, a in enumerate(agents)]
+        fixes = [(fx.z[i], fx.R[i], fx.heading[i], fx.heading_var[i]) for i in range(n)]
+        if shared:
+            # Fused in random groups too, a group in one kernel call.
+            beliefs = [None] * n
+            for group in _groups(rng, n):
+                for i, b in zip(group, fuse_together([agents[i] for i in group],
+                                                     [fixes[i] for i in group])):
+                    beliefs[i] = b
+        else:
+            beliefs = [a.on_fix(*fixes[i]) for i, a in enumerate(agents)]
         cmd = np.zeros((s.n_robots, 2))
         inputs = []
         for i, agent in enumerate(agents):
@@ -45,9 +59,7 @@ def run_alone(scenario, shared=False, seed=0):
                                            beliefs[j].meeting) for j in ids], ()))
         if shared:
             # Groups of random sizes in random order, each decided in one call.
-            order = rng.permutation(n)
-            cuts = np.sort(rng.choice(np.arange(1, n), size=rng.integers(0, n), replace=False))
-            for group in np.split(order, cuts):
+            for group in _groups(rng, n):
                 for i, d in zip(group, decide_together([agents[i] for i in group],
                                                        [inputs[i] for i in group])):
                     cmd[i] = d.v, d.omega

@@ -258,4 +258,5 @@ def test_a_run_without_a_bag_that_collides_exits_4_and_scores_as_the_reference(t
     # The simulator waited for the monitor on the topics the monitor takes.
     from wasser_eval.monitor_node import watched_topics
     from wasser_sim.launch import monitor_topics
-    assert all(monitor_topics(f) == watched_topics(f) for f in (False, True))
+    assert all(monitor_topics(f, c) == watched_topics(f, c)
+               for f in (False, True) for c in (False, True))

@@ -28,7 +28,7 @@ from wasser_agent.team_kernel import Neighbors, TeamKernel
 from wasser_agent.unicycle import MAPPINGS
 
 __all__ = ['AgentConfig', 'AgentCore', 'Decision', 'FixRejected', 'NeighborBelief', 'OwnBelief',
-           'decide_together', 'neighbor_edges']
+           'decide_together', 'fuse_together', 'neighbor_edges']
 
 BELIEF_MODES = ('ekf', 'raw')
 
@@ -357,17 +357,51 @@ class AgentCore:
         return decide_together([self], [(neighbors, keep_clear)])[0]
 
 
+def _check_shared(cores):
+    kernel = cores[0].kernel
+    rows = [c.row for c in cores]
+    if any(c.kernel is not kernel for c in cores) or len(set(rows)) < len(rows):
+        raise ValueError('the cores must be distinct rows of one kernel')
+    return kernel
+
+
+def fuse_together(cores: Sequence[AgentCore], fixes) -> list:
+    """:meth:`AgentCore.on_fix` of agents sharing one kernel, in one kernel call.
+
+    ``fixes[k]`` = (z, R, heading, heading_var) of ``cores[k]``.  Returns per core
+    its OwnBelief, or the exception (FixRejected, ValueError) its ``on_fix`` raises.
+    """
+    if len(cores) == 1:
+        try:
+            return [cores[0].on_fix(*fixes[0])]
+        except (FixRejected, ValueError) as exc:
+            return [exc]
+    kernel = _check_shared(cores)
+    order = sorted(range(len(cores)), key=lambda k: cores[k].row)
+    rows = [cores[k].row for k in order]
+    z = np.array([np.asarray(fixes[k][0], float).reshape(2) for k in order])
+    R = np.array([np.asarray(fixes[k][1], float).reshape(2, 2) for k in order])
+    status = kernel.fuse(z, R, np.array([float(fixes[k][2]) for k in order]),
+                         np.array([float(fixes[k][3]) for k in order]), rows)
+    out = [None] * len(cores)
+    for b, k in enumerate(order):
+        try:
+            kernel.belief.raise_for(status[b:b + 1], rows[b:b + 1])
+            out[k] = cores[k].belief()
+        except (FixRejected, ValueError) as exc:
+            out[k] = exc
+    return out
+
+
 def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
     """:meth:`AgentCore.decide` of agents sharing one kernel, in one kernel call.
 
     ``inputs[k]`` = (neighbors, keep_clear) of ``cores[k]``; the cores must be
     distinct rows of one kernel.  Each decision is the one its core would make alone.
     """
-    kernel = cores[0].kernel
+    kernel = _check_shared(cores)
     order = sorted(range(len(cores)), key=lambda k: cores[k].row)
     rows = [cores[k].row for k in order]
-    if any(cores[k].kernel is not kernel for k in order) or len(set(rows)) < len(rows):
-        raise ValueError('decide_together: the cores must be distinct rows of one kernel')
     parts = [neighbor_edges(*inputs[k]) for k in order]
     if len(parts) == 1:
         nb = parts[0]

@@ -225,6 +225,8 @@ class AgentNode(Node):
         self.frame_id = self.config.frame   # the scenario's, like every config field
         self.core = (make_core(self.robot_id, self.config) if make_core is not None
                      else AgentCore(self.robot_id, self.config))
+        # Refilled and published every step (rclpy serializes at publish).
+        self._cmd_msg, self._status_msg = Twist(), SafetyStatus()
         #: Set by a team_node: takes this agent's decision inputs and decides several
         #: agents in one kernel call (submit, then settle after each callback).
         self.batch = None
@@ -249,11 +251,18 @@ class AgentNode(Node):
         #: Called with (robot id, Belief) after each own belief is published: how a
         #: team_node hands it to the agents beside this one.
         self.share_belief = None
+        #: Set by a team_node: where the beliefs of the agents beside this one are
+        #: taken from (``pull``), or come from when they are published (``wait``).
+        self.local_board = None
+        #: Set by a team_node: own beliefs wait there to be published after the
+        #: decisions its callback made (``batch.settle``), off the step's critical path.
+        self.outbox = None
         self._fixes = {}          # stamp ns -> fix message (lockstep pairing)
         self._detections = {}     # stamp ns -> Detections
         self._beliefs = {}        # robot id -> {step: CheckedBelief}
         self._latest = {}         # robot id -> (stamp ns, step, CheckedBelief)
         self._pending = None      # (step, Detections, ids still to send their belief)
+        self._fusing = False      # lockstep, in a team_node: its fix waits for the batch
         self._step_rt = 0
         self._latest_detections = None
         self._wall_start = 0.0
@@ -388,9 +397,9 @@ class AgentNode(Node):
     def receive_belief(self, topic_id: int, msg: Belief, pre=None):
         """Teammate ``topic_id``'s belief, handed over in process (``local_ids``).
 
-        ``pre``: what :meth:`check_belief` gives it here, (checked, reason), when the
-        sender's process checked it once for all its agents (every check but the
-        stamp's comes out the same for each of them: a teammate's id is never theirs).
+        ``pre``: (checked, reason, now) when the sender's process checked it once for
+        all its agents: what :meth:`check_belief` gives it here (the same for each of
+        them: a teammate's id is never theirs) and the clock they share [ns].
         """
         self._receive_belief(topic_id, msg, pre)
 
@@ -416,12 +425,13 @@ class AgentNode(Node):
                             c.c_max, c.covariance_gate_factor)
 
     def _on_belief(self, topic_id: int, msg: Belief, pre=None):
-        checked, reason = pre if pre is not None else self.check_belief(msg, topic_id)
+        checked, reason, now = pre if pre is not None else (
+            *self.check_belief(msg, topic_id), None)
         stamp = stamp_ns(msg.header.stamp)
         if reason is None:
             last = self._latest.get(topic_id)
             reason = check_stamp(stamp, last[0] if last else None,
-                                 self.get_clock().now().nanoseconds)
+                                 self.get_clock().now().nanoseconds if now is None else now)
         if reason is not None:
             self._reject(reason)
             return
@@ -429,21 +439,42 @@ class AgentNode(Node):
         if self.lockstep:
             self._try_finish_step()
 
+    def take_local(self, rid: int, stamp: int, step: int, pre):
+        """Teammate ``rid``'s belief from this process (:class:`team_node.LocalBeliefs`):
+        ``receive_belief`` for a belief already checked, its stamp [ns] and step given.
+        """
+        if self.belief_loss > 0.0 or self.belief_delay > 0.0:
+            self._receive_belief(rid, self.local_board.latest[rid][0], pre)
+            return
+        checked, reason, now = pre
+        if reason is None:
+            last = self._latest.get(rid)
+            reason = check_stamp(stamp, last[0] if last else None, now)
+        if reason is not None:
+            self._reject(reason)
+            return
+        self._accept_belief(rid, stamp, step, checked)
+        if self.lockstep:
+            self._try_finish_step()
+
     def _accept_belief(self, rid: int, stamp: int, step: int, checked: CheckedBelief):
         self._silent_ids.discard(rid)
         self._latest[rid] = (stamp, step, checked)
         if self.lockstep:
-            per = self._beliefs.setdefault(rid, {})
+            per = self._beliefs.get(rid)
+            if per is None:
+                per = self._beliefs[rid] = {}
             per[step] = checked
-            for old in [k for k in per if k < step - 5]:
-                del per[old]
+            if len(per) > 6:
+                for old in [k for k in per if k < step - 5]:
+                    del per[old]
             if self._pending is not None and self._pending[0] == step:
                 self._pending[2].discard(rid)
 
     # -- lockstep ---------------------------------------------------------------
 
     def _try_start_step(self):
-        if self._pending is not None:
+        if self._pending is not None or self._fusing:
             return
         common = sorted(set(self._fixes) & set(self._detections))
         if not common:
@@ -452,16 +483,27 @@ class AgentNode(Node):
         fix, det = self._fixes.pop(stamp), self._detections.pop(stamp)
         for old in [s for s in self._fixes if s < stamp]:
             del self._fixes[old]
-        if self._fuse(fix, int(det.step)) is not None:
-            step = int(det.step)
-            ids, _ = clean_detections(det.ids, self.robot_id, self.config.n_robots)
-            # The detected robots whose step-k belief is still to come (_accept_belief
-            # takes each out as it arrives): a step is ready once the only ones left
-            # are silent.
-            waiting = {j for j in ids if step not in self._beliefs.get(j, {})}
-            self._pending = (step, det, waiting)
-            self._wall_start = _wall()
-            self._try_finish_step()
+        if self.batch is not None:
+            # The process fuses its agents' fixes together, then calls begin_step.
+            self._fusing = True
+            self.batch.request_fuse(self, fix, det)
+        elif self._fuse(fix, int(det.step)) is not None:
+            self.begin_step(int(det.step), det)
+
+    def begin_step(self, step: int, det: Detections):
+        """Lockstep step ``step`` is fused: wait for the detected robots' beliefs."""
+        ids, _ = clean_detections(det.ids, self.robot_id, self.config.n_robots)
+        if self.local_board is not None:
+            self.local_board.pull(self, ids)
+        # The detected robots whose step-k belief is still to come (_accept_belief
+        # takes each out as it arrives): a step is ready once the only ones left
+        # are silent.
+        waiting = {j for j in ids if step not in self._beliefs.get(j, {})}
+        self._pending = (step, det, waiting)
+        self._wall_start = _wall()
+        if self.local_board is not None:
+            self.local_board.wait(self, waiting)
+        self._try_finish_step()
 
     def _try_finish_step(self, force=False):
         if self._pending is None:
@@ -493,26 +535,37 @@ class AgentNode(Node):
 
     # -- the step ---------------------------------------------------------------
 
-    def _fuse(self, msg: PoseWithCovarianceStamped, step: int, publish: bool = True):
-        """Fuse ``msg``; the Belief to publish (published unless ``publish`` is false),
-        or None when the fix was not used and the step cannot go on."""
+    @staticmethod
+    def fix_inputs(msg: PoseWithCovarianceStamped):
+        """((z, R, heading, heading_var), unit quaternion?) of a fix, for AgentCore.on_fix."""
         p = msg.pose.pose
-        z = (p.position.x, p.position.y)
-        R = _cov2(msg.pose.covariance)
-        heading = planar_yaw(p.orientation)
-        heading_var = float(np.asarray(msg.pose.covariance).reshape(6, 6)[5, 5])
         q = p.orientation
-        resets = self.core.estimator_resets
-        try:
-            if check_quaternion(q.x, q.y, q.z, q.w) is not None:
-                own = self.core.refuse_fix(QUATERNION)
-            else:
-                own = self.core.on_fix(z, R, heading, heading_var)
-        except FixRejected as exc:
-            self._reject(exc.reason)
+        cov = np.asarray(msg.pose.covariance, float)
+        return ((p.position.x, p.position.y), _cov2(cov), planar_yaw(q), float(cov[35])), \
+            check_quaternion(q.x, q.y, q.z, q.w) is None
+
+    def _fuse(self, msg: PoseWithCovarianceStamped, step: int, publish: bool = True,
+              done=None):
+        """Fuse ``msg``; the Belief to publish (published unless ``publish`` is false),
+        or None when the fix was not used and the step cannot go on.
+
+        ``done`` = (estimator resets before, outcome) when the process fused it with
+        others (:meth:`BatchDecider.fuse`): what ``core.on_fix`` returned or raised.
+        """
+        if done is None:
+            inputs, unit = self.fix_inputs(msg)
+            resets = self.core.estimator_resets
+            try:
+                own = self.core.on_fix(*inputs) if unit else self.core.refuse_fix(QUATERNION)
+            except ValueError as exc:      # FixRejected included
+                own = exc
+        else:
+            resets, own = done
+        if isinstance(own, FixRejected):
+            self._reject(own.reason)
             return None
-        except ValueError as exc:
-            self._reject(f'fix: {exc}')
+        if isinstance(own, ValueError):
+            self._reject(f'fix: {own}')
             return None
         if self.core.fix_rejection is not None:
             # A refused fix is a missed measurement: the step goes on with the prediction.
@@ -543,7 +596,10 @@ class AgentNode(Node):
         return out
 
     def _publish_belief(self, out: Belief):
-        self.pub_belief.publish(out)
+        if self.outbox is not None:
+            self.outbox.append((self.pub_belief, out))
+        else:
+            self.pub_belief.publish(out)
         if self.share_belief is not None:
             self.share_belief(self.robot_id, out)
 
@@ -563,6 +619,8 @@ class AgentNode(Node):
         ids, dropped = clean_detections(det.ids, self.robot_id, c.n_robots)
         if dropped:
             self._reject('invalid detection ids')
+        if self.local_board is not None and not self.lockstep:
+            self.local_board.pull(self, ids)
         ranges = detection_ranges(det.ids, det.ranges, self.robot_id, c.n_robots)
         t_det = stamp_ns(det.header.stamp)
         own_lag = abs(stamp_ns(self._own_stamp) - t_det)
@@ -624,11 +682,11 @@ class AgentNode(Node):
             # and finished late (its neighbours' beliefs arrived, or their wait timed
             # out) must not set the robot moving again on stale localization.
             v, omega = 0.0, 0.0
-        cmd = Twist()
+        cmd = self._cmd_msg
         cmd.linear.x, cmd.angular.z = v, omega
         self.pub_cmd.publish(cmd)
         r = d.safety
-        st = SafetyStatus()
+        st = self._status_msg
         st.header.stamp = self._own_stamp
         st.header.frame_id = self.frame_id
         st.robot_id, st.step = self.robot_id, step

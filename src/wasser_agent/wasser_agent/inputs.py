@@ -302,7 +302,10 @@ def range_bound(cov_i, cov_j, range_noise: float, q3: float, slack: float = 0.0)
     chi-square(3) quantile of 1 - alpha, is exceeded with probability <= alpha.
     ``slack`` [m] covers motion between the stamps of the beliefs and the range.
     """
-    lam = eigenvalues_2x2(np.asarray(cov_i, float) + np.asarray(cov_j, float))[1]
+    # eigenvalues_2x2's larger root of C_i + C_j, in Python floats (the same sums).
+    a, b, b2, d = (p + q for p, q in zip(np.asarray(cov_i, float).ravel().tolist(),
+                                         np.asarray(cov_j, float).ravel().tolist()))
+    lam = (0.5 * a + 0.5 * d) + math.hypot(0.5 * a - 0.5 * d, 0.5 * b + 0.5 * b2)
     return math.sqrt(q3 * (lam + range_noise ** 2)) + slack
 
 
@@ -312,7 +315,8 @@ def check_range(mean_i, cov_i, mean_j, cov_j, measured: float, range_noise: floa
 
     See :func:`range_bound`; ``measured`` is r_ij [m] from this robot's range sensor.
     """
-    claimed = math.hypot(*(np.asarray(mean_j, float) - np.asarray(mean_i, float)))
+    (xj, yj), (xi, yi) = (np.asarray(m, float).tolist() for m in (mean_j, mean_i))
+    claimed = math.hypot(xj - xi, yj - yi)
     if abs(claimed - measured) > range_bound(cov_i, cov_j, range_noise, q3, slack):
         return RANGE_MISMATCH
     return None

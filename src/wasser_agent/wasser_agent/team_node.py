@@ -21,13 +21,18 @@ exactly those of K separate ``agent_node`` processes, except that
     python -m wasser_agent.team_node --ros-args --params-file agents.yaml \\
         -p robot_ids:=[0,1,2,3] -p lockstep:=true -p use_sim_time:=true
 """
+import time
+
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 
-from wasser_agent.agent_core import AgentCore, decide_together
+from wasser_agent.agent_core import AgentCore, decide_together, fuse_together
 from wasser_agent.agent_node import AgentNode
+from wasser_agent.inputs import QUATERNION
 from wasser_agent.ros_spin import make_executor, spin_until
+from wasser_agent.stamps import stamp_ns
 from wasser_agent.team_kernel import TeamKernel
 
 
@@ -50,37 +55,158 @@ class SharedKernel:
         return AgentCore(robot_id, config, self.kernel, self.ids.index(int(robot_id)))
 
 
+class LocalBeliefs:
+    """The beliefs the agents of one process publish, handed over in process.
+
+    Each belief is checked once (every check but the stamp's comes out the same for
+    each receiver: a teammate's id is never theirs) and kept as its robot's latest.
+    An agent takes the latest of the robots it detects when it needs them
+    (:meth:`pull`) and is handed those it still waits for as they are published
+    (:meth:`wait`): a step costs K N handovers at most, for K detected of N in
+    process, instead of N (N - 1).
+    """
+
+    def __init__(self, nodes):
+        self.nodes = {n.robot_id: n for n in nodes}
+        # Who checks robot j's beliefs: any agent but j (j's own would refuse its id).
+        self.checker = {j: next((n for n in nodes if n.robot_id != j), None)
+                        for j in self.nodes}
+        self.latest = {}        # robot id -> (Belief, (checked, reason, now), stamp, step)
+        self.waiters = {}       # robot id -> {agent: None} waiting for its next belief
+
+    def publish(self, sender: int, belief):
+        """``share_belief`` of the agents: keep ``belief`` and hand it to its waiters."""
+        checker = self.checker[sender]
+        if checker is None:
+            return              # alone in the process: nobody here takes it
+        pre = (*checker.check_belief(belief, sender), checker.get_clock().now().nanoseconds)
+        stamp, step = stamp_ns(belief.header.stamp), int(belief.step)
+        self.latest[sender] = (belief, pre, stamp, step)
+        for waiter in self.waiters.pop(sender, ()):
+            waiter.take_local(sender, stamp, step, pre)
+
+    def pull(self, node, ids):
+        """Hand ``node`` the latest belief of each robot of ``ids`` in process that it
+        has not had yet."""
+        latest, mine = self.latest, node._latest
+        for j in ids:
+            got = latest.get(j)
+            if got is None or j == node.robot_id:
+                continue
+            last = mine.get(j)
+            if last is None or last[0] < got[2]:
+                node.take_local(j, got[2], got[3], got[1])
+
+    def wait(self, node, ids):
+        """Hand ``node`` the next belief of each robot of ``ids`` in process."""
+        for j in ids:
+            if j in self.nodes and j != node.robot_id:
+                self.waiters.setdefault(j, {})[node] = None
+
+
+#: Lockstep: a process fuses its agents' fixes once all of them have their step's
+#: fix and detections, or this long after the first did [s] (an agent whose fix
+#: was refused, or never came, does not hold the others longer).
+FUSE_WAIT_S = 0.02
+
+
 class BatchDecider:
-    """Decides the submitted agents of a process together (the node's ``batch``)."""
+    """Fuses and decides the agents of a process together (each node's ``batch``).
+
+    Lockstep: an agent with its step's fix and detections asks to be fused
+    (:meth:`request_fuse`); once every agent of the process has asked (or
+    ``FUSE_WAIT_S`` after the first), their fixes are fused in one kernel call and
+    each publishes its belief and begins its step.  An agent with its neighbours'
+    beliefs in submits its decision inputs (:meth:`submit`); once no agent of the
+    process is still fusing or waiting, the submitted ones are decided in one call.
+    :meth:`settle` runs when the executor is done with a callback (and on a timer).
+    """
 
     def __init__(self, nodes):
         self.nodes = nodes
         self.queue = []         # (node, step, decision inputs)
-        self.calls = 0          # kernel calls, and decisions made in them
+        self.fuse_queue = []    # (node, fix, detections)
+        #: (publisher, belief) the agents hold back until this settle's decisions are
+        #: out: set as their ``outbox`` when the whole team is in this process.
+        self.outbox = []
+        self.fuse_since = 0.0   # steady time of the oldest fuse request [s]
+        self.calls = 0          # decide calls, and decisions made in them
         self.decisions = 0
+        self.fuse_calls = 0     # fuse calls, and fixes fused in them
+        self.fused = 0
+
+    def request_fuse(self, node, fix, det):
+        if not self.fuse_queue:
+            self.fuse_since = time.monotonic()
+        self.fuse_queue.append((node, fix, det))
 
     def submit(self, node, step, inputs):
         self.queue.append((node, step, inputs))
 
     def settle(self):
-        """Decide the queue unless an agent of the process still waits for its inputs.
+        """Fuse the fuse requests when complete or old; decide the queue unless an
+        agent of the process is still fusing or waiting for its neighbours' beliefs.
 
-        Called when the executor is done with a callback; an agent whose step has not
-        begun (its fix has not come) does not hold the others back.
+        An agent whose step has not begun (its fix has not come) holds no one back.
         """
-        if not self.queue or any(n._pending is not None for n in self.nodes):
-            return
+        if self.fuse_queue and (len(self.fuse_queue) >= len(self.nodes)
+                                or time.monotonic() - self.fuse_since > FUSE_WAIT_S):
+            self.fuse()
+        if self.queue and not any(n._pending is not None or n._fusing for n in self.nodes):
+            self.decide()
+        if self.outbox:
+            held = self.outbox[:]
+            del self.outbox[:]          # the agents hold this very list
+            for pub, msg in held:
+                pub.publish(msg)
+
+    def decide(self):
+        """Decide the submitted agents, a kernel call per kernel; each publishes."""
         queue, self.queue = self.queue, []
-        by_kernel = {}
-        for item in queue:
-            by_kernel.setdefault(id(item[0].core.kernel), []).append(item)
-        for items in by_kernel.values():
+        for items in _by_kernel(queue):
             decisions = decide_together([node.core for node, _, _ in items],
                                         [inputs for _, _, inputs in items])
             self.calls += 1
             self.decisions += len(items)
             for (node, step, _), d in zip(items, decisions):
                 node.act(step, d)
+
+    def fuse(self):
+        """Fuse the requested fixes, a kernel call per kernel; then each agent publishes
+        its belief (handed to the others in process) and begins its step."""
+        queue, self.fuse_queue = self.fuse_queue, []
+        done = {}
+        for items in _by_kernel(queue):
+            resets = [node.core.estimator_resets for node, _, _ in items]
+            inputs = [node.fix_inputs(fix) for node, fix, _ in items]
+            unit = [k for k, (_, ok) in enumerate(inputs) if ok]
+            outcomes = [None] * len(items)
+            if unit:
+                fused = fuse_together([items[k][0].core for k in unit],
+                                      [inputs[k][0] for k in unit])
+                self.fuse_calls += 1
+                self.fused += len(unit)
+                for k, outcome in zip(unit, fused):
+                    outcomes[k] = outcome
+            for k, (node, _, _) in enumerate(items):
+                if outcomes[k] is None:       # not a unit quaternion: the prediction only
+                    try:
+                        outcomes[k] = node.core.refuse_fix(QUATERNION)
+                    except ValueError as exc:
+                        outcomes[k] = exc
+                done[id(node)] = (resets[k], outcomes[k])
+        for node, fix, det in queue:
+            node._fusing = False
+            if node._fuse(fix, int(det.step), done=done[id(node)]) is not None:
+                node.begin_step(int(det.step), det)
+
+
+def _by_kernel(items):
+    """``items`` (node first) grouped by their agents' kernel, in order."""
+    groups = {}
+    for item in items:
+        groups.setdefault(id(item[0].core.kernel), []).append(item)
+    return list(groups.values())
 
 
 def main(args=None):
@@ -103,20 +229,22 @@ def main(args=None):
         nodes = [AgentNode(robot_id=i, namespace=f'/robot_{i}',
                            local_ids=ids if local else (), make_core=make_core) for i in ids]
         if batch:
+            hold = {n.robot_id for n in nodes} == set(range(nodes[0].config.n_robots))
             decider = BatchDecider(nodes)
             for node in nodes:
                 node.batch = decider
+                if hold:
+                    # No agent elsewhere waits for them: the team's own beliefs go out
+                    # after its commands, not before.
+                    node.outbox = decider.outbox
+            # A fuse request left waiting for an agent whose fix never comes.
+            holder.create_timer(0.005, decider.settle,
+                                clock=Clock(clock_type=ClockType.STEADY_TIME))
         if local:
-            def share(sender, belief):
-                # Checked once: every check but the stamp's is the same for each agent.
-                pre = None
-                for node in nodes:
-                    if node.robot_id != sender:
-                        if pre is None:
-                            pre = node.check_belief(belief, sender)
-                        node.receive_belief(sender, belief, pre)
+            board = LocalBeliefs(nodes)
             for node in nodes:
-                node.share_belief = share
+                node.share_belief = board.publish
+                node.local_board = board
         executor = make_executor(nodes[0])
         for node in nodes[1:]:
             executor.add_node(node)
@@ -126,7 +254,8 @@ def main(args=None):
     finally:
         if decider is not None and decider.decisions:
             print(f'agents {[n.robot_id for n in nodes]}: {decider.decisions} decisions in '
-                  f'{decider.calls} kernel calls', flush=True)
+                  f'{decider.calls} kernel calls, {decider.fused} fixes fused in '
+                  f'{decider.fuse_calls}', flush=True)
         for node in nodes:
             if node.summary():
                 print(node.summary(), flush=True)

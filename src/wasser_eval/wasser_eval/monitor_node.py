@@ -15,7 +15,8 @@ truth is in and again on SIGINT/SIGTERM, once what was still queued is taken in.
 ``/robot_<i>/ground_truth``    nav_msgs/Odometry                         in
 ``/robot_<i>/belief``          wasser_msgs/Belief                        in
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in
-``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   in (counted)
+``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   in (counted; not with
+                                                                         ``count_fixes`` false)
 ``/robot_<i>/detections``      wasser_msgs/Detections                    in (Foxglove only)
 =============================  ========================================  ===
 
@@ -61,9 +62,9 @@ DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 2.0
 
 
-def watched_topics(foxglove: bool) -> list:
+def watched_topics(foxglove: bool, fixes: bool = True) -> list:
     """The robots' topics (relative to their namespace) the monitor takes."""
-    return ['fix', 'ground_truth', 'belief', 'safety_status'] + (
+    return (['fix'] if fixes else []) + ['ground_truth', 'belief', 'safety_status'] + (
         ['detections'] if foxglove else [])
 
 
@@ -78,6 +79,10 @@ class Monitor(Node):
             description='summary JSON file to write (required)', read_only=True)).value
         if not scenario_yaml or not self.output:
             raise ValueError("parameters 'scenario_yaml' and 'output' are required")
+        self.count_fixes = self.declare_parameter('count_fixes', True, ParameterDescriptor(
+            description="take every robot's fix topic to count the fixes it was sent; "
+                        'false: the simulator sends one with each ground truth, count those',
+            read_only=True)).value
         self.scenario = yaml.safe_load(scenario_yaml)
         n, steps = int(self.scenario['n_robots']), int(self.scenario['steps'])
         self.n, self.steps = n, steps
@@ -115,7 +120,8 @@ class Monitor(Node):
                 sub(Belief, f'{ns}/belief', lambda m, i=i: self._on_belief(i, m), latched),
                 sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m),
                     latched)]
-            sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
+            if self.count_fixes:
+                sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
             if self.view is not None:
                 sub(Detections, f'{ns}/detections',
                     lambda m, i=i: self.view.put(i, 'detections', m), qos)
@@ -139,6 +145,8 @@ class Monitor(Node):
         self.last_message = time.monotonic()
         k = int(round(stamp_ns(msg.header.stamp) / self.dt_ns))
         if 0 <= k <= self.steps:
+            if not self.count_fixes and k < self.steps and np.isnan(self.poses[k, i, 0]):
+                self.fix_count[i] += 1      # the simulator's fix of step k went with it
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
             self.poses[k, i] = p.x, p.y, 2.0 * np.arctan2(q.z, q.w)
             if self.view is not None:

@@ -497,8 +497,8 @@ def agent_parameters_yaml(config_values: dict) -> str:
     return yaml.safe_dump({'/**': {'ros__parameters': params}}, sort_keys=True)
 
 
-def monitor_topics(foxglove: bool) -> List[str]:
+def monitor_topics(foxglove: bool, fixes: bool = True) -> List[str]:
     """The robots' topics the monitor takes (``wasser_eval.monitor_node.watched_topics``,
-    not imported here: it needs rclpy)."""
-    return ['fix', 'ground_truth', 'belief', 'safety_status'] + (
+    not imported here: it needs rclpy): ``fix`` only when it counts fixes."""
+    return (['fix'] if fixes else []) + ['ground_truth', 'belief', 'safety_status'] + (
         ['detections'] if foxglove else [])

@@ -267,9 +267,12 @@ class SimulatorNode(Node):
             ids, ranges = sens.detected(i)
             det.ids = ids.tolist()
             det.ranges = ranges.tolist()
-            self.pub_gt[i].publish(self._odometry(i, stamp))
             self.pub_det[i].publish(det)
             self.pub_fix[i].publish(fix)
+        # The ground truths last: the agents (the step's critical path) need only the
+        # fixes and detections, and can start on them while these go out.
+        for i in range(self.n):
+            self.pub_gt[i].publish(self._odometry(i, stamp))
         self.t_step = time.monotonic()
 
     def _odometry(self, i, stamp) -> Odometry:

@@ -284,12 +284,14 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                              f'port:={int(foxglove_port)}', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
             if monitor_file:
-                start_monitor(group, out_dir, scenario_yaml, monitor_file,
+                # The simulator sends a robot's fix with its ground truth: the monitor
+                # counts those instead of taking N fix topics more.
+                start_monitor(group, out_dir, scenario_yaml, monitor_file, count_fixes=False,
                               **({} if record else fox))
             # Step 0 waits for the recorder, else for the monitor, on every topic it takes.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
             if waits_for == 'monitor':
-                sim_extra['record_topics'] = monitor_topics(bool(fox))
+                sim_extra['record_topics'] = monitor_topics(bool(fox), fixes=False)
             if belief_relay:
                 group.python('belief_relay', 'wasser_agent.belief_relay_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
