@@ -439,10 +439,39 @@ class AgentNode(Node):
         if self.lockstep:
             self._try_finish_step()
 
+    def _reads_board(self) -> bool:
+        """Whether teammates in this process are read from the local board."""
+        return self.local_board is not None and self.belief_loss == 0.0 \
+            and self.belief_delay == 0.0
+
+    def _local_belief(self, j: int):
+        """(stamp ns, step, CheckedBelief) of teammate j's latest good belief, or None:
+        from the local board for a teammate in this process, else as received."""
+        if j in self.local_ids and self._reads_board():
+            return self.local_board.good.get(j)
+        return self._latest.get(j)
+
+    def _step_belief(self, j: int, step: int):
+        """Teammate j's CheckedBelief of lockstep step ``step``, or None."""
+        if j in self.local_ids and self._reads_board():
+            got = self.local_board.good.get(j)
+            return got[2] if got is not None and got[1] == step else None
+        return self._beliefs.get(j, {}).get(step)
+
     def take_local(self, rid: int, stamp: int, step: int, pre):
-        """Teammate ``rid``'s belief from this process (:class:`team_node.LocalBeliefs`):
-        ``receive_belief`` for a belief already checked, its stamp [ns] and step given.
-        """
+        """Teammate ``rid``'s belief from this process (:class:`team_node.LocalBeliefs`),
+        already checked, its stamp [ns] and step given: read from the board (a step
+        waiting for it may go on), or ``receive_belief`` with belief faults."""
+        if self._reads_board():
+            reason = self.local_board.refused.get(rid)
+            if reason is not None:
+                self._reject(reason)
+                return
+            self._silent_ids.discard(rid)
+            if self._pending is not None and self._pending[0] == step:
+                self._pending[2].discard(rid)
+                self._try_finish_step()
+            return
         if self.belief_loss > 0.0 or self.belief_delay > 0.0:
             self._receive_belief(rid, self.local_board.latest[rid][0], pre)
             return
@@ -493,12 +522,22 @@ class AgentNode(Node):
     def begin_step(self, step: int, det: Detections):
         """Lockstep step ``step`` is fused: wait for the detected robots' beliefs."""
         ids, _ = clean_detections(det.ids, self.robot_id, self.config.n_robots)
-        if self.local_board is not None:
-            self.local_board.pull(self, ids)
+        board = self.local_board
+        if board is not None and not self._reads_board():
+            board.pull(self, ids)
         # The detected robots whose step-k belief is still to come (_accept_belief
         # takes each out as it arrives): a step is ready once the only ones left
         # are silent.
-        waiting = {j for j in ids if step not in self._beliefs.get(j, {})}
+        waiting = set()
+        for j in ids:
+            if self._step_belief(j, step) is not None:
+                if j in self.local_ids:
+                    self._silent_ids.discard(j)     # as when its belief is received
+            else:
+                waiting.add(j)
+                if board is not None and j in self.local_ids and self._reads_board() \
+                        and board.latest.get(j, (None,) * 4)[3] == step:
+                    self._reject(board.refused[j])  # its step-k belief was refused
         self._pending = (step, det, waiting)
         self._wall_start = _wall()
         if self.local_board is not None:
@@ -619,7 +658,7 @@ class AgentNode(Node):
         ids, dropped = clean_detections(det.ids, self.robot_id, c.n_robots)
         if dropped:
             self._reject('invalid detection ids')
-        if self.local_board is not None and not self.lockstep:
+        if self.local_board is not None and not self.lockstep and not self._reads_board():
             self.local_board.pull(self, ids)
         ranges = detection_ranges(det.ids, det.ranges, self.robot_id, c.n_robots)
         t_det = stamp_ns(det.header.stamp)
@@ -628,9 +667,9 @@ class AgentNode(Node):
         now = self.get_clock().now().nanoseconds
         own = self.core.belief() if ids else None    # what every range is checked against
         for j in ids:
-            last = self._latest.get(j)
+            last = self._local_belief(j)
             if self.lockstep:
-                current = self._beliefs.get(j, {}).get(step)
+                current = self._step_belief(j, step)
                 age = (step - last[1]) * c.dt if last is not None else 0.0
             else:
                 age = (now - last[0]) * 1e-9 if last is not None else 0.0

@@ -30,7 +30,7 @@ from rclpy.executors import ExternalShutdownException
 
 from wasser_agent.agent_core import AgentCore, decide_together, fuse_together
 from wasser_agent.agent_node import AgentNode
-from wasser_agent.inputs import QUATERNION
+from wasser_agent.inputs import QUATERNION, check_stamp
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
 from wasser_agent.team_kernel import TeamKernel
@@ -58,12 +58,14 @@ class SharedKernel:
 class LocalBeliefs:
     """The beliefs the agents of one process publish, handed over in process.
 
-    Each belief is checked once (every check but the stamp's comes out the same for
-    each receiver: a teammate's id is never theirs) and kept as its robot's latest.
-    An agent takes the latest of the robots it detects when it needs them
-    (:meth:`pull`) and is handed those it still waits for as they are published
-    (:meth:`wait`): a step costs K N handovers at most, for K detected of N in
-    process, instead of N (N - 1).
+    Each belief is checked once (every check comes out the same for each receiver:
+    a teammate's id is never theirs, and its stamps only grow) and kept as its
+    robot's latest.  An agent reads those of the robots it detects from here
+    (:meth:`AgentNode.local_belief`) and is told when one it waits for is published
+    (:meth:`wait`): nothing is handed over per receiver, where N (N - 1) handovers a
+    step cost 0.6 ms per agent at N = 50.  An agent with injected belief faults
+    (``belief_loss``, ``belief_delay``) takes each belief through them instead
+    (:meth:`pull`, and handed over as published).
     """
 
     def __init__(self, nodes):
@@ -72,22 +74,34 @@ class LocalBeliefs:
         self.checker = {j: next((n for n in nodes if n.robot_id != j), None)
                         for j in self.nodes}
         self.latest = {}        # robot id -> (Belief, (checked, reason, now), stamp, step)
+        #: robot id -> (stamp, step, CheckedBelief) of its latest belief that passed every
+        #: check, the stamp's included, and the reason its latest did not (or None).
+        self.good = {}
+        self.refused = {}
         self.waiters = {}       # robot id -> {agent: None} waiting for its next belief
 
     def publish(self, sender: int, belief):
-        """``share_belief`` of the agents: keep ``belief`` and hand it to its waiters."""
+        """``share_belief`` of the agents: keep ``belief`` and tell its waiters."""
         checker = self.checker[sender]
         if checker is None:
             return              # alone in the process: nobody here takes it
-        pre = (*checker.check_belief(belief, sender), checker.get_clock().now().nanoseconds)
+        now = checker.get_clock().now().nanoseconds
+        pre = (*checker.check_belief(belief, sender), now)
         stamp, step = stamp_ns(belief.header.stamp), int(belief.step)
         self.latest[sender] = (belief, pre, stamp, step)
+        reason = pre[1]
+        if reason is None:
+            last = self.good.get(sender)
+            reason = check_stamp(stamp, last[0] if last else None, now)
+        self.refused[sender] = reason
+        if reason is None:
+            self.good[sender] = (stamp, step, pre[0])
         for waiter in self.waiters.pop(sender, ()):
             waiter.take_local(sender, stamp, step, pre)
 
     def pull(self, node, ids):
-        """Hand ``node`` the latest belief of each robot of ``ids`` in process that it
-        has not had yet."""
+        """Hand ``node`` (with belief faults) the latest belief of each robot of ``ids``
+        in process that it has not had yet."""
         latest, mine = self.latest, node._latest
         for j in ids:
             got = latest.get(j)
@@ -98,7 +112,7 @@ class LocalBeliefs:
                 node.take_local(j, got[2], got[3], got[1])
 
     def wait(self, node, ids):
-        """Hand ``node`` the next belief of each robot of ``ids`` in process."""
+        """Tell ``node`` of (or hand it) the next belief of each robot of ``ids`` here."""
         for j in ids:
             if j in self.nodes and j != node.robot_id:
                 self.waiters.setdefault(j, {})[node] = None
@@ -195,10 +209,14 @@ class BatchDecider:
                     except ValueError as exc:
                         outcomes[k] = exc
                 done[id(node)] = (resets[k], outcomes[k])
+        # Every belief out (and on the board) before any agent begins its step.
+        begun = []
         for node, fix, det in queue:
             node._fusing = False
             if node._fuse(fix, int(det.step), done=done[id(node)]) is not None:
-                node.begin_step(int(det.step), det)
+                begun.append((node, det))
+        for node, det in begun:
+            node.begin_step(int(det.step), det)
 
 
 def _by_kernel(items):
