@@ -355,6 +355,30 @@ def test_a_spoofed_belief_is_kept_clear_of_at_its_range_but_not_used_by_the_law(
     assert nb is spoof and reason is None
 
 
+def test_screening_neighbours_at_once_is_screening_each():
+    """screen_neighbors (the agent node's, all of a step's neighbours in numpy) gives the
+    reason and stand-in screen_neighbor gives each, honest, spoofed and unranged."""
+    rng = np.random.default_rng(11)
+    one, many = _stepped_core(), _stepped_core()
+    own = one.belief()
+    for _ in range(20):
+        nbs, ranges, slacks = [], [], []
+        for j in range(1, 12):
+            true_j = own.mean + rng.uniform(-1.0, 1.0, 2)
+            cov = 10.0 ** rng.uniform(-6, -2) * np.eye(2)
+            claim = true_j + (rng.uniform(-1.0, 1.0, 2) if rng.random() < 0.4 else 0.0)
+            nbs.append(NeighborBelief(j, claim, cov, claim, cov, 0.0, claim.copy()))
+            ranges.append(None if rng.random() < 0.2 else float(np.linalg.norm(true_j - own.mean)))
+            slacks.append(float(rng.uniform(0.0, 0.01)))
+        each = [one.screen_neighbor(nb, r, sl) for nb, r, sl in zip(nbs, ranges, slacks)]
+        together = many.screen_neighbors(nbs, ranges, slacks)
+        assert [r for _, r in each] == [r for _, r in together]
+        for (a, _), (b, _) in zip(each, together):
+            assert a.robot_id == b.robot_id and np.allclose(a.mean, b.mean, atol=1e-15)
+            assert np.array_equal(a.cov, b.cov)
+    assert {r for _, r in together} == {None, RANGE_MISMATCH}
+
+
 # -- scenario settings and normal runs ----------------------------------------------------
 
 @pytest.mark.parametrize('overrides, field', [

@@ -19,7 +19,7 @@ from typing import List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from wasser_agent.inputs import chi2_quantile, check_range
+from wasser_agent.inputs import RANGE_MISMATCH, chi2_quantile, check_range
 from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, LawGains
 from wasser_agent.barriers import lookahead_step_error, resolve_buffer
 from wasser_agent.safety import SafetyParams, SafetyResult
@@ -332,12 +332,46 @@ class AgentCore:
         if reason is None:
             self._consistent[nb.robot_id] = np.asarray(nb.mean, float).copy()
             return nb, None
+        return self._stand_in(nb, measured_range, own), reason
+
+    def screen_neighbors(self, nbs: Sequence['NeighborBelief'], measured_ranges,
+                         slacks, own: Optional[OwnBelief] = None) -> list:
+        """:meth:`screen_neighbor` of several neighbours at once: (nb, reason) of each.
+
+        ``measured_ranges[k]`` is None where no range was measured.  The gate is
+        :func:`wasser_agent.inputs.check_range`'s, in numpy: the same test, its
+        decision the same but within a rounding of the bound.
+        """
+        out = [(nb, None) for nb in nbs]
+        ranged = [k for k, r in enumerate(measured_ranges) if r is not None]
+        if not ranged or not self.kernel.belief.ready[self.row]:
+            return out
+        own = self.belief() if own is None else own
+        mj = np.array([nbs[k].mean for k in ranged], float).reshape(-1, 2)
+        S = own.cov + np.array([nbs[k].cov for k in ranged], float).reshape(-1, 2, 2)
+        a, b, b2, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 0], S[:, 1, 1]
+        lam = (0.5 * a + 0.5 * d) + np.hypot(0.5 * a - 0.5 * d, 0.5 * b + 0.5 * b2)
+        bound = np.sqrt(self.range_gate_q3 * (lam + self.config.range_noise ** 2)) + \
+            np.array([slacks[k] for k in ranged], float)
+        measured = np.array([measured_ranges[k] for k in ranged], float)
+        claimed = np.hypot(mj[:, 0] - own.mean[0], mj[:, 1] - own.mean[1])
+        bad = np.abs(claimed - measured) > bound
+        for k, m, r, fail in zip(ranged, mj, measured.tolist(), bad.tolist()):
+            nb = nbs[k]
+            if fail:
+                out[k] = (self._stand_in(nb, r, own), RANGE_MISMATCH)
+            else:
+                self._consistent[nb.robot_id] = m
+        return out
+
+    def _stand_in(self, nb: 'NeighborBelief', measured_range: float, own: OwnBelief):
+        """The obstacle a neighbour whose claim failed the range gate is kept clear of."""
         toward = self._consistent.get(nb.robot_id, np.asarray(nb.mean, float)) - own.mean
         norm = math.hypot(*toward)
         bearing = toward / norm if norm > 0.0 else np.array((1.0, 0.0))
         mean = own.mean + measured_range * bearing
         cov = self.config.c_max * np.eye(2)
-        return NeighborBelief(nb.robot_id, mean, cov, mean.copy(), cov.copy(), nb.heading), reason
+        return NeighborBelief(nb.robot_id, mean, cov, mean.copy(), cov.copy(), nb.heading)
 
     def belief(self) -> OwnBelief:
         """The belief N(m_i, C_i) to publish ('raw' mode: the last fix itself)."""

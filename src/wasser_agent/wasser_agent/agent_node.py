@@ -663,7 +663,7 @@ class AgentNode(Node):
         ranges = detection_ranges(det.ids, det.ranges, self.robot_id, c.n_robots)
         t_det = stamp_ns(det.header.stamp)
         own_lag = abs(stamp_ns(self._own_stamp) - t_det)
-        fresh, silent = [], []
+        fresh, silent, found = [], [], []
         now = self.get_clock().now().nanoseconds
         own = self.core.belief() if ids else None    # what every range is checked against
         for j in ids:
@@ -688,12 +688,15 @@ class AgentNode(Node):
                 continue
             # Both robots may have moved at v_max between the stamps of the beliefs
             # and of the range.
-            slack = c.v_max * (lag + own_lag) * 1e-9
-            nb, reason = self.core.screen_neighbor(nb, ranges.get(j), slack, own)
+            found.append((nb, ranges.get(j), c.v_max * (lag + own_lag) * 1e-9,
+                          current is not None))
+        screened = self.core.screen_neighbors([f[0] for f in found], [f[1] for f in found],
+                                              [f[2] for f in found], own)
+        for (nb, reason), (_, _, _, is_current) in zip(screened, found):
             if reason is not None:
                 self._reject(reason)
                 silent.append(nb)
-            elif current is not None:
+            elif is_current:
                 fresh.append(nb)
             else:
                 silent.append(nb)
