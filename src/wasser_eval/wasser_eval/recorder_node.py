@@ -113,6 +113,8 @@ class Recorder(Node):
                               custom_data={'wasser.log_time': 'system time of receipt'})
         self._system_clock = Clock(clock_type=ClockType.SYSTEM_TIME)
         self._recorded: Dict[str, _Recorded] = {}
+        self._retired = set()                  # id() of the subscriptions _weaken replaced
+        self._retired_subscriptions = []       # ... kept alive (see _weaken)
         self._t_start = time.monotonic()
         self._ignored: Set[str] = set()
 
@@ -192,7 +194,12 @@ class Recorder(Node):
         transient_local = recorded.transient_local and transient_local
         self.get_logger().warning(f'{topic}: a new publisher needs '
                                   f'{_qos_words(reliable, transient_local)}; re-subscribing')
-        self.destroy_subscription(recorded.subscription)
+        # The old subscription is retired, not destroyed: destroying one while the
+        # EventsExecutor still holds its events crashed the recorder (a segfault, seen
+        # once in test_gates). A retired one's messages are dropped, so nothing is
+        # recorded twice; it lives on, a reader more, until the recorder ends.
+        self._retired.add(id(recorded.subscription))
+        self._retired_subscriptions.append(recorded.subscription)
         recorded.subscription = self._subscribe(_message_class(recorded.msgtype), topic,
                                                 recorded.connection, reliable, transient_local)
         recorded.reliable, recorded.transient_local = reliable, transient_local
@@ -205,9 +212,12 @@ class Recorder(Node):
             durability=(DurabilityPolicy.TRANSIENT_LOCAL if transient_local
                         else DurabilityPolicy.VOLATILE))
         # One-argument callback: the EventsExecutor fails on (msg, info) raw callbacks.
-        return self.create_subscription(msg_class, topic,
-                                        functools.partial(self._on_message, connection),
-                                        qos, raw=True)
+        holder = []
+        subscription = self.create_subscription(
+            msg_class, topic, functools.partial(self._on_message, connection, holder), qos,
+            raw=True)
+        holder.append(id(subscription))
+        return subscription
 
     def _is_own(self, endpoint) -> bool:
         return (endpoint.node_name == self.get_name()
@@ -215,7 +225,9 @@ class Recorder(Node):
 
     # ------------------------------------------------------------------ recording
 
-    def _on_message(self, connection, rawdata: bytes):
+    def _on_message(self, connection, holder, rawdata: bytes):
+        if holder[0] in self._retired:
+            return              # a subscription _weaken replaced
         self._bag.write(connection, self._system_clock.now().nanoseconds, rawdata)
         if self.view is not None:
             self.view.feed(connection.topic, rawdata)
