@@ -380,18 +380,11 @@ class AgentNode(Node):
         sec, nsec = msg.stamp_sec, msg.stamp_nanosec
         step = int(msg.step)
         for r, i in enumerate(keep.tolist()):
-            reason = reasons[r]
-            rid = int(ids[i])
-            stamp = int(sec[i]) * 1_000_000_000 + int(nsec[i])
-            if reason is None:
-                last = self._latest.get(rid)
-                reason = check_stamp(stamp, last[0] if last else None, now)
-            if reason is not None:
-                self._reject(reason)
-                continue
-            self._accept_belief(rid, stamp, step, CheckedBelief(
+            checked = None if reasons[r] is not None else CheckedBelief(
                 mean[r], cov[r], fix[r], fix_cov[r], bool(clamped[r]), float(heading[r]),
-                meeting[r]))
+                meeting[r])
+            self._take_checked(int(ids[i]), int(sec[i]) * 1_000_000_000 + int(nsec[i]), step,
+                               checked, reasons[r], now)
         self._try_finish_step()
 
     def receive_belief(self, topic_id: int, msg: Belief, pre=None):
@@ -425,18 +418,9 @@ class AgentNode(Node):
                             c.c_max, c.covariance_gate_factor)
 
     def _on_belief(self, topic_id: int, msg: Belief, pre=None):
-        checked, reason, now = pre if pre is not None else (
-            *self.check_belief(msg, topic_id), None)
-        stamp = stamp_ns(msg.header.stamp)
-        if reason is None:
-            last = self._latest.get(topic_id)
-            reason = check_stamp(stamp, last[0] if last else None,
-                                 self.get_clock().now().nanoseconds if now is None else now)
-        if reason is not None:
-            self._reject(reason)
-            return
-        self._accept_belief(topic_id, stamp, int(msg.step), checked)
-        if self.lockstep:
+        pre = pre if pre is not None else (*self.check_belief(msg, topic_id), None)
+        if self._take_checked(topic_id, stamp_ns(msg.header.stamp), int(msg.step), *pre) \
+                and self.lockstep:
             self._try_finish_step()
 
     def _reads_board(self) -> bool:
@@ -475,16 +459,21 @@ class AgentNode(Node):
         if self.belief_loss > 0.0 or self.belief_delay > 0.0:
             self._receive_belief(rid, self.local_board.latest[rid][0], pre)
             return
-        checked, reason, now = pre
+        if self._take_checked(rid, stamp, step, *pre) and self.lockstep:
+            self._try_finish_step()
+
+    def _take_checked(self, rid: int, stamp: int, step: int, checked, reason, now) -> bool:
+        """Keep a belief that passed :func:`check_belief` (``reason`` None) if its stamp
+        passes too (``now`` [ns], None: this node's clock); else count the rejection."""
         if reason is None:
             last = self._latest.get(rid)
-            reason = check_stamp(stamp, last[0] if last else None, now)
+            reason = check_stamp(stamp, last[0] if last else None,
+                                 self.get_clock().now().nanoseconds if now is None else now)
         if reason is not None:
             self._reject(reason)
-            return
+            return False
         self._accept_belief(rid, stamp, step, checked)
-        if self.lockstep:
-            self._try_finish_step()
+        return True
 
     def _accept_belief(self, rid: int, stamp: int, step: int, checked: CheckedBelief):
         self._silent_ids.discard(rid)
