@@ -641,8 +641,9 @@ def bench_ros(table: Table, quick: bool, full: bool, ref_ms: dict):
 
 def _lockstep_run(n: int, steps: int, agents_per_process: int, relay: bool = False,
                   agent_params=None):
-    """One lockstep run without a bag: (steps/s as the simulator logs it, agents' CPU
-    per robot per step [ms], the relay's CPU [% of a core])."""
+    """One lockstep run without a bag, with the monitor (as ``wasser run --no-record``):
+    (steps/s as the simulator logs it, agents' CPU per robot per step [ms], the
+    relay's CPU [% of a core])."""
     from wasser_sim import team
     tmp = tempfile.mkdtemp(prefix='wasser-bench-')
     sampler = ProcSampler(os.path.join(tmp, 'logs', 'simulator.log'))
@@ -650,7 +651,7 @@ def _lockstep_run(n: int, steps: int, agents_per_process: int, relay: bool = Fal
     try:
         team.run_team(scenario_for(n, steps), tmp, record=False, progress=False,
                       agents_per_process=agents_per_process, agent_params=agent_params,
-                      belief_relay=relay, timeout_s=300.0 + 2.0 * steps)
+                      belief_relay=relay, monitor=True, timeout_s=300.0 + 2.0 * steps)
         sampler.stop_event.set()
         sampler.join()
         with open(os.path.join(tmp, 'logs', 'simulator.log'), 'rb') as handle:
@@ -664,23 +665,26 @@ def _lockstep_run(n: int, steps: int, agents_per_process: int, relay: bool = Fal
 
 
 def bench_packing(table: Table, quick: bool, full: bool):
-    """Lockstep real-time factor and agents' CPU per robot per step by how beliefs
-    travel: one agent per process (each takes N - 1 belief topics), one agent per
-    process with the belief relay (one message a step), all agents in one process with
-    their beliefs handed over in process (team_node's default) or through DDS
-    (``local_beliefs:=false``).  The variants alternate, twice (once with --quick);
-    medians."""
+    """Lockstep real-time factor and agents' CPU per robot per step by packing and how
+    beliefs travel: one agent per process (each takes N - 1 belief topics), one agent
+    per process with the belief relay (one message a step), all agents in one process
+    as rows of one kernel (team_node's default: fixes fused and steps decided in one
+    call, beliefs read in process), with a kernel each (``batch:=false``), or with
+    their beliefs through DDS (``batch:=false local_beliefs:=false``).  Every run has
+    the monitor, as ``wasser run --no-record``.  The variants alternate, twice (once
+    with --quick); medians."""
     plan = {10: 200 if quick else 400}
     if full:
         plan[50] = 60 if quick else 150
     repeats = 1 if quick else 2
     for n, steps in plan.items():
-        variants = {'one agent per process, beliefs from the relay': (1, True, None),
-                    'all in one process, beliefs in process': (n, False, None),
-                    'all in one process, beliefs through DDS': (n, False,
-                                                                {'local_beliefs': False})}
+        variants = {'all in one process, one kernel': (n, False, None),
+                    'all in one process, a kernel per agent': (n, False, {'batch': False}),
+                    'all in one process, a kernel per agent, beliefs through DDS': (
+                        n, False, {'batch': False, 'local_beliefs': False}),
+                    'one agent per process, beliefs from the relay': (1, True, None)}
         if n <= 10:
-            variants = {'one agent per process': (1, False, None), **variants}
+            variants = {**variants, 'one agent per process': (1, False, None)}
         got = {name: [] for name in variants}
         for k in range(repeats):
             for name, (per, relay, params) in (list(variants.items()) if k % 2 == 0
