@@ -154,3 +154,25 @@ def test_a_step_finished_after_the_fix_watchdog_does_not_move_the_robot(tmp_path
     assert cmds and cmds[-1][0] > 1.0, cmds
     zero = next(k for k, (_, v, w) in enumerate(cmds) if v == 0.0 and w == 0.0)
     assert all(v == 0.0 and w == 0.0 for _, v, w in cmds[zero:]), cmds
+
+
+def test_an_agent_shows_itself_only_once_both_sides_of_its_topics_are_matched(tmp_path):
+    """announce_when_matched (run_team's agents): the status publisher the simulator
+    waits for before step 0 appears only when the agent hears its fix, detections and
+    teammates and a teammate hears its belief; DDS matches each side on its own, and a
+    step-0 message sent to a side not yet matched is lost."""
+    params = tmp_path / 'agents.yaml'
+    params.write_text(agent_parameters_yaml({'n_robots': 2}))
+    with ros_processes(tmp_path) as procs:
+        procs.python('robot_0', 'wasser_agent.agent_node', '-r', '__ns:=/robot_0',
+                     '--params-file', str(params), '-p', 'robot_id:=0',
+                     '-p', 'announce_when_matched:=true')
+        probe = procs.start('probe', [sys.executable, str(NODES / 'announce_probe.py')],
+                            expected_exit=True)
+        assert probe.popen.wait(timeout=120) == 0, procs.log_tail(probe)
+        out = [line for line in open(probe.log_path).read().splitlines()
+               if line.startswith('{')]
+    seen = json.loads(out[-1])
+    assert seen['before'] == 0 and seen['inputs_only'] == 0, seen
+    assert seen['after'] == 1, seen
+

@@ -204,6 +204,11 @@ class AgentNode(Node):
         self.belief_topic = self.declare_parameter(
             'neighbor_belief_topic', '/robot_{id}/belief', ParameterDescriptor(
                 description='topic of teammate {id} belief', read_only=True)).value
+        announce = self.declare_parameter('announce_when_matched', False, ParameterDescriptor(
+            description='publish safety_status (whose publisher the simulator waits for '
+                        'before step 0) only once every input subscription has matched a '
+                        'publisher and the belief publisher every teammate elsewhere: DDS '
+                        'matches each side on its own', read_only=True)).value
         team_topic = self.declare_parameter('team_beliefs_topic', '', ParameterDescriptor(
             description='take the teammates\' beliefs from this wasser_msgs/TeamBeliefs '
                         'topic (the belief relay, lockstep) instead of their own topics; '
@@ -234,20 +239,31 @@ class AgentNode(Node):
         qos = _state_qos()
         self.pub_belief = self.create_publisher(Belief, 'belief', _record_qos())
         self.pub_cmd = self.create_publisher(Twist, 'cmd_vel', qos)
-        self.pub_status = self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
+        # With announce_when_matched the status publisher, which the simulator waits for
+        # before step 0, appears only once this agent hears its inputs (_announce).
+        self.pub_status = None if announce else self._status_publisher()
         entry = self._entry
-        self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix), qos)
-        self.create_subscription(Detections, 'detections', entry(self._on_detections), qos)
+        inputs = [
+            self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix), qos),
+            self.create_subscription(Detections, 'detections', entry(self._on_detections), qos)]
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
         if team_topic:
-            self.create_subscription(TeamBeliefs, team_topic, entry(self._on_team_beliefs),
-                                     team_beliefs_qos())
+            inputs.append(self.create_subscription(
+                TeamBeliefs, team_topic, entry(self._on_team_beliefs), team_beliefs_qos()))
         else:
             for j in range(self.config.n_robots):
                 if j != self.robot_id and j not in self.local_ids:
-                    self.create_subscription(Belief, self.belief_topic.format(id=j),
-                                             entry(lambda m, j=j: self._receive_belief(j, m)),
-                                             qos)
+                    inputs.append(self.create_subscription(
+                        Belief, self.belief_topic.format(id=j),
+                        entry(lambda m, j=j: self._receive_belief(j, m)), qos))
+        # Readers each side of a match must see: this agent's inputs (the simulator's or
+        # the relay's and its teammates' writers), and its belief's readers elsewhere.
+        self._unmatched = inputs
+        self._belief_readers = 1 if team_topic else \
+            self.config.n_robots - 1 - len(self.local_ids)
+        self._announce_timer = self.create_timer(
+            0.2, self._announce, clock=Clock(clock_type=ClockType.STEADY_TIME)) \
+            if announce else None
         #: Called with (robot id, Belief) after each own belief is published: how a
         #: team_node hands it to the agents beside this one.
         self.share_belief = None
@@ -286,6 +302,18 @@ class AgentNode(Node):
             + (f'; beliefs of robots {sorted(self.local_ids)} in process'
                if self.local_ids else '')
             + (f"; teammates' beliefs from {team_topic}" if team_topic else ''))
+
+    def _status_publisher(self):
+        return self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
+
+    def _announce(self):
+        """Create the status publisher once this agent's inputs and belief are matched."""
+        self._unmatched = [sub for sub in self._unmatched if sub.get_publisher_count() < 1]
+        if self._unmatched or self.pub_belief.get_subscription_count() < self._belief_readers:
+            return
+        self._announce_timer.cancel()
+        if self.pub_status is None:
+            self.pub_status = self._status_publisher()
 
     def _entry(self, callback):
         """``callback`` as the executor calls it: then, in a team_node, the agents'
@@ -744,6 +772,9 @@ class AgentNode(Node):
         st.rejected_covariance = min(g['covariance'], 2 ** 32 - 1)
         st.rejected_range_mismatch = min(g['range_mismatch'], 2 ** 32 - 1)
         st.estimator_resets = min(self.core.estimator_resets, 2 ** 32 - 1)
+        if self.pub_status is None:     # deciding before every input was matched
+            self._announce_timer.cancel()
+            self.pub_status = self._status_publisher()
         self.pub_status.publish(st)
 
     def summary(self):
