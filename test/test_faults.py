@@ -175,4 +175,3 @@ def test_an_agent_shows_itself_only_once_both_sides_of_its_topics_are_matched(tm
     seen = json.loads(out[-1])
     assert seen['before'] == 0 and seen['inputs_only'] == 0, seen
     assert seen['after'] == 1, seen
-
