@@ -261,6 +261,8 @@ class AgentNode(Node):
         self._unmatched = inputs
         self._belief_readers = 1 if team_topic else \
             self.config.n_robots - 1 - len(self.local_ids)
+        self._started = _wall()
+        self._announce_logged = self._started
         self._announce_timer = self.create_timer(
             0.2, self._announce, clock=Clock(clock_type=ClockType.STEADY_TIME)) \
             if announce else None
@@ -309,11 +311,21 @@ class AgentNode(Node):
     def _announce(self):
         """Create the status publisher once this agent's inputs and belief are matched."""
         self._unmatched = [sub for sub in self._unmatched if sub.get_publisher_count() < 1]
-        if self._unmatched or self.pub_belief.get_subscription_count() < self._belief_readers:
+        readers = self.pub_belief.get_subscription_count()
+        now = _wall()
+        if self._unmatched or readers < self._belief_readers:
+            if now - self._announce_logged >= 10.0:
+                self._announce_logged = now
+                self.get_logger().info(
+                    'not shown to the simulator yet: no publisher matched on '
+                    f'{[sub.topic_name for sub in self._unmatched]}; belief read by '
+                    f'{readers} of {self._belief_readers}')
             return
         self._announce_timer.cancel()
         if self.pub_status is None:
             self.pub_status = self._status_publisher()
+            self.get_logger().info(f'inputs and teammates matched after '
+                                   f'{now - self._started:.1f} s: status publisher up')
 
     def _entry(self, callback):
         """``callback`` as the executor calls it: then, in a team_node, the agents'

@@ -239,7 +239,10 @@ class SimulatorNode(Node):
                 self.create_timer(self.scenario.dt, self._realtime_tick)
         elif time.monotonic() - self.t_start > self.start_timeout:
             self._start_timer.cancel()
-            self._event(f"team not connected after {self.start_timeout} s; giving up")
+            silent = [i for i in range(self.n) if ('/robot_{}'.format(i), 'agent') not in
+                      self._endpoints(f'/robot_{i}/safety_status', publishers=True)]
+            self._event(f'team not connected after {self.start_timeout} s; giving up'
+                        + (f'; no status publisher from robots {silent}' if silent else ''))
             self.done.set_result(2)
 
     # -- outputs -------------------------------------------------------------------
