@@ -42,6 +42,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
@@ -49,11 +50,21 @@ from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
-from wasser_eval.foxglove_node import declare_live_view
+from wasser_eval.foxglove_cdr import CdrReader
+from wasser_eval.foxglove_node import RAW_DECODERS, declare_live_view
 from wasser_eval.run_data import RunData
-from wasser_eval.run_summary import fix_rejections, summarize, write_summary
+from wasser_eval.run_summary import FIX_GATES, fix_rejections, summarize, write_summary
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
+#: What the monitor reads of each message kind it keeps (the fields from_bag reads).
+_FIELDS = {
+    'truth': (Odometry, ('header.stamp.sec', 'header.stamp.nanosec', 'pose.pose.position.x',
+                         'pose.pose.position.y', 'pose.pose.orientation.z',
+                         'pose.pose.orientation.w')),
+    'belief': (Belief, ('step', 'x', 'y', 'covariance', 'fix_x', 'fix_y', 'fix_covariance')),
+    'status': (SafetyStatus, ('step', 'rejected_messages', *FIX_GATES, 'u_nominal',
+                              'u_applied', 'fallback', 'min_barrier')),
+}
 #: Queue depth: a whole team's lockstep step arrives as one burst.
 DEPTH = 1000
 #: On SIGINT/SIGTERM, take in messages until none came for this long [s] ...
@@ -99,7 +110,11 @@ class Monitor(Node):
         self.rejected = [0] * n
         self.fix_rejected = [0] * n
         self.events = []
-        self.view = declare_live_view(self, self.scenario)
+        self.view = declare_live_view(self, self.scenario, RAW_DECODERS)
+        # Raw subscriptions: of each message only the fields the summary keeps are read
+        # from its bytes (1-5 us, where rclpy builds every nested object: 17-39 us).
+        self._read = {kind: CdrReader(cls, fields, deserialize_message)
+                      for kind, (cls, fields) in _FIELDS.items()}
         self.written_final = False
         self.last_message = time.monotonic()    # steady time of the latest message [s]
         qos = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE,
@@ -115,16 +130,22 @@ class Monitor(Node):
         for i in range(n):
             ns = f'/robot_{i}'
             sub = self.create_subscription
-            sub(Odometry, f'{ns}/ground_truth', lambda m, i=i: self._on_truth(i, m), qos)
+            read = self._read
+            sub(Odometry, f'{ns}/ground_truth',
+                lambda r, i=i: self._on_truth(i, read['truth'].message(r), r), qos, raw=True)
             self._from_agents += [
-                sub(Belief, f'{ns}/belief', lambda m, i=i: self._on_belief(i, m), latched),
-                sub(SafetyStatus, f'{ns}/safety_status', lambda m, i=i: self._on_status(i, m),
-                    latched)]
+                sub(Belief, f'{ns}/belief',
+                    lambda r, i=i: self._on_belief(i, read['belief'].message(r), r), latched,
+                    raw=True),
+                sub(SafetyStatus, f'{ns}/safety_status',
+                    lambda r, i=i: self._on_status(i, read['status'].message(r), r), latched,
+                    raw=True)]
             if self.count_fixes:
-                sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda m, i=i: self._on_fix(i), qos)
+                sub(PoseWithCovarianceStamped, f'{ns}/fix', lambda r, i=i: self._on_fix(i), qos,
+                    raw=True)
             if self.view is not None:
                 sub(Detections, f'{ns}/detections',
-                    lambda m, i=i: self.view.put(i, 'detections', m), qos)
+                    lambda r, i=i: self.view.put(i, 'detections', r), qos, raw=True)
         self.get_logger().info(f'watching {n} robots for {steps} steps; summary to '
                                f'{self.output}')
         # The simulator starts step 0 once this node listens to /clock: subscribe there
@@ -141,7 +162,7 @@ class Monitor(Node):
 
     # -- callbacks: the fields from_bag reads, into the same arrays ---------------------
 
-    def _on_truth(self, i: int, msg: Odometry):
+    def _on_truth(self, i: int, msg, raw: bytes):
         self.last_message = time.monotonic()
         k = int(round(stamp_ns(msg.header.stamp) / self.dt_ns))
         if 0 <= k <= self.steps:
@@ -150,13 +171,13 @@ class Monitor(Node):
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
             self.poses[k, i] = p.x, p.y, 2.0 * np.arctan2(q.z, q.w)
             if self.view is not None:
-                self.view.truth(i, msg)
+                self.view.truth(i, raw)
             if k == self.steps and not self.written_final and \
                     np.isfinite(self.poses[k]).all():
                 self.written_final = True
                 self.write()
 
-    def _on_belief(self, i: int, b: Belief):
+    def _on_belief(self, i: int, b, raw: bytes):
         self.last_message = time.monotonic()
         k = int(b.step)
         if 0 <= k < self.steps:
@@ -165,9 +186,9 @@ class Monitor(Node):
             self.fixes[k, i] = b.fix_x, b.fix_y
             self.fix_covs[k, i] = np.asarray(b.fix_covariance, float).reshape(2, 2)
         if self.view is not None:
-            self.view.put(i, 'belief', b)
+            self.view.put(i, 'belief', raw)
 
-    def _on_status(self, i: int, st: SafetyStatus):
+    def _on_status(self, i: int, st, raw: bytes):
         self.last_message = time.monotonic()
         k = int(st.step)
         self.rejected[i] = max(self.rejected[i], int(st.rejected_messages))
@@ -179,7 +200,7 @@ class Monitor(Node):
             self.min_barrier[k, i] = st.min_barrier
             self.decided[k, i] = True
         if self.view is not None:
-            self.view.put(i, 'safety_status', st)
+            self.view.put(i, 'safety_status', raw)
 
     def _on_fix(self, i: int):
         self.last_message = time.monotonic()
