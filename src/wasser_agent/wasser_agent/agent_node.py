@@ -238,7 +238,9 @@ class AgentNode(Node):
 
         qos = _state_qos()
         self.pub_belief = self.create_publisher(Belief, 'belief', _record_qos())
-        self.pub_cmd = self.create_publisher(Twist, 'cmd_vel', qos)
+        # Deeper than the readers' 50: a recorder lagging behind a fast lockstep run
+        # must not lose commands the writer's keep-last history dropped.
+        self.pub_cmd = self.create_publisher(Twist, 'cmd_vel', _state_qos(300))
         # With announce_when_matched the status publisher, which the simulator waits for
         # before step 0, appears only once this agent hears its inputs (_announce).
         self.pub_status = None if announce else self._status_publisher()

@@ -52,6 +52,8 @@ from wasser_sim.world import World
 
 #: Variance reported for the pose dimensions a planar fix does not measure [m^2, rad^2].
 UNMEASURED_VARIANCE = 1e6
+#: History of the simulator's reliable publishers: ~2 s of steps at 150 steps/s.
+WRITER_DEPTH = 300
 
 
 class SimulatorNode(Node):
@@ -115,7 +117,10 @@ class SimulatorNode(Node):
         self.dt_ns = int(round(s.dt * 1e9))
         self.done = Future()
 
-        reliable = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE)
+        # A reliable keep-last writer drops what a slow reader has not acknowledged
+        # once `depth` newer samples are out: at 150 steps/s a depth of 50 lost a
+        # recorder busy serving Foxglove 38 steps (test_foxglove, two suites at once).
+        reliable = QoSProfile(depth=WRITER_DEPTH, reliability=QoSReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
                              durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
         self.pub_clock = self.create_publisher(Clock, '/clock', reliable)
