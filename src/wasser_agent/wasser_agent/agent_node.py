@@ -181,8 +181,8 @@ class AgentNode(Node):
 
     def __init__(self, robot_id=None, namespace=None, local_ids=(), make_core=None):
         # robot_id / namespace: when several agents share one process (team_node);
-        # local_ids: the teammates in that process, whose beliefs it hands over in
-        # process (receive_belief) instead of through DDS; make_core(robot_id, config):
+        # local_ids: the teammates in that process, whose beliefs it takes in process
+        # (team_node.LocalBeliefs) instead of through DDS; make_core(robot_id, config):
         # this agent's AgentCore, a row of a kernel the process shares.
         overrides = [Parameter('robot_id', value=int(robot_id))] if robot_id is not None else []
         super().__init__('agent', namespace=namespace, parameter_overrides=overrides)
@@ -429,16 +429,9 @@ class AgentNode(Node):
                                checked, reasons[r], now)
         self._try_finish_step()
 
-    def receive_belief(self, topic_id: int, msg: Belief, pre=None):
-        """Teammate ``topic_id``'s belief, handed over in process (``local_ids``).
-
-        ``pre``: (checked, reason, now) when the sender's process checked it once for
-        all its agents: what :meth:`check_belief` gives it here (the same for each of
-        them: a teammate's id is never theirs) and the clock they share [ns].
-        """
-        self._receive_belief(topic_id, msg, pre)
-
     def _receive_belief(self, topic_id: int, msg: Belief, pre=None):
+        # pre: (checked, reason, now) of a belief its process checked once for all its
+        # agents (team_node.LocalBeliefs), else None.
         if self.belief_loss > 0.0 and self._fault_rng.random() < self.belief_loss:
             self.dropped += 1
             return
@@ -487,7 +480,8 @@ class AgentNode(Node):
     def take_local(self, rid: int, stamp: int, step: int, pre):
         """Teammate ``rid``'s belief from this process (:class:`team_node.LocalBeliefs`),
         already checked, its stamp [ns] and step given: read from the board (a step
-        waiting for it may go on), or ``receive_belief`` with belief faults."""
+        waiting for it may go on), or through the injected belief faults, which are
+        what keeps an agent off the board."""
         if self._reads_board():
             reason = self.local_board.refused.get(rid)
             if reason is not None:
@@ -498,11 +492,7 @@ class AgentNode(Node):
                 self._pending[2].discard(rid)
                 self._try_finish_step()
             return
-        if self.belief_loss > 0.0 or self.belief_delay > 0.0:
-            self._receive_belief(rid, self.local_board.latest[rid][0], pre)
-            return
-        if self._take_checked(rid, stamp, step, *pre) and self.lockstep:
-            self._try_finish_step()
+        self._receive_belief(rid, self.local_board.latest[rid][0], pre)
 
     def _take_checked(self, rid: int, stamp: int, step: int, checked, reason, now) -> bool:
         """Keep a belief that passed :func:`check_belief` (``reason`` None) if its stamp
