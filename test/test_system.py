@@ -127,8 +127,12 @@ def test_a_whole_team_in_one_process_gives_the_same_run(tmp_path):
                       command_timeout=60.0, agent_params={'neighbor_timeout': 60.0},
                       agents_per_process=5)
     text = (tmp_path / 'run' / 'logs' / 'robots_0-4.log').read_text()
-    assert 'agents [0, 1, 2, 3, 4]: 300 decisions in 60 kernel calls, 300 fixes fused in 60' \
-        in text, text[-2000:]
+    # Every decision and fix went through the shared kernel, a step in one call each
+    # unless a loaded machine spread a step's fixes past FUSE_WAIT_S (then two calls).
+    calls = re.search(r'agents \[0, 1, 2, 3, 4\]: (\d+) decisions in (\d+) kernel calls, '
+                      r'(\d+) fixes fused in (\d+)', text)
+    assert calls and int(calls[1]) == int(calls[3]) == 300, text[-2000:]
+    assert 60 <= int(calls[2]) <= 120 and 60 <= int(calls[4]) <= 120, text[-2000:]
     bag = read_bag(result.bag)
     assert all(len(bag.topic_messages(f'/robot_{i}/belief')) == 60 for i in range(5))
     recorded, reference = from_bag(result.bag), run_reference(scenario)
