@@ -72,15 +72,18 @@ def test_sigint_midway_leaves_a_complete_readable_bag(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
     try:
+        # The simulator logs 'step 200/' once it has published step 199's state; the
+        # recorder may still be writing the last few of those when SIGINT lands, so the
+        # bag is asked for 100 complete steps, not for all that were published.
         deadline = time.monotonic() + 120
         sim_log = out / 'logs' / 'simulator.log'
         while time.monotonic() < deadline:
-            if sim_log.exists() and b'step 100/' in sim_log.read_bytes():
+            if sim_log.exists() and b'step 200/' in sim_log.read_bytes():
                 break
             assert proc.poll() is None, proc.stdout.read().decode()
             time.sleep(0.2)
         else:
-            raise AssertionError('the run never reached step 100')
+            raise AssertionError('the run never reached step 200')
         os.killpg(proc.pid, signal.SIGINT)
         rc = proc.wait(timeout=60)
     finally:
