@@ -23,3 +23,23 @@ def test_rendezvous_converges_safely_with_loss_and_delay(tmp_path):
     assert score['min_pair_distance'] >= scenario.collision_distance
     assert score['converged'], score
     assert score['components_final'] == 1
+
+
+def test_robots_that_never_hear_each_other_stop_short_by_range(tmp_path):
+    """Every belief lost: each robot knows the others only by their detected ranges.
+    Sent to one target, they stop short of each other (the range cap) instead of
+    meeting on it."""
+    scenario = load_scenario(n_robots=4, steps=300, seed=2, task='target')
+    result = run_team(scenario, str(tmp_path / 'run'), mode='realtime', progress=False,
+                      timeout_s=300, agent_params={'belief_loss': 1.0})
+    capped = 0
+    for i in range(4):
+        log = (pathlib.Path(result.out_dir) / 'logs' / f'robot_{i}.log').read_text()
+        capped += int(re.search(r'(\d+) steps capped near robots never heard from',
+                                log).group(1))
+        assert 'detected but never heard from' in log, log[-500:]
+    assert capped > 100
+    score = score_bag(result.bag)
+    assert not score['partial']
+    assert score['collisions'] == 0
+    assert score['min_pair_distance'] >= scenario.collision_distance

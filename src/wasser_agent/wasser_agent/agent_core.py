@@ -21,7 +21,7 @@ import numpy as np
 
 from wasser_agent.inputs import RANGE_MISMATCH, chi2_quantile, check_range
 from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, LawGains
-from wasser_agent.barriers import lookahead_step_error, resolve_buffer
+from wasser_agent.barriers import lookahead_step_error, resolve_buffer, unseen_speed_cap
 from wasser_agent.safety import SafetyParams, SafetyResult
 from wasser_agent.team_belief import FixRejected
 from wasser_agent.team_kernel import Neighbors, TeamKernel
@@ -192,6 +192,8 @@ class Decision(NamedTuple):
     safety: SafetyResult
     n_saturated: int
     n_neighbors: int
+    #: Bound on |v| from robots detected but known only by a range (inf: none) [m/s].
+    speed_cap: float = math.inf
 
 
 class EstimatorState(NamedTuple):
@@ -380,15 +382,26 @@ class AgentCore:
                          bool(p.clamped[0]), p.fix[0], p.fix_cov[0], p.meeting[0])
 
     def decide(self, neighbors: Sequence[NeighborBelief],
-               keep_clear: Sequence[NeighborBelief] = ()) -> Decision:
+               keep_clear: Sequence[NeighborBelief] = (), unseen=()) -> Decision:
         """Compute this step's command from the neighbours' beliefs, then EKF-predict.
 
         ``neighbors`` must be the beliefs of the detected robots for this step,
         in ascending id order (the order fixes the floating-point sums).
         ``keep_clear`` are detected robots without a current belief (silent,
         stale): left out of the law, kept in the safety filter's collision rows.
+        ``unseen`` are the measured ranges [m] (None: not measured) of detected
+        robots without any belief: the forward speed is capped so that no motion
+        can close them below ``d_th`` (:meth:`unseen_cap`).
         """
-        return decide_together([self], [(neighbors, keep_clear)])[0]
+        return decide_together([self], [(neighbors, keep_clear, unseen)])[0]
+
+    def unseen_cap(self, ranges) -> float:
+        """Speed cap [m/s] near robots known only by their ranges (inf for none):
+        :func:`wasser_agent.barriers.unseen_speed_cap` keeping ``d_th`` plus
+        ``barrier_sigmas`` range-noise deviations, the others at up to ``v_max``."""
+        c = self.config
+        return unseen_speed_cap(ranges, c.d_th + c.barrier_sigmas * c.range_noise,
+                                c.cbf_gain, c.v_max)
 
 
 def _check_shared(cores):
@@ -430,13 +443,16 @@ def fuse_together(cores: Sequence[AgentCore], fixes) -> list:
 def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
     """:meth:`AgentCore.decide` of agents sharing one kernel, in one kernel call.
 
-    ``inputs[k]`` = (neighbors, keep_clear) of ``cores[k]``; the cores must be
-    distinct rows of one kernel.  Each decision is the one its core would make alone.
+    ``inputs[k]`` = (neighbors, keep_clear[, unseen ranges]) of ``cores[k]``; the cores
+    must be distinct rows of one kernel.  Each decision is the one its core would make
+    alone.
     """
     kernel = _check_shared(cores)
     order = sorted(range(len(cores)), key=lambda k: cores[k].row)
     rows = [cores[k].row for k in order]
-    parts = [neighbor_edges(*inputs[k]) for k in order]
+    parts = [neighbor_edges(inputs[k][0], inputs[k][1]) for k in order]
+    caps = [cores[k].unseen_cap(inputs[k][2]) if len(inputs[k]) > 2 else math.inf
+            for k in order]
     if len(parts) == 1:
         nb = parts[0]
     else:
@@ -444,11 +460,13 @@ def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
         nb = Neighbors(np.concatenate(owners),
                        *(np.concatenate([getattr(p, f) for p in parts])
                          for f in Neighbors._fields[1:-1]))
-    d = kernel.decide(nb, rows=None if kernel.n == len(rows) == 1 else rows)
+    capped = any(math.isfinite(cap) for cap in caps)
+    d = kernel.decide(nb, rows=None if kernel.n == len(rows) == 1 else rows,
+                      v_cap=caps if capped else None)
     out = [None] * len(cores)
     for b, k in enumerate(order):
         out[k] = Decision(float(d.v[b]), float(d.omega[b]), d.u_nom[b], d.safety.robot(b),
-                          int(d.n_saturated[b]), int(d.n_neighbors[b]))
+                          int(d.n_saturated[b]), int(d.n_neighbors[b]), caps[b])
     return out
 
 

@@ -291,6 +291,9 @@ class AgentNode(Node):
         self.gate_counts = dict.fromkeys(sorted(set(GATE_CAUSES.values())), 0)   # cause -> count
         self._silent_ids = set()  # lockstep: teammates not waited for (timed out)
         self._reject_logged = {}  # reason -> wall time of its last log line
+        self._unseen = {}         # robot id -> range [m] (or None): detected, never heard
+        self.unseen_steps = 0     # steps whose speed those capped
+        self._unseen_logged = -math.inf
         self._last_fix_wall = _wall()
         self._stopped_for_silence = False
         # Steady clock: with use_sim_time a dead simulator stops /clock, and a
@@ -671,10 +674,12 @@ class AgentNode(Node):
         kept in the safety filter at its last belief, inflated as it ages.
         A belief inconsistent with this robot's measured range to that neighbour
         (:meth:`AgentCore.screen_neighbor`) is not used by the law either: the
-        neighbour is kept clear of at its measured range.
+        neighbour is kept clear of at its measured range.  A detected robot with no
+        belief at all (never heard from) is known by its range only: returned third,
+        its range caps this robot's speed (:meth:`AgentCore.unseen_cap`).
         """
         if det is None:
-            return [], []
+            return [], [], ()
         c = self.config
         ids, dropped = clean_detections(det.ids, self.robot_id, c.n_robots)
         if dropped:
@@ -684,7 +689,7 @@ class AgentNode(Node):
         ranges = detection_ranges(det.ids, det.ranges, self.robot_id, c.n_robots)
         t_det = stamp_ns(det.header.stamp)
         own_lag = abs(stamp_ns(self._own_stamp) - t_det)
-        fresh, silent, found = [], [], []
+        fresh, silent, found, unseen = [], [], [], {}
         now = self.get_clock().now().nanoseconds
         own = self.core.belief() if ids else None    # what every range is checked against
         for j in ids:
@@ -706,6 +711,8 @@ class AgentNode(Node):
                     b.heading)
                 lag = abs(last[0] - t_det)
             else:
+                # Detected, never heard from: only its range is known (core.unseen_cap).
+                unseen[j] = ranges.get(j)
                 continue
             # Both robots may have moved at v_max between the stamps of the beliefs
             # and of the range.
@@ -721,7 +728,8 @@ class AgentNode(Node):
                 fresh.append(nb)
             else:
                 silent.append(nb)
-        return fresh, silent
+        self._unseen = unseen
+        return fresh, silent, tuple(unseen.values())
 
     def _decide(self, step, det):
         inputs = self._neighbors(step, det)
@@ -735,6 +743,8 @@ class AgentNode(Node):
         the command, clamped and zeroed by the fix watchdog, and the status."""
         v, omega = d.v, d.omega
         c = self.config
+        if math.isfinite(d.speed_cap):
+            self._note_unseen(d.speed_cap)
         if not (math.isfinite(v) and math.isfinite(omega)):
             self._reject('non-finite command computed')
             v, omega = 0.0, 0.0
@@ -781,13 +791,26 @@ class AgentNode(Node):
             self.pub_status = self._status_publisher()
         self.pub_status.publish(st)
 
+    def _note_unseen(self, cap: float):
+        """Count (and now and then log) a step capped by robots known only by range."""
+        self.unseen_steps += 1
+        now = _wall()
+        if now - self._unseen_logged >= REJECT_LOG_PERIOD_S:
+            self._unseen_logged = now
+            ranges = {j: (None if r is None else round(r, 3)) for j, r in self._unseen.items()}
+            self.get_logger().warning(
+                f'robots {sorted(ranges)} detected but never heard from (ranges {ranges} m): '
+                f'speed capped at {cap:.3f} m/s ({self.unseen_steps} steps so far)')
+
     def summary(self):
         """One line on what this agent dropped, rejected and reset; None when nothing."""
-        if not (self.dropped or self.rejected or self.core.estimator_resets):
+        if not (self.dropped or self.rejected or self.core.estimator_resets
+                or self.unseen_steps):
             return None
         return (f'agent {self.robot_id}: {self.dropped} beliefs dropped by fault injection, '
                 f'{self.rejected} inputs rejected {self.rejected_by}, '
-                f'{self.core.estimator_resets} estimator resets')
+                f'{self.core.estimator_resets} estimator resets, {self.unseen_steps} steps '
+                'capped near robots never heard from')
 
 
 def _wall() -> float:

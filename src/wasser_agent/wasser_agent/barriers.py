@@ -457,3 +457,45 @@ def relative_neighborhood_edges(p_i, owner, p_j, candidate) -> np.ndarray:
                                 start[o[rest]], d_i, qx, qy)
     keep[idx] = ~seen
     return keep
+
+
+def unseen_speed_cap(ranges, d_min: float, gain: float, v_other: float) -> float:
+    """Largest safe speed [m/s] near detected robots of which nothing but a range is known.
+
+    A detected robot whose agent has never published a belief (its process died before
+    its first one, its beliefs never reach this one) has no position to keep clear of,
+    only a measured range ``r`` between the robots' centres.  Without a bearing any
+    motion may close it, at up to this robot's speed ``v`` plus the other's ``v_other``:
+    ``dr/dt >= -(v + v_other)``.  The barrier ``h = r - d_min`` then decays no faster
+    than ``dh/dt >= -gain h`` (and in discrete time ``h_{k+1} >= (1 - gain dt) h_k``)
+    whenever
+
+        v <= max(0, gain (r - d_min) - v_other)
+
+    for every such robot.  The robot may still turn on the spot (the centre stays put).
+
+    Parameters
+    ----------
+    ranges : iterable of float or None
+        Measured centre-to-centre range of each such robot [m]; None where the sensor
+        gave no range, which caps the speed at 0 (the robot may be anywhere within the
+        sensing range).
+    d_min : float
+        Range the barrier keeps [m].
+    gain : float
+        Class-K gain of the barrier [1/s].
+    v_other : float
+        Largest speed of the other robot [m/s].
+
+    Returns
+    -------
+    float
+        The cap (``inf`` when ``ranges`` is empty; 0 when a range is None, not finite
+        or within ``d_min + v_other / gain``).
+    """
+    cap = math.inf
+    for r in ranges:
+        if r is None or not math.isfinite(r):
+            return 0.0
+        cap = min(cap, max(0.0, gain * (float(r) - d_min) - v_other))
+    return cap

@@ -165,7 +165,7 @@ class TeamKernel:
     # -- decision --------------------------------------------------------------------
 
     def decide(self, nb: Neighbors, own: Optional[Published] = None,
-               rows=None) -> TeamDecision:
+               rows=None, v_cap=None) -> TeamDecision:
         """Commands of the robots from their neighbours' beliefs, then the EKF predict.
 
         ``nb`` lists, for every robot of the batch, the beliefs of the robots it
@@ -174,6 +174,9 @@ class TeamKernel:
         (ascending indices in the batch) only those robots decide and predict: the
         decision's arrays and ``nb.owner`` index into ``rows``, and each robot's
         numbers are those it gets stepped with the whole batch or alone.
+        ``v_cap`` (one per deciding robot, ``inf`` for none) bounds each robot's forward
+        speed |v| [m/s] before the predict: :func:`wasser_agent.barriers.unseen_speed_cap`
+        near robots known only by a range.
         """
         c = self.config
         sel = None if rows is None else np.asarray(rows, np.intp).reshape(-1)
@@ -250,6 +253,9 @@ class TeamKernel:
                                     k_omega=c.k_omega, v_max=c.v_max, omega_max=c.omega_max,
                                     clip=c.safety and c.clip_speed,
                                     filt=self.filter if c.safety else None)
+        if v_cap is not None:
+            cap = np.asarray(v_cap, float).reshape(n)
+            v = np.clip(v, -cap, cap)
         self.belief.predict(v, omega, c.dt, sel)
         return TeamDecision(v, omega, u_law, res, np.asarray(result.n_saturated, int),
                             segment_count(lo, n))
