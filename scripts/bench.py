@@ -907,7 +907,11 @@ def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float):
 
     sizes = (1, 4) if quick else (1, 2, 4, 8)
     duration = 4.0 if quick else 12.0
-    for n in sizes:
+    # One agent per process at every size; at the largest, also the whole team in one
+    # team_node process (its agents read each other's beliefs in process).
+    plan = [(n, False) for n in sizes] + [(sizes[-1], True)]
+    for n, packed in plan:
+        label = ', all in one process' if packed else ''
         tmp = tempfile.mkdtemp(prefix='wasser-latency-')
         reservation = DomainReservation()
         try:
@@ -920,13 +924,19 @@ def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float):
             group = ProcessGroup(env=ros_env(reservation.domain_id),
                                  log_dir=os.path.join(tmp, 'logs'), grace_s=3.0)
             with group:
-                for i in range(n):
+                if packed:
+                    group.python(f'robots_0-{n - 1}', 'wasser_agent.team_node',
+                                 '--params-file', params_file,
+                                 '-p', f'robot_ids:={list(range(n))}',
+                                 '-p', 'lockstep:=false', '-p', 'use_sim_time:=false')
+                for i in range(0 if packed else n):
                     group.python(f'robot_{i}', 'wasser_agent.agent_node',
                                  '-r', f'__ns:=/robot_{i}', '--params-file', params_file,
                                  '-p', f'robot_id:={i}', '-p', 'lockstep:=false',
                                  '-p', 'use_sim_time:=false')
                 harness = group.start('harness', [
                     sys.executable, __file__, '--latency-harness', str(n),
+                    *(['--packed'] if packed else []),
                     '--duration', str(duration), '--result', result], expected_exit=True)
                 deadline = time.monotonic() + 60.0 + duration
                 while not os.path.exists(result) and time.monotonic() < deadline:
@@ -937,7 +947,7 @@ def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float):
                 ok = os.path.exists(result)
                 tail = '' if ok else group.log_tail(harness)
             if not ok:
-                table.row(f'real time N = {n}: harness failed', math.nan, '', '')
+                table.row(f'real time N = {n}{label}: harness failed', math.nan, '', '')
                 print(tail, file=sys.stderr)
                 continue
             with open(result) as handle:
@@ -948,20 +958,20 @@ def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float):
         cmd = np.array(data['cmd_ms'])
         st = np.array(data['status_ms'])
         if cmd.size == 0:
-            table.row(f'real time N = {n}: no command arrived', math.nan, '', '')
+            table.row(f'real time N = {n}{label}: no command arrived', math.nan, '', '')
             continue
         med, p99 = float(np.median(cmd)), float(np.percentile(cmd, 99))
-        table.row(f'real time N = {n}: fix -> cmd_vel, median ({cmd.size} fixes)', med, 'ms',
-                  f'{med * 1e3 / agent_step_us:.1f}x agent step')
-        table.row(f'real time N = {n}: fix -> cmd_vel, p99', p99, 'ms',
+        table.row(f'real time N = {n}{label}: fix -> cmd_vel, median ({cmd.size} fixes)', med,
+                  'ms', f'{med * 1e3 / agent_step_us:.1f}x agent step')
+        table.row(f'real time N = {n}{label}: fix -> cmd_vel, p99', p99, 'ms',
                   f'{p99 * 1e3 / agent_step_us:.1f}x agent step')
         if st.size:
-            table.row(f'real time N = {n}: fix -> safety_status, median', float(
+            table.row(f'real time N = {n}{label}: fix -> safety_status, median', float(
                 np.median(st)), 'ms', f'{data["sent"] - data["statuses"]} of {data["sent"]} '
                 f'unanswered')
 
 
-def latency_harness(n: int, duration: float, result: str):
+def latency_harness(n: int, duration: float, result: str, packed: bool = False):
     """Publish fixes and detections to ``n`` real-time agents; time their commands.
 
     Robots sit still on a row 0.3 m apart, each detecting every other one.  At
@@ -1029,7 +1039,7 @@ def latency_harness(n: int, duration: float, result: str):
             if pub_fix[i].get_subscription_count() < 1 or \
                     pub_det[i].get_subscription_count() < 1 or \
                     node.count_publishers(f'/robot_{i}/cmd_vel') < 1 or \
-                    node.count_subscribers(f'/robot_{i}/belief') < n - 1:
+                    node.count_subscribers(f'/robot_{i}/belief') < (0 if packed else n - 1):
                 return False
         return True
 
@@ -1124,11 +1134,12 @@ def main():
                         help='write the log-log plot of the reference runner against N here '
                              '(docs/figures/reference_scaling.png)')
     parser.add_argument('--latency-harness', type=int, help=argparse.SUPPRESS)
+    parser.add_argument('--packed', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--duration', type=float, default=5.0, help=argparse.SUPPRESS)
     parser.add_argument('--result', help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.latency_harness:
-        latency_harness(args.latency_harness, args.duration, args.result)
+        latency_harness(args.latency_harness, args.duration, args.result, args.packed)
         return
     only = set(args.only.split(','))
     t_start = time.monotonic()
