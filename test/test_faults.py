@@ -2,6 +2,7 @@
 import json
 import os
 import pathlib
+import re
 import signal
 import sys
 import threading
@@ -175,3 +176,54 @@ def test_an_agent_shows_itself_only_once_both_sides_of_its_topics_are_matched(tm
     seen = json.loads(out[-1])
     assert seen['before'] == 0 and seen['inputs_only'] == 0, seen
     assert seen['after'] == 1, seen
+
+
+def test_lean_agents_serve_no_parameter_services(tmp_path):
+    """start_agents(lean=True) (a hundred agent processes on one host): no parameter or
+    type-description services, which cost 14 discovery endpoints per agent."""
+    params = tmp_path / 'agents.yaml'
+    params.write_text(agent_parameters_yaml({'n_robots': 2}))
+    with ros_processes(tmp_path) as procs:
+        procs.python('robot_0', 'wasser_agent.agent_node', '-r', '__ns:=/robot_0',
+                     '--params-file', str(params), '-p', 'robot_id:=0')
+        procs.python('robot_1', 'wasser_agent.agent_node', '-r', '__ns:=/robot_1',
+                     '--params-file', str(params), '-p', 'robot_id:=1',
+                     '-p', 'parameter_services:=false',
+                     '-p', 'start_type_description_service:=false')
+        probe = procs.start('probe', [sys.executable, str(NODES / 'services_probe.py')],
+                            expected_exit=True)
+        assert probe.popen.wait(timeout=120) == 0, procs.log_tail(probe)
+        out = [line for line in open(probe.log_path).read().splitlines()
+               if line.startswith('{')]
+    services = json.loads(out[-1])
+    assert '/robot_0/agent/get_parameters' in services['0'], services
+    assert '/robot_0/agent/get_type_description' in services['0'], services
+    assert services['1'] == [], services
+
+
+def test_a_lockstep_agent_whose_inputs_stay_silent_resubscribes(tmp_path):
+    """Matched inputs, the clock running, no fix: the agent re-creates its input
+    subscriptions (a reader Fast DDS matched but never feeds, seen at N = 100); not
+    while the clock stands still (a team still starting up); and it then steps once."""
+    params = tmp_path / 'agents.yaml'
+    params.write_text(agent_parameters_yaml({'n_robots': 1}))
+    with ros_processes(tmp_path) as procs:
+        agent = procs.python('robot_0', 'wasser_agent.agent_node', '-r', '__ns:=/robot_0',
+                             '--params-file', str(params), '-p', 'robot_id:=0',
+                             '-p', 'use_sim_time:=true')
+        probe = procs.start('probe', [sys.executable, str(NODES / 'deaf_probe.py')],
+                            expected_exit=True)
+        assert probe.popen.wait(timeout=120) == 0, procs.log_tail(probe)
+        out = [line for line in open(probe.log_path).read().splitlines()
+               if line.startswith('{')]
+        # A live agent says what it has heard on SIGUSR1.
+        os.kill(agent.pid, signal.SIGUSR1)
+        deadline = time.monotonic() + 30.0
+        while 'state: ' not in open(agent.log_path).read() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        log = open(agent.log_path).read()
+    seen = json.loads(out[-1])
+    assert seen['idle'] == 1 and seen['after_clock'] == 2, seen
+    assert re.search(r'state: 1 fixes received, .*, 1 resubscriptions', log), log[-1500:]
+    assert seen['beliefs'] == 1 and seen['statuses'] == 1, (seen, log[-1500:])
+    assert 'no fix arrived: re-created the subscriptions of' in log, log[-1500:]

@@ -24,6 +24,7 @@ beliefs it has. The decision itself is :class:`wasser_agent.agent_core.AgentCore
 import collections
 import math
 import random
+import signal
 import time
 from dataclasses import fields
 
@@ -35,6 +36,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.parameter_service import ParameterService
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 
 from wasser_agent.belief_relay_node import team_beliefs_qos, unpack_team_beliefs
@@ -185,7 +187,14 @@ class AgentNode(Node):
         # (team_node.LocalBeliefs) instead of through DDS; make_core(robot_id, config):
         # this agent's AgentCore, a row of a kernel the process shares.
         overrides = [Parameter('robot_id', value=int(robot_id))] if robot_id is not None else []
-        super().__init__('agent', namespace=namespace, parameter_overrides=overrides)
+        super().__init__('agent', namespace=namespace, parameter_overrides=overrides,
+                         start_parameter_services=False)
+        if self.declare_parameter('parameter_services', True, ParameterDescriptor(
+                description='serve the parameter services (~/get_parameters, '
+                            '~/list_parameters, ...: ros2 param); false saves 12 discovery '
+                            'endpoints per agent where a host runs a hundred of them',
+                read_only=True)).value:
+            self._parameter_service = ParameterService(self)
         self.robot_id = self.declare_parameter('robot_id', 0, ParameterDescriptor(
             description='this robot id (its circle slot and its teammates see it as such)',
             read_only=True)).value
@@ -209,6 +218,13 @@ class AgentNode(Node):
                         'before step 0) only once every input subscription has matched a '
                         'publisher and the belief publisher every teammate elsewhere: DDS '
                         'matches each side on its own', read_only=True)).value
+        self.resubscribe_after_steps = self.declare_parameter(
+            'resubscribe_after_steps', 10, ParameterDescriptor(
+                description='lockstep: re-create the input subscriptions when the '
+                            'simulation clock has run this many steps with every input '
+                            'matched and no fix received (0: never)',
+                integer_range=[IntegerRange(from_value=0, to_value=1_000_000, step=1)],
+                read_only=True)).value
         team_topic = self.declare_parameter('team_beliefs_topic', '', ParameterDescriptor(
             description='take the teammates\' beliefs from this wasser_msgs/TeamBeliefs '
                         'topic (the belief relay, lockstep) instead of their own topics; '
@@ -236,7 +252,6 @@ class AgentNode(Node):
         #: agents in one kernel call (submit, then settle after each callback).
         self.batch = None
 
-        qos = _state_qos()
         self.pub_belief = self.create_publisher(Belief, 'belief', _record_qos())
         # Deeper than the readers' 50: a recorder lagging behind a fast lockstep run
         # must not lose commands the writer's keep-last history dropped.
@@ -245,22 +260,17 @@ class AgentNode(Node):
         # before step 0, appears only once this agent hears its inputs (_announce).
         self.pub_status = None if announce else self._status_publisher()
         entry = self._entry
-        inputs = [
-            self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix), qos),
-            self.create_subscription(Detections, 'detections', entry(self._on_detections), qos)]
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
-        if team_topic:
-            inputs.append(self.create_subscription(
-                TeamBeliefs, team_topic, entry(self._on_team_beliefs), team_beliefs_qos()))
-        else:
-            for j in range(self.config.n_robots):
-                if j != self.robot_id and j not in self.local_ids:
-                    inputs.append(self.create_subscription(
-                        Belief, self.belief_topic.format(id=j),
-                        entry(lambda m, j=j: self._receive_belief(j, m)), qos))
+        self._team_topic = team_topic
+        self._input_gen = 0           # generation of the input subscriptions in use
+        self._retired_inputs = []     # older generations, kept alive (_resubscribe)
+        self._inputs = self._subscribe_inputs()
+        self._fixes_seen = 0
+        self._matched_at = None       # ROS time [ns] since which every input is matched
+        self.resubscriptions = 0
         # Readers each side of a match must see: this agent's inputs (the simulator's or
         # the relay's and its teammates' writers), and its belief's readers elsewhere.
-        self._unmatched = inputs
+        self._unmatched = list(self._inputs)
         self._belief_readers = 1 if team_topic else \
             self.config.n_robots - 1 - len(self.local_ids)
         self._started = _wall()
@@ -310,6 +320,84 @@ class AgentNode(Node):
                if self.local_ids else '')
             + (f"; teammates' beliefs from {team_topic}" if team_topic else ''))
 
+    def _subscribe_inputs(self) -> list:
+        """Create this generation's input subscriptions: fix, detections and the
+        teammates' beliefs (the relay's topic, or one per teammate elsewhere)."""
+        gen, entry, qos = self._input_gen, self._entry, _state_qos()
+
+        def current(callback):
+            # A retired generation's messages are dropped, so nothing arrives twice.
+            def run(*args):
+                if gen == self._input_gen:
+                    callback(*args)
+            return entry(run)
+        inputs = [
+            self.create_subscription(PoseWithCovarianceStamped, 'fix', current(self._on_fix),
+                                     qos),
+            self.create_subscription(Detections, 'detections', current(self._on_detections),
+                                     qos)]
+        if self._team_topic:
+            inputs.append(self.create_subscription(
+                TeamBeliefs, self._team_topic, current(self._on_team_beliefs),
+                team_beliefs_qos()))
+        else:
+            for j in range(self.config.n_robots):
+                if j != self.robot_id and j not in self.local_ids:
+                    inputs.append(self.create_subscription(
+                        Belief, self.belief_topic.format(id=j),
+                        current(lambda m, j=j: self._receive_belief(j, m)), qos))
+        return inputs
+
+    def _check_deaf(self):
+        """Lockstep, before the first fix: re-create the input subscriptions once the
+        simulation clock has run ``resubscribe_after_steps`` steps while every one of
+        them was matched and no fix arrived.
+
+        At ~100 participants on one host Fast DDS now and then leaves a reader matched
+        on both sides that never receives a sample (docs/performance.md); a new reader
+        is matched afresh.  The clock only runs once the simulator has begun stepping,
+        so a team still starting up re-creates nothing.
+        """
+        now = self.get_clock().now().nanoseconds
+        if now <= 0 or any(sub.get_publisher_count() < 1 for sub in self._inputs[:2]):
+            self._matched_at = None
+            return
+        if self._matched_at is None:
+            self._matched_at = now
+            return
+        waited = (now - self._matched_at) * 1e-9
+        if waited < self.resubscribe_after_steps * self.config.dt:
+            return
+        self._resubscribe(waited)
+
+    def _resubscribe(self, waited: float):
+        self.resubscriptions += 1
+        # The old subscriptions are retired, not destroyed (destroying one under the
+        # EventsExecutor crashed the recorder once).
+        self._retired_inputs.extend(self._inputs)
+        self._input_gen += 1
+        self._inputs = self._subscribe_inputs()
+        if self._announce_timer is not None and self.pub_status is None:
+            self._unmatched = list(self._inputs)
+        self._matched_at = None
+        self.get_logger().warning(
+            f'inputs matched for {waited:.2f} s of simulation time but no fix arrived: '
+            f're-created the subscriptions of {[sub.topic_name for sub in self._inputs]} '
+            f'({self.resubscriptions} times so far)')
+
+    def state_line(self) -> str:
+        """One line on what this agent has heard and sent, for a live diagnosis
+        (``kill -USR1`` on its process logs it)."""
+        pending = None if self._pending is None else (self._pending[0],
+                                                      sorted(self._pending[2]))
+        matched = {sub.topic_name: sub.get_publisher_count() for sub in self._inputs[:3]}
+        status = None if self.pub_status is None else self.pub_status.get_subscription_count()
+        return (f'state: {self._fixes_seen} fixes received, step {self._step_rt} '
+                f'(real time) / pending {pending}, clock {self.get_clock().now().nanoseconds} '
+                f'ns, input publishers {matched}, belief readers '
+                f'{self.pub_belief.get_subscription_count()}, status readers {status}, '
+                f'{self.rejected} inputs rejected, {self.resubscriptions} resubscriptions')
+
     def _status_publisher(self):
         return self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
 
@@ -344,6 +432,7 @@ class AgentNode(Node):
     # -- inputs -----------------------------------------------------------------
 
     def _on_fix(self, msg: PoseWithCovarianceStamped):
+        self._fixes_seen += 1
         p = msg.pose.pose
         reason = check_fix(msg.header.frame_id, self.frame_id, p.position.x, p.position.y,
                            msg.pose.covariance, planar_yaw(p.orientation))
@@ -586,6 +675,8 @@ class AgentNode(Node):
         self._try_start_step()
 
     def _check_timeout(self):
+        if self.lockstep and not self._fixes_seen and self.resubscribe_after_steps > 0:
+            self._check_deaf()
         if not self._stopped_for_silence and \
                 _wall() - self._last_fix_wall > self.fix_timeout:
             # No localization: the robot must not keep its last command.
@@ -813,6 +904,15 @@ class AgentNode(Node):
                 'capped near robots never heard from')
 
 
+def log_state_on_sigusr1(nodes) -> None:
+    """``kill -USR1 PID`` makes each agent of the process log its :meth:`state_line`
+    (run between the executor's slices, within half a second)."""
+    def handler(_sig, _frame):
+        for node in nodes:
+            node.get_logger().info(node.state_line())
+    signal.signal(signal.SIGUSR1, handler)
+
+
 def _wall() -> float:
     # Wall time only measures how long a lockstep step waits; it never stamps data.
     return time.monotonic()
@@ -824,6 +924,7 @@ def main(args=None):
     node = None
     try:
         node = AgentNode()
+        log_state_on_sigusr1([node])
         spin_until(make_executor(node))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

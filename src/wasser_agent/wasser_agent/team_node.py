@@ -29,7 +29,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 
 from wasser_agent.agent_core import AgentCore, decide_together, fuse_together
-from wasser_agent.agent_node import AgentNode
+from wasser_agent.agent_node import AgentNode, log_state_on_sigusr1
 from wasser_agent.inputs import QUATERNION, check_stamp
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
@@ -263,6 +263,7 @@ def main(args=None):
             for node in nodes:
                 node.share_belief = board.publish
                 node.local_board = board
+        log_state_on_sigusr1(nodes)
         executor = make_executor(nodes[0])
         for node in nodes[1:]:
             executor.add_node(node)

@@ -310,7 +310,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
                                    expected_exit=True)
             start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
-                         agents_per_process, env=agent_env, announce=True)
+                         agents_per_process, env=agent_env, announce=True, lean=sim_first)
             if not sim_first:
                 sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
                                    expected_exit=True)
@@ -405,17 +405,23 @@ def prepare_run_dir(scenario: Scenario, out_dir: str, record: bool,
 
 def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep: bool,
                  agents_per_process: int = 1, env: Optional[Dict[str, str]] = None,
-                 announce: bool = False) -> dict:
+                 announce: bool = False, lean: bool = False) -> dict:
     """Start the agents of robots 0..n-1 (``agents_per_process`` per process); by name.
 
     ``env`` replaces the group's environment for the agents (a plain discovery client).
     ``announce``: each agent shows itself to the simulator's start check (its status
     publisher) only once its inputs and teammates are matched on its own side too.
+    ``lean``: without the parameter and type-description services (14 of an agent's
+    ~23 discovery endpoints, which a run never calls), for many agent processes on one
+    host, where every endpoint is announced to every other participant.
     """
     common = ['--params-file', agents_file, '-p', f'lockstep:={str(lockstep).lower()}',
               '-p', 'use_sim_time:=true']
     if announce:
         common += ['-p', 'announce_when_matched:=true']
+    if lean:
+        common += ['-p', 'parameter_services:=false',
+                   '-p', 'start_type_description_service:=false']
     k = max(1, int(agents_per_process))
     started = {}
     for first in range(0, n_robots, k):
