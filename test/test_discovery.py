@@ -75,6 +75,13 @@ def test_agents_are_plain_clients_and_graph_readers_super_clients(tmp_path):
     assert root.find('.//f:discoveryProtocol', ns).text == 'SERVER'
     assert root.find('.//f:prefix', ns).text == SERVER_PREFIX
     assert root.find('.//f:metatrafficUnicastLocatorList//f:port', ns).text == '7002'
+    used = [t.text for t in ET.parse(clients).getroot().findall(
+        './/f:userTransports/f:transport_id', ns)]
+    assert used == ['wasser_shm', 'wasser_udp']
+    # Many processes: UDP on the loopback only, for the server and the clients.
+    for path in write_discovery_profiles(str(tmp_path / 'udp'), 7002, shared_memory=False):
+        assert [t.text for t in ET.parse(path).getroot().findall(
+            './/f:userTransports/f:transport_id', ns)] == ['wasser_udp']
     argv, env = discovery_server_argv(server)
     assert os.path.exists(argv[0]) and argv[1:] == ['-x', server]
     assert 'ROS_DISCOVERY_SERVER' not in env and 'FASTRTPS_DEFAULT_PROFILES_FILE' not in env

@@ -129,9 +129,7 @@ _TRANSPORTS_XML = """    <transport_descriptors>
 _PARTICIPANT_XML = """    <participant profile_name="{name}" is_default_profile="true">
       <rtps>
 {extra}        <userTransports>
-          <transport_id>wasser_shm</transport_id>
-          <transport_id>wasser_udp</transport_id>
-        </userTransports>
+{transports}        </userTransports>
         <useBuiltinTransports>false</useBuiltinTransports>
         <builtin>
 {builtin}          <mutation_tries>{tries}</mutation_tries>
@@ -147,24 +145,31 @@ MUTATION_TRIES = 1000
 SERVER_PREFIX = '44.53.00.5f.45.50.52.4f.53.49.4d.41'
 
 
-def write_discovery_profiles(folder: str, port: int) -> Tuple[str, str]:
+def write_discovery_profiles(folder: str, port: int,
+                             shared_memory: bool = True) -> Tuple[str, str]:
     """Write the Fast DDS XML profiles of a loopback discovery server and its clients.
 
     The clients' profile (``FASTRTPS_DEFAULT_PROFILES_FILE``) only sets the transports;
     ROS_DISCOVERY_SERVER makes them clients. The server's profile makes it server 0 on
     ``127.0.0.1:port`` with the same transports (``fast-discovery-server -x``: the
-    file's settings are the server's). Returns ``(clients_xml, server_xml)``.
+    file's settings are the server's). ``shared_memory`` false leaves UDP on the
+    loopback only: with ~100 participants on one host, shared memory now and then left
+    one participant mute (what it sent never arrived: 4 runs of 5), UDP did not (docs/
+    performance.md, "Discovery at scale"). Returns ``(clients_xml, server_xml)``.
     """
     os.makedirs(folder, exist_ok=True)
     head = ('<?xml version="1.0" encoding="UTF-8" ?>\n'
             '<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">\n'
             '  <profiles>\n')
     tail = '  </profiles>\n</dds>\n'
+    transports = ''.join(f'          <transport_id>{t}</transport_id>\n' for t in (
+        ('wasser_shm', 'wasser_udp') if shared_memory else ('wasser_udp',)))
     clients = head + _TRANSPORTS_XML + _PARTICIPANT_XML.format(
-        name='wasser_client', extra='', builtin='', tries=MUTATION_TRIES) + tail
+        name='wasser_client', extra='', builtin='', tries=MUTATION_TRIES,
+        transports=transports) + tail
     server = head + _TRANSPORTS_XML + _PARTICIPANT_XML.format(
         name='wasser_server', extra=f'        <prefix>{SERVER_PREFIX}</prefix>\n',
-        tries=MUTATION_TRIES,
+        tries=MUTATION_TRIES, transports=transports,
         builtin=('          <discovery_config>\n'
                  '            <discoveryProtocol>SERVER</discoveryProtocol>\n'
                  '          </discovery_config>\n'

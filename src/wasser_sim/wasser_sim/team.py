@@ -233,8 +233,10 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
         server = (f'127.0.0.1:{discovery_port(reservation.domain_id)}' if local
                   else discovery)
         if local:
+            # Many agent processes: UDP only (shared memory left some mute at N = 100).
             clients_xml, server_xml = write_discovery_profiles(
-                out_dir, discovery_port(reservation.domain_id))
+                out_dir, discovery_port(reservation.domain_id),
+                shared_memory=n_agent_procs <= MAX_AGENT_PROCESSES)
         # An outside server may be on another host: discovery leaves the loopback then
         # (the local server's profile keeps every socket on 127.0.0.1).
         base = ros_env(reservation.domain_id, local)
