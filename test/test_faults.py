@@ -201,29 +201,39 @@ def test_lean_agents_serve_no_parameter_services(tmp_path):
     assert services['1'] == [], services
 
 
-def test_a_lockstep_agent_whose_inputs_stay_silent_resubscribes(tmp_path):
-    """Matched inputs, the clock running, no fix: the agent re-creates its input
-    subscriptions (a reader Fast DDS matched but never feeds, seen at N = 100); not
-    while the clock stands still (a team still starting up); and it then steps once."""
+def test_a_live_agent_logs_what_it_has_heard_on_sigusr1(tmp_path):
+    """kill -USR1 on an agent process: one state line (fixes received, the matches of
+    its inputs and outputs), for a live diagnosis of a run that stalls."""
     params = tmp_path / 'agents.yaml'
     params.write_text(agent_parameters_yaml({'n_robots': 1}))
     with ros_processes(tmp_path) as procs:
         agent = procs.python('robot_0', 'wasser_agent.agent_node', '-r', '__ns:=/robot_0',
-                             '--params-file', str(params), '-p', 'robot_id:=0',
-                             '-p', 'use_sim_time:=true')
-        probe = procs.start('probe', [sys.executable, str(NODES / 'deaf_probe.py')],
-                            expected_exit=True)
-        assert probe.popen.wait(timeout=120) == 0, procs.log_tail(probe)
-        out = [line for line in open(probe.log_path).read().splitlines()
-               if line.startswith('{')]
-        # A live agent says what it has heard on SIGUSR1.
+                             '--params-file', str(params), '-p', 'robot_id:=0')
+        done = tmp_path / 'done'
+        probe = procs.start('probe', [sys.executable, str(NODES / 'one_step_probe.py'),
+                                      str(done)], expected_exit=True)
+        deadline = time.monotonic() + 120.0
+        while not _json_lines(probe.log_path) and probe.popen.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.1)
+        out = _json_lines(probe.log_path)
+        assert out, procs.log_tail(probe)
+        # The probe's endpoints are still there: asked now, the agent sees them matched.
         os.kill(agent.pid, signal.SIGUSR1)
-        deadline = time.monotonic() + 30.0
         while 'state: ' not in open(agent.log_path).read() and time.monotonic() < deadline:
             time.sleep(0.1)
         log = open(agent.log_path).read()
-    seen = json.loads(out[-1])
-    assert seen['idle'] == 1 and seen['after_clock'] == 2, seen
-    assert re.search(r'state: 1 fixes received, .*, 1 resubscriptions', log), log[-1500:]
-    assert seen['beliefs'] == 1 and seen['statuses'] == 1, (seen, log[-1500:])
-    assert 'no fix arrived: re-created the subscriptions of' in log, log[-1500:]
+        done.touch()
+        assert probe.popen.wait(timeout=60) == 0, procs.log_tail(probe)
+    assert out[-1] == {'beliefs': 1, 'statuses': 1}, log[-1500:]
+    assert re.search(r"state: 1 fixes received, .* input publishers \{'/robot_0/fix': 1, "
+                     r"'/robot_0/detections': 1\}, belief readers 1, status readers 1",
+                     log), log[-1500:]
+
+
+def _json_lines(path):
+    try:
+        text = open(path).read()
+    except OSError:
+        return []
+    return [json.loads(line) for line in text.splitlines() if line.startswith('{')]

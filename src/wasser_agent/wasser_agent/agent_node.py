@@ -218,13 +218,6 @@ class AgentNode(Node):
                         'before step 0) only once every input subscription has matched a '
                         'publisher and the belief publisher every teammate elsewhere: DDS '
                         'matches each side on its own', read_only=True)).value
-        self.resubscribe_after_steps = self.declare_parameter(
-            'resubscribe_after_steps', 10, ParameterDescriptor(
-                description='lockstep: re-create the input subscriptions when the '
-                            'simulation clock has run this many steps with every input '
-                            'matched and no fix received (0: never)',
-                integer_range=[IntegerRange(from_value=0, to_value=1_000_000, step=1)],
-                read_only=True)).value
         team_topic = self.declare_parameter('team_beliefs_topic', '', ParameterDescriptor(
             description='take the teammates\' beliefs from this wasser_msgs/TeamBeliefs '
                         'topic (the belief relay, lockstep) instead of their own topics; '
@@ -262,12 +255,8 @@ class AgentNode(Node):
         entry = self._entry
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
         self._team_topic = team_topic
-        self._input_gen = 0           # generation of the input subscriptions in use
-        self._retired_inputs = []     # older generations, kept alive (_resubscribe)
         self._inputs = self._subscribe_inputs()
         self._fixes_seen = 0
-        self._matched_at = None       # ROS time [ns] since which every input is matched
-        self.resubscriptions = 0
         # Readers each side of a match must see: this agent's inputs (the simulator's or
         # the relay's and its teammates' writers), and its belief's readers elsewhere.
         self._unmatched = list(self._inputs)
@@ -321,69 +310,25 @@ class AgentNode(Node):
             + (f"; teammates' beliefs from {team_topic}" if team_topic else ''))
 
     def _subscribe_inputs(self) -> list:
-        """Create this generation's input subscriptions: fix, detections and the
-        teammates' beliefs (the relay's topic, or one per teammate elsewhere)."""
-        gen, entry, qos = self._input_gen, self._entry, _state_qos()
-
-        def current(callback):
-            # A retired generation's messages are dropped, so nothing arrives twice.
-            def run(*args):
-                if gen == self._input_gen:
-                    callback(*args)
-            return entry(run)
+        """Create the input subscriptions: fix, detections and the teammates' beliefs
+        (the relay's topic, or one per teammate elsewhere)."""
+        entry, qos = self._entry, _state_qos()
         inputs = [
-            self.create_subscription(PoseWithCovarianceStamped, 'fix', current(self._on_fix),
+            self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix),
                                      qos),
-            self.create_subscription(Detections, 'detections', current(self._on_detections),
+            self.create_subscription(Detections, 'detections', entry(self._on_detections),
                                      qos)]
         if self._team_topic:
             inputs.append(self.create_subscription(
-                TeamBeliefs, self._team_topic, current(self._on_team_beliefs),
+                TeamBeliefs, self._team_topic, entry(self._on_team_beliefs),
                 team_beliefs_qos()))
         else:
             for j in range(self.config.n_robots):
                 if j != self.robot_id and j not in self.local_ids:
                     inputs.append(self.create_subscription(
                         Belief, self.belief_topic.format(id=j),
-                        current(lambda m, j=j: self._receive_belief(j, m)), qos))
+                        entry(lambda m, j=j: self._receive_belief(j, m)), qos))
         return inputs
-
-    def _check_deaf(self):
-        """Lockstep, before the first fix: re-create the input subscriptions once the
-        simulation clock has run ``resubscribe_after_steps`` steps while every one of
-        them was matched and no fix arrived.
-
-        At ~100 participants on one host Fast DDS now and then leaves a reader matched
-        on both sides that never receives a sample (docs/performance.md); a new reader
-        is matched afresh.  The clock only runs once the simulator has begun stepping,
-        so a team still starting up re-creates nothing.
-        """
-        now = self.get_clock().now().nanoseconds
-        if now <= 0 or any(sub.get_publisher_count() < 1 for sub in self._inputs[:2]):
-            self._matched_at = None
-            return
-        if self._matched_at is None:
-            self._matched_at = now
-            return
-        waited = (now - self._matched_at) * 1e-9
-        if waited < self.resubscribe_after_steps * self.config.dt:
-            return
-        self._resubscribe(waited)
-
-    def _resubscribe(self, waited: float):
-        self.resubscriptions += 1
-        # The old subscriptions are retired, not destroyed (destroying one under the
-        # EventsExecutor crashed the recorder once).
-        self._retired_inputs.extend(self._inputs)
-        self._input_gen += 1
-        self._inputs = self._subscribe_inputs()
-        if self._announce_timer is not None and self.pub_status is None:
-            self._unmatched = list(self._inputs)
-        self._matched_at = None
-        self.get_logger().warning(
-            f'inputs matched for {waited:.2f} s of simulation time but no fix arrived: '
-            f're-created the subscriptions of {[sub.topic_name for sub in self._inputs]} '
-            f'({self.resubscriptions} times so far)')
 
     def state_line(self) -> str:
         """One line on what this agent has heard and sent, for a live diagnosis
@@ -396,7 +341,7 @@ class AgentNode(Node):
                 f'(real time) / pending {pending}, clock {self.get_clock().now().nanoseconds} '
                 f'ns, input publishers {matched}, belief readers '
                 f'{self.pub_belief.get_subscription_count()}, status readers {status}, '
-                f'{self.rejected} inputs rejected, {self.resubscriptions} resubscriptions')
+                f'{self.rejected} inputs rejected')
 
     def _status_publisher(self):
         return self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
@@ -675,8 +620,6 @@ class AgentNode(Node):
         self._try_start_step()
 
     def _check_timeout(self):
-        if self.lockstep and not self._fixes_seen and self.resubscribe_after_steps > 0:
-            self._check_deaf()
         if not self._stopped_for_silence and \
                 _wall() - self._last_fix_wall > self.fix_timeout:
             # No localization: the robot must not keep its last command.
