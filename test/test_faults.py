@@ -168,12 +168,7 @@ def test_an_agent_shows_itself_only_once_both_sides_of_its_topics_are_matched(tm
         procs.python('robot_0', 'wasser_agent.agent_node', '-r', '__ns:=/robot_0',
                      '--params-file', str(params), '-p', 'robot_id:=0',
                      '-p', 'announce_when_matched:=true')
-        probe = procs.start('probe', [sys.executable, str(NODES / 'announce_probe.py')],
-                            expected_exit=True)
-        assert probe.popen.wait(timeout=120) == 0, procs.log_tail(probe)
-        out = [line for line in open(probe.log_path).read().splitlines()
-               if line.startswith('{')]
-    seen = json.loads(out[-1])
+        seen = _probe_result(procs, 'announce_probe.py')
     assert seen['before'] == 0 and seen['inputs_only'] == 0, seen
     assert seen['after'] == 1, seen
 
@@ -190,12 +185,7 @@ def test_lean_agents_serve_no_parameter_services(tmp_path):
                      '--params-file', str(params), '-p', 'robot_id:=1',
                      '-p', 'parameter_services:=false',
                      '-p', 'start_type_description_service:=false')
-        probe = procs.start('probe', [sys.executable, str(NODES / 'services_probe.py')],
-                            expected_exit=True)
-        assert probe.popen.wait(timeout=120) == 0, procs.log_tail(probe)
-        out = [line for line in open(probe.log_path).read().splitlines()
-               if line.startswith('{')]
-    services = json.loads(out[-1])
+        services = _probe_result(procs, 'services_probe.py')
     assert '/robot_0/agent/get_parameters' in services['0'], services
     assert '/robot_0/agent/get_type_description' in services['0'], services
     assert services['1'] == [], services
@@ -229,6 +219,15 @@ def test_a_live_agent_logs_what_it_has_heard_on_sigusr1(tmp_path):
     assert re.search(r"state: 1 fixes received, .* input publishers \{'/robot_0/fix': 1, "
                      r"'/robot_0/detections': 1\}, belief readers 1, status readers 1",
                      log), log[-1500:]
+
+
+def _probe_result(procs, script: str) -> dict:
+    """Run the probe ``test/nodes/<script>`` to its end; its last JSON line."""
+    probe = procs.start('probe', [sys.executable, str(NODES / script)], expected_exit=True)
+    assert probe.popen.wait(timeout=120) == 0, procs.log_tail(probe)
+    out = _json_lines(probe.log_path)
+    assert out, procs.log_tail(probe)
+    return out[-1]
 
 
 def _json_lines(path):
