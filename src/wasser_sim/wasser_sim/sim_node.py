@@ -169,6 +169,7 @@ class SimulatorNode(Node):
         self.t_step = 0.0
         self.timeouts = 0
         self.silent = set()                 # lockstep: robots not waited for
+        self._connected = set()             # robots the start check found connected
         self._start_timer = self.create_timer(0.1, self._wait_for_team)
         self.get_logger().info(f'{self.n} robots, {s.steps} steps of {s.dt} s, {self.mode}, '
                                f'seed {s.seed}, e-stop on {estop_topic or "(none)"}; '
@@ -205,7 +206,12 @@ class SimulatorNode(Node):
         if self.belief_relay and not ({agent(j) for j in range(self.n)}
                                       <= self._endpoints(self.team_beliefs_topic)):
             return False
+        # A robot found connected is not looked at again: at N = 100 one look at every
+        # robot is some 500 graph queries, ten times a second, on the CPU the team's
+        # discovery needs.
         for i in range(self.n):
+            if i in self._connected:
+                continue
             ns = f'/robot_{i}'
             for topic, pub in (('fix', self.pub_fix[i]), ('detections', self.pub_det[i]),
                                ('ground_truth', self.pub_gt[i])):
@@ -225,6 +231,7 @@ class SimulatorNode(Node):
             for topic in ('safety_status', 'cmd_vel'):
                 if not self._rec_on(topic, rec) <= self._endpoints(f'{ns}/{topic}'):
                     return False
+            self._connected.add(i)
         return True
 
     def _rec_on(self, topic: str, rec: set) -> set:
