@@ -35,7 +35,7 @@ def test_robots_that_never_hear_each_other_stop_short_by_range(tmp_path):
     capped = 0
     for i in range(4):
         log = (pathlib.Path(result.out_dir) / 'logs' / f'robot_{i}.log').read_text()
-        capped += int(re.search(r'(\d+) steps capped near robots never heard from',
+        capped += int(re.search(r'(\d+) steps near robots never heard from',
                                 log).group(1))
         assert 'detected but never heard from' in log, log[-500:]
     assert capped > 100

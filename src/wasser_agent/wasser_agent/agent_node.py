@@ -826,7 +826,7 @@ class AgentNode(Node):
         self.pub_status.publish(st)
 
     def _note_unseen(self, cap: float):
-        """Count (and now and then log) a step capped by robots known only by range."""
+        """Count (and now and then log) a step with robots known only by their range."""
         self.unseen_steps += 1
         now = _wall()
         if now - self._unseen_logged >= REJECT_LOG_PERIOD_S:
@@ -834,7 +834,7 @@ class AgentNode(Node):
             ranges = {j: (None if r is None else round(r, 3)) for j, r in self._unseen.items()}
             self.get_logger().warning(
                 f'robots {sorted(ranges)} detected but never heard from (ranges {ranges} m): '
-                f'speed capped at {cap:.3f} m/s ({self.unseen_steps} steps so far)')
+                f'speed cap {cap:.3f} m/s ({self.unseen_steps} steps with such robots so far)')
 
     def summary(self):
         """One line on what this agent dropped, rejected and reset; None when nothing."""
@@ -844,7 +844,7 @@ class AgentNode(Node):
         return (f'agent {self.robot_id}: {self.dropped} beliefs dropped by fault injection, '
                 f'{self.rejected} inputs rejected {self.rejected_by}, '
                 f'{self.core.estimator_resets} estimator resets, {self.unseen_steps} steps '
-                'capped near robots never heard from')
+                'near robots never heard from (speed capped by range)')
 
 
 def log_state_on_sigusr1(nodes) -> None:
