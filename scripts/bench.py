@@ -899,7 +899,8 @@ def bench_discovery(table: Table, quick: bool, full: bool):
 # -- 4. real-time latency -----------------------------------------------------------------
 
 
-def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float):
+def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float,
+                  floor_ms: float = math.nan):
     from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_yaml, \
         ros_env
     from wasser_sim.scenario import agent_config
@@ -962,7 +963,7 @@ def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float):
             continue
         med, p99 = float(np.median(cmd)), float(np.percentile(cmd, 99))
         table.row(f'real time N = {n}{label}: fix -> cmd_vel, median ({cmd.size} fixes)', med,
-                  'ms', f'{med * 1e3 / agent_step_us:.1f}x agent step')
+                  'ms', f'{med * 1e3 / agent_step_us:.1f}x step, {med / floor_ms:.1f}x floor')
         table.row(f'real time N = {n}{label}: fix -> cmd_vel, p99', p99, 'ms',
                   f'{p99 * 1e3 / agent_step_us:.1f}x agent step')
         if st.size:
@@ -1095,6 +1096,119 @@ def latency_harness(n: int, duration: float, result: str, packed: bool = False):
     rclpy.try_shutdown()
 
 
+def echo_node():
+    """The transport floor of the latency rows: a bare rclpy process (EventsExecutor, the
+    agents' QoS) that answers each fix on /robot_0/fix with a Twist on /robot_0/cmd_vel,
+    computing nothing."""
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+    from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+    from wasser_agent.ros_spin import make_executor, spin_until
+
+    rclpy.init()
+    node = rclpy.create_node('echo', namespace='/robot_0')
+    qos = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
+                     history=QoSHistoryPolicy.KEEP_LAST)
+    pub = node.create_publisher(Twist, 'cmd_vel', qos)
+    out = Twist()
+
+    def on_fix(msg):
+        out.linear.x = float(msg.header.stamp.nanosec)
+        pub.publish(out)
+    node.create_subscription(PoseWithCovarianceStamped, 'fix', on_fix, qos)
+    try:
+        spin_until(make_executor(node))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def echo_harness(duration: float, result: str):
+    """Publish fixes to :func:`echo_node` at 30 Hz; write the fix -> Twist times [ms]."""
+    import rclpy
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+    from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+    from rclpy.task import Future
+    from wasser_agent.ros_spin import make_executor, spin_until
+
+    rclpy.init()
+    node = rclpy.create_node('echo_harness')
+    qos = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
+                     history=QoSHistoryPolicy.KEEP_LAST)
+    pub = node.create_publisher(PoseWithCovarianceStamped, '/robot_0/fix', qos)
+    sent, ms = {}, []
+    phase = {'t0': None, 'k': 0}
+    done = Future()
+
+    def on_cmd(msg):
+        t = time.perf_counter()
+        t_pub = sent.pop(int(msg.linear.x), None)
+        if t_pub is not None and phase['t0'] is not None and t - phase['t0'] > 1.0:
+            ms.append((t - t_pub) * 1e3)
+    node.create_subscription(Twist, '/robot_0/cmd_vel', on_cmd, qos)
+    fix = PoseWithCovarianceStamped()
+    fix.header.frame_id = 'map'
+    fix.pose.pose.orientation.w = 1.0
+
+    def tick():
+        now = time.perf_counter()
+        if phase['t0'] is None:
+            if pub.get_subscription_count() < 1 or node.count_publishers('/robot_0/cmd_vel') < 1:
+                return
+            phase['t0'] = now
+        if now - phase['t0'] > 1.0 + duration:
+            done.set_result(True)
+            return
+        phase['k'] += 1
+        fix.header.stamp = Time(sec=0, nanosec=phase['k'])
+        sent[phase['k']] = time.perf_counter()
+        pub.publish(fix)
+    node.create_timer(DT, tick)
+    spin_until(make_executor(node), done)
+    with open(result + '.tmp', 'w') as handle:
+        json.dump({'ms': ms}, handle)
+    os.replace(result + '.tmp', result)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def bench_echo(table: Table, quick: bool) -> float:
+    """The transport floor row: median fix -> Twist through a bare rclpy process [ms]."""
+    from wasser_sim.launch import DomainReservation, ProcessGroup, ros_env
+
+    tmp = tempfile.mkdtemp(prefix='wasser-echo-')
+    reservation = DomainReservation()
+    result = os.path.join(tmp, 'echo.json')
+    try:
+        group = ProcessGroup(env=ros_env(reservation.domain_id),
+                             log_dir=os.path.join(tmp, 'logs'), grace_s=3.0)
+        with group:
+            group.start('echo', [sys.executable, __file__, '--echo-node'])
+            harness = group.start('harness', [
+                sys.executable, __file__, '--echo-harness', '--duration',
+                str(4.0 if quick else 12.0), '--result', result], expected_exit=True)
+            deadline = time.monotonic() + 90.0
+            while not os.path.exists(result) and time.monotonic() < deadline:
+                if group.dead() or harness.popen.poll() not in (None, 0):
+                    break
+                time.sleep(0.2)
+        ms = json.load(open(result))['ms'] if os.path.exists(result) else []
+    finally:
+        reservation.release()
+        shutil.rmtree(tmp, ignore_errors=True)
+    if not ms:
+        table.row('transport floor: fix -> Twist through a bare rclpy echo: failed',
+                  math.nan, '', '')
+        return math.nan
+    med = float(np.median(ms))
+    table.row(f'transport floor: fix -> Twist through a bare rclpy echo, median ({len(ms)})',
+              med, 'ms', '1.0x floor')
+    return med
+
+
 # -- main ---------------------------------------------------------------------------------
 
 
@@ -1135,11 +1249,19 @@ def main():
                              '(docs/figures/reference_scaling.png)')
     parser.add_argument('--latency-harness', type=int, help=argparse.SUPPRESS)
     parser.add_argument('--packed', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--echo-node', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--echo-harness', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--duration', type=float, default=5.0, help=argparse.SUPPRESS)
     parser.add_argument('--result', help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.latency_harness:
         latency_harness(args.latency_harness, args.duration, args.result, args.packed)
+        return
+    if args.echo_node:
+        echo_node()
+        return
+    if args.echo_harness:
+        echo_harness(args.duration, args.result)
         return
     only = set(args.only.split(','))
     t_start = time.monotonic()
@@ -1193,7 +1315,8 @@ def main():
         table.section('Real-time mode latency (harness node, agents lockstep:=false)', 'ratio')
         table.row('agent core step, 3 neighbours (fix + law + QP), in-process', step_us, 'us',
                   '1.0x agent step')
-        bench_latency(table, args.quick, args.full, step_us)
+        floor_ms = bench_echo(table, args.quick)
+        bench_latency(table, args.quick, args.full, step_us, floor_ms)
     print(f'# Wasser benchmark ({"quick" if args.quick else "normal"}'
           f'{", full" if args.full else ""})')
     print(f'machine: {machine()}')
