@@ -245,6 +245,7 @@ class AgentNode(Node):
         #: agents in one kernel call (submit, then settle after each callback).
         self.batch = None
 
+        qos = _state_qos()
         self.pub_belief = self.create_publisher(Belief, 'belief', _record_qos())
         # Deeper than the readers' 50: a recorder lagging behind a fast lockstep run
         # must not lose commands the writer's keep-last history dropped.
@@ -253,13 +254,24 @@ class AgentNode(Node):
         # before step 0, appears only once this agent hears its inputs (_announce).
         self.pub_status = None if announce else self._status_publisher()
         entry = self._entry
+        inputs = [
+            self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix), qos),
+            self.create_subscription(Detections, 'detections', entry(self._on_detections), qos)]
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
-        self._team_topic = team_topic
-        self._inputs = self._subscribe_inputs()
+        if team_topic:
+            inputs.append(self.create_subscription(
+                TeamBeliefs, team_topic, entry(self._on_team_beliefs), team_beliefs_qos()))
+        else:
+            for j in range(self.config.n_robots):
+                if j != self.robot_id and j not in self.local_ids:
+                    inputs.append(self.create_subscription(
+                        Belief, self.belief_topic.format(id=j),
+                        entry(lambda m, j=j: self._receive_belief(j, m)), qos))
+        self._inputs = inputs         # fix, detections, teammates' beliefs (state_line)
         self._fixes_seen = 0
         # Readers each side of a match must see: this agent's inputs (the simulator's or
         # the relay's and its teammates' writers), and its belief's readers elsewhere.
-        self._unmatched = list(self._inputs)
+        self._unmatched = list(inputs)
         self._belief_readers = 1 if team_topic else \
             self.config.n_robots - 1 - len(self.local_ids)
         self._started = _wall()
@@ -291,7 +303,7 @@ class AgentNode(Node):
         self._silent_ids = set()  # lockstep: teammates not waited for (timed out)
         self._reject_logged = {}  # reason -> wall time of its last log line
         self._unseen = {}         # robot id -> range [m] (or None): detected, never heard
-        self.unseen_steps = 0     # steps whose speed those capped
+        self.unseen_steps = 0     # steps with such robots (their ranges cap the speed)
         self._unseen_logged = -math.inf
         self._last_fix_wall = _wall()
         self._stopped_for_silence = False
@@ -308,27 +320,6 @@ class AgentNode(Node):
             + (f'; beliefs of robots {sorted(self.local_ids)} in process'
                if self.local_ids else '')
             + (f"; teammates' beliefs from {team_topic}" if team_topic else ''))
-
-    def _subscribe_inputs(self) -> list:
-        """Create the input subscriptions: fix, detections and the teammates' beliefs
-        (the relay's topic, or one per teammate elsewhere)."""
-        entry, qos = self._entry, _state_qos()
-        inputs = [
-            self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix),
-                                     qos),
-            self.create_subscription(Detections, 'detections', entry(self._on_detections),
-                                     qos)]
-        if self._team_topic:
-            inputs.append(self.create_subscription(
-                TeamBeliefs, self._team_topic, entry(self._on_team_beliefs),
-                team_beliefs_qos()))
-        else:
-            for j in range(self.config.n_robots):
-                if j != self.robot_id and j not in self.local_ids:
-                    inputs.append(self.create_subscription(
-                        Belief, self.belief_topic.format(id=j),
-                        entry(lambda m, j=j: self._receive_belief(j, m)), qos))
-        return inputs
 
     def state_line(self) -> str:
         """One line on what this agent has heard and sent, for a live diagnosis
