@@ -899,10 +899,48 @@ def bench_discovery(table: Table, quick: bool, full: bool):
 # -- 4. real-time latency -----------------------------------------------------------------
 
 
+def _harness_result(start_nodes, harness_args, wait_s: float):
+    """Run ``start_nodes(group, tmp)`` and then this script with ``harness_args`` (plus
+    ``--result FILE``) in a ProcessGroup on a private domain; the harness's JSON result,
+    or None (its log tail printed to stderr) when it failed or ran past ``wait_s``."""
+    from wasser_sim.launch import DomainReservation, ProcessGroup, ros_env
+
+    tmp = tempfile.mkdtemp(prefix='wasser-harness-')
+    reservation = DomainReservation()
+    result = os.path.join(tmp, 'result.json')
+    try:
+        group = ProcessGroup(env=ros_env(reservation.domain_id),
+                             log_dir=os.path.join(tmp, 'logs'), grace_s=3.0)
+        with group:
+            start_nodes(group, tmp)
+            harness = group.start('harness', [sys.executable, __file__, *harness_args,
+                                              '--result', result], expected_exit=True)
+            deadline = time.monotonic() + wait_s
+            while not os.path.exists(result) and time.monotonic() < deadline:
+                if group.dead() or harness.popen.poll() not in (None, 0):
+                    break
+                time.sleep(0.2)
+            time.sleep(0.3)
+            if not os.path.exists(result):
+                print(group.log_tail(harness), file=sys.stderr)
+                return None
+        with open(result) as handle:
+            return json.load(handle)
+    finally:
+        reservation.release()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _latency_qos():
+    """The QoS of the latency harnesses' topics (the agents' fix and command)."""
+    from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+    return QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
+                      history=QoSHistoryPolicy.KEEP_LAST)
+
+
 def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float,
                   floor_ms: float = math.nan):
-    from wasser_sim.launch import DomainReservation, ProcessGroup, agent_parameters_yaml, \
-        ros_env
+    from wasser_sim.launch import agent_parameters_yaml
     from wasser_sim.scenario import agent_config
     import dataclasses
 
@@ -913,49 +951,29 @@ def bench_latency(table: Table, quick: bool, full: bool, agent_step_us: float,
     plan = [(n, False) for n in sizes] + [(sizes[-1], True)]
     for n, packed in plan:
         label = ', all in one process' if packed else ''
-        tmp = tempfile.mkdtemp(prefix='wasser-latency-')
-        reservation = DomainReservation()
-        try:
+
+        def start_agents(group, tmp, n=n, packed=packed):
             config = agent_config(load_scenario(n_robots=n))
             params_file = os.path.join(tmp, 'agents.yaml')
             with open(params_file, 'w') as handle:
                 handle.write(agent_parameters_yaml(
                     {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}))
-            result = os.path.join(tmp, 'latency.json')
-            group = ProcessGroup(env=ros_env(reservation.domain_id),
-                                 log_dir=os.path.join(tmp, 'logs'), grace_s=3.0)
-            with group:
-                if packed:
-                    group.python(f'robots_0-{n - 1}', 'wasser_agent.team_node',
-                                 '--params-file', params_file,
-                                 '-p', f'robot_ids:={list(range(n))}',
-                                 '-p', 'lockstep:=false', '-p', 'use_sim_time:=false')
-                for i in range(0 if packed else n):
-                    group.python(f'robot_{i}', 'wasser_agent.agent_node',
-                                 '-r', f'__ns:=/robot_{i}', '--params-file', params_file,
-                                 '-p', f'robot_id:={i}', '-p', 'lockstep:=false',
-                                 '-p', 'use_sim_time:=false')
-                harness = group.start('harness', [
-                    sys.executable, __file__, '--latency-harness', str(n),
-                    *(['--packed'] if packed else []),
-                    '--duration', str(duration), '--result', result], expected_exit=True)
-                deadline = time.monotonic() + 60.0 + duration
-                while not os.path.exists(result) and time.monotonic() < deadline:
-                    if group.dead() or harness.popen.poll() not in (None, 0):
-                        break
-                    time.sleep(0.2)
-                time.sleep(0.3)
-                ok = os.path.exists(result)
-                tail = '' if ok else group.log_tail(harness)
-            if not ok:
-                table.row(f'real time N = {n}{label}: harness failed', math.nan, '', '')
-                print(tail, file=sys.stderr)
-                continue
-            with open(result) as handle:
-                data = json.load(handle)
-        finally:
-            reservation.release()
-            shutil.rmtree(tmp, ignore_errors=True)
+            if packed:
+                group.python(f'robots_0-{n - 1}', 'wasser_agent.team_node',
+                             '--params-file', params_file,
+                             '-p', f'robot_ids:={list(range(n))}',
+                             '-p', 'lockstep:=false', '-p', 'use_sim_time:=false')
+            for i in range(0 if packed else n):
+                group.python(f'robot_{i}', 'wasser_agent.agent_node',
+                             '-r', f'__ns:=/robot_{i}', '--params-file', params_file,
+                             '-p', f'robot_id:={i}', '-p', 'lockstep:=false',
+                             '-p', 'use_sim_time:=false')
+        data = _harness_result(start_agents, [
+            '--latency-harness', str(n), *(['--packed'] if packed else []),
+            '--duration', str(duration)], 60.0 + duration)
+        if data is None:
+            table.row(f'real time N = {n}{label}: harness failed', math.nan, '', '')
+            continue
         cmd = np.array(data['cmd_ms'])
         st = np.array(data['status_ms'])
         if cmd.size == 0:
@@ -987,15 +1005,13 @@ def latency_harness(n: int, duration: float, result: str, packed: bool = False):
     import rclpy
     from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
     from rclpy.node import Node
-    from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
     from rclpy.task import Future
     from wasser_agent.ros_spin import make_executor, spin_until
     from wasser_msgs.msg import Detections, SafetyStatus
 
     rclpy.init()
     node = Node('latency_harness')
-    qos = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
-                     history=QoSHistoryPolicy.KEEP_LAST)
+    qos = _latency_qos()
     pub_fix = [node.create_publisher(PoseWithCovarianceStamped, f'/robot_{i}/fix', qos)
                for i in range(n)]
     pub_det = [node.create_publisher(Detections, f'/robot_{i}/detections', qos)
@@ -1102,13 +1118,11 @@ def echo_node():
     computing nothing."""
     import rclpy
     from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
-    from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
     from wasser_agent.ros_spin import make_executor, spin_until
 
     rclpy.init()
     node = rclpy.create_node('echo', namespace='/robot_0')
-    qos = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
-                     history=QoSHistoryPolicy.KEEP_LAST)
+    qos = _latency_qos()
     pub = node.create_publisher(Twist, 'cmd_vel', qos)
     out = Twist()
 
@@ -1130,14 +1144,12 @@ def echo_harness(duration: float, result: str):
     import rclpy
     from builtin_interfaces.msg import Time
     from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
-    from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
     from rclpy.task import Future
     from wasser_agent.ros_spin import make_executor, spin_until
 
     rclpy.init()
     node = rclpy.create_node('echo_harness')
-    qos = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
-                     history=QoSHistoryPolicy.KEEP_LAST)
+    qos = _latency_qos()
     pub = node.create_publisher(PoseWithCovarianceStamped, '/robot_0/fix', qos)
     sent, ms = {}, []
     phase = {'t0': None, 'k': 0}
@@ -1177,28 +1189,10 @@ def echo_harness(duration: float, result: str):
 
 def bench_echo(table: Table, quick: bool) -> float:
     """The transport floor row: median fix -> Twist through a bare rclpy process [ms]."""
-    from wasser_sim.launch import DomainReservation, ProcessGroup, ros_env
-
-    tmp = tempfile.mkdtemp(prefix='wasser-echo-')
-    reservation = DomainReservation()
-    result = os.path.join(tmp, 'echo.json')
-    try:
-        group = ProcessGroup(env=ros_env(reservation.domain_id),
-                             log_dir=os.path.join(tmp, 'logs'), grace_s=3.0)
-        with group:
-            group.start('echo', [sys.executable, __file__, '--echo-node'])
-            harness = group.start('harness', [
-                sys.executable, __file__, '--echo-harness', '--duration',
-                str(4.0 if quick else 12.0), '--result', result], expected_exit=True)
-            deadline = time.monotonic() + 90.0
-            while not os.path.exists(result) and time.monotonic() < deadline:
-                if group.dead() or harness.popen.poll() not in (None, 0):
-                    break
-                time.sleep(0.2)
-        ms = json.load(open(result))['ms'] if os.path.exists(result) else []
-    finally:
-        reservation.release()
-        shutil.rmtree(tmp, ignore_errors=True)
+    data = _harness_result(
+        lambda group, _tmp: group.start('echo', [sys.executable, __file__, '--echo-node']),
+        ['--echo-harness', '--duration', str(4.0 if quick else 12.0)], 90.0)
+    ms = data['ms'] if data else []
     if not ms:
         table.row('transport floor: fix -> Twist through a bare rclpy echo: failed',
                   math.nan, '', '')
