@@ -16,17 +16,10 @@ from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 
 from wasser_msgs.msg import Belief, Detections
 
+from probing import spin_for
+
 ABSENCE_S = 1.5     # how long an unannounced agent is watched (its check runs at 5 Hz)
 LIMIT_S = 30.0
-
-
-def spin_for(node, seconds, until=None):
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.05)
-        if until is not None and until():
-            return True
-    return False
 
 
 def main():

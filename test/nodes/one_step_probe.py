@@ -8,7 +8,6 @@ per decided step). It then keeps its endpoints until DONE_FILE exists (at most L
 import json
 import os
 import sys
-import time
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -17,16 +16,10 @@ from rclpy.qos import QoSProfile, QoSReliabilityPolicy
 
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
+from probing import spin_for
+
 LIMIT_S = 60.0
-
-
-def spin_for(node, seconds, until=None):
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.02)
-        if until is not None and until():
-            return True
-    return False
+SLICE_S = 0.02     # how often a wait checks its condition [s]
 
 
 def main():
@@ -42,7 +35,7 @@ def main():
                              lambda m: got.__setitem__('statuses', got['statuses'] + 1), qos)
     spin_for(node, LIMIT_S, lambda: pub_fix.get_subscription_count() >= 1
              and pub_det.get_subscription_count() >= 1
-             and node.count_publishers('/robot_0/safety_status') >= 1)
+             and node.count_publishers('/robot_0/safety_status') >= 1, SLICE_S)
     stamp = Time(sec=0, nanosec=33_000_000)
     det = Detections()
     det.header.stamp, det.header.frame_id = stamp, 'map'
@@ -55,9 +48,9 @@ def main():
     cov[0] = cov[7] = cov[35] = 1e-4
     fix.pose.covariance = cov
     pub_fix.publish(fix)
-    spin_for(node, 20.0, lambda: got['beliefs'] >= 1 and got['statuses'] >= 1)
+    spin_for(node, 20.0, lambda: got['beliefs'] >= 1 and got['statuses'] >= 1, SLICE_S)
     print(json.dumps(got), flush=True)
-    spin_for(node, LIMIT_S, lambda: os.path.exists(sys.argv[1]))
+    spin_for(node, LIMIT_S, lambda: os.path.exists(sys.argv[1]), SLICE_S)
     node.destroy_node()
     rclpy.try_shutdown()
 
