@@ -207,7 +207,7 @@ class SimulatorNode(Node):
                                       <= self._endpoints(self.team_beliefs_topic)):
             return False
         # A robot found connected is not looked at again: at N = 100 one look at every
-        # robot is some 500 graph queries, ten times a second, on the CPU the team's
+        # robot is some 800 graph queries, ten times a second, on the CPU the team's
         # discovery needs.
         for i in range(self.n):
             if i in self._connected:

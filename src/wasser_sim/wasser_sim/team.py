@@ -206,6 +206,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     if agents_per_process is None:
         agents_per_process = -(-scenario.n_robots // MAX_AGENT_PROCESSES)
     n_agent_procs = -(-scenario.n_robots // max(1, int(agents_per_process)))
+    # Past the default packing: a longer start allowance, the simulator first, lean
+    # agents, and discovery over UDP only.
+    many_procs = n_agent_procs > MAX_AGENT_PROCESSES
     # The recorder, else the monitor, serves Foxglove from what it receives anyway; a
     # run with neither gets the stand-alone viewer.
     fox = {} if foxglove_port is None else {'foxglove_port': int(foxglove_port)}
@@ -236,7 +239,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
             # Many agent processes: UDP only (shared memory left some mute at N = 100).
             clients_xml, server_xml = write_discovery_profiles(
                 out_dir, discovery_port(reservation.domain_id),
-                shared_memory=n_agent_procs <= MAX_AGENT_PROCESSES)
+                shared_memory=not many_procs)
         # An outside server may be on another host: discovery leaves the loopback then
         # (the local server's profile keeps every socket on 127.0.0.1).
         base = ros_env(reservation.domain_id, local)
@@ -254,7 +257,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     start_timeout = 60.0 + 2.0 * max(0, n_agent_procs - MAX_AGENT_PROCESSES)
     limit = timeout_s if timeout_s is not None else (
         start_timeout + 60.0 + scenario.steps * max(1.0, scenario.n_robots / 25))
-    sim_extra = {'start_timeout': start_timeout} if n_agent_procs > MAX_AGENT_PROCESSES else {}
+    sim_extra = {'start_timeout': start_timeout} if many_procs else {}
     ready = {}
 
     def on_ready(t_step0: float):
@@ -307,7 +310,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 command_timeout=command_timeout, record_node=waits_for, **sim_extra)]
             # Past the default packing, the agents take long to start on a small machine:
             # the simulator starts (imports, then waits for the team) in the meantime.
-            sim_first = n_agent_procs > MAX_AGENT_PROCESSES
+            sim_first = many_procs
             if sim_first:
                 sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
                                    expected_exit=True)
