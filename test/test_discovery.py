@@ -108,7 +108,8 @@ def test_a_run_through_its_discovery_server_reproduces_the_reference_runner(tmp_
     out = str(tmp_path / 'run')
     # Generous timeouts, as in test_system: a late command would break the equivalence.
     result = run_team(scenario, out, progress=False, timeout_s=300, command_timeout=60.0,
-                      agent_params={'neighbor_timeout': 60.0}, agents_per_process=1,
+                      agent_params={'neighbor_timeout': 60.0, 'fix_timeout': 60.0},
+                      agents_per_process=1,
                       discovery='server', viz=False)
     assert result.discovery == f'127.0.0.1:{discovery_port(result.domain_id)}'
     assert result.agent_processes == 3 and result.processes == 3 + 3   # server, sim, recorder

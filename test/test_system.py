@@ -24,6 +24,12 @@ from wasser_sim.team import run_team
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+#: Wall-clock allowances of runs that must equal the reference runner: on a loaded
+#: machine a step may take over the defaults (2 s for a teammate's belief, 1 s for the
+#: next fix, when the fix watchdog zeroes the step's command) and the run would differ.
+LOAD_ALLOWANCES = {'neighbor_timeout': 60.0, 'fix_timeout': 60.0}
+
+
 @pytest.mark.parametrize('task', ['rendezvous', 'formation'])
 def test_lockstep_run_reproduces_the_reference_runner(tmp_path, task):
     if task == 'rendezvous':
@@ -36,7 +42,7 @@ def test_lockstep_run_reproduces_the_reference_runner(tmp_path, task):
     # Generous timeouts: on a loaded machine a late command must not stop a robot
     # (that is logged as an event and would rightly break the equivalence).
     result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
-                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0})
+                      command_timeout=60.0, agent_params=LOAD_ALLOWANCES)
     events = [m.msg.data for m in read_bag(result.bag).topic_messages('/wasser/events')]
     assert not events, events
     recorded = from_bag(result.bag)
@@ -102,7 +108,7 @@ def test_agents_sharing_processes_give_the_same_run(tmp_path):
     """agents_per_process only changes how agents are packed, not what they compute."""
     scenario = load_scenario(n_robots=4, steps=60, seed=4)
     result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
-                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0},
+                      command_timeout=60.0, agent_params=LOAD_ALLOWANCES,
                       agents_per_process=2)
     logs = sorted(p.name for p in (tmp_path / 'run' / 'logs').iterdir())
     assert 'robots_0-1.log' in logs and 'robots_2-3.log' in logs
@@ -127,7 +133,7 @@ def test_a_whole_team_in_one_process_gives_the_same_run(tmp_path):
     run is the reference's."""
     scenario = load_scenario(n_robots=5, steps=60, seed=8, task='formation')
     result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
-                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0},
+                      command_timeout=60.0, agent_params=LOAD_ALLOWANCES,
                       agents_per_process=5)
     text = (tmp_path / 'run' / 'logs' / 'robots_0-4.log').read_text()
     # Every decision and fix went through the shared kernel, a step in one call each
@@ -148,7 +154,7 @@ def test_a_run_with_the_belief_relay_gives_the_same_run(tmp_path):
     decide exactly as the reference runner, and the bag still holds every belief."""
     scenario = load_scenario(n_robots=4, steps=60, seed=6)
     result = run_team(scenario, str(tmp_path / 'run'), progress=False, timeout_s=600,
-                      command_timeout=60.0, agent_params={'neighbor_timeout': 60.0},
+                      command_timeout=60.0, agent_params=LOAD_ALLOWANCES,
                       belief_relay=True)
     logs = tmp_path / 'run' / 'logs'
     assert "teammates' beliefs from /wasser/team_beliefs" in (logs / 'robot_2.log').read_text()
