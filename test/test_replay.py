@@ -143,14 +143,15 @@ def test_replay_in_a_loop_with_scaled_timing(run_bag, tmp_path):
                               '-p', "topics:=['/clock']", expected_exit=True)
         wait_for_log(procs, player, f'replaying {len(clock)} messages on 1 topics', 30)
         wait_for_log(procs, player, 'starting', 30)
-        time.sleep(2.5)
+        # Three whole passes (0.5 s each), however long a loaded machine takes for them.
+        wait_for_log(procs, player, 'pass 3 done', 60)
         procs.stop(player, signal.SIGINT)
         assert player.popen.returncode == 130, procs.log_tail(player)
         procs.stop(recorder, signal.SIGINT)
     replayed = raw_messages(copy)
     assert sorted(replayed) == ['/clock']
     looped = [raw for _, raw in replayed['/clock']]
-    assert len(looped) > 2 * len(clock), 'at least two passes in 2.5 s'
+    assert len(looped) > 2 * len(clock), 'more than two passes recorded'
     passes = [looped[k:k + len(clock)] for k in range(0, len(looped), len(clock))]
     assert all(p == clock[:len(p)] for p in passes), 'each pass is the bag again'
     assert 0.35 <= span_s(replayed['/clock'][:len(clock)]) <= 1.0

@@ -300,6 +300,7 @@ class Replayer(Node):
     def play(self, executor) -> int:
         """Publish every message once (or until shut down when looping); return how many."""
         published = 0
+        passes = 0
         self.max_lateness = 0.0
         connections_wanted = set(self.publishers_by_topic)
         while rclpy.ok():
@@ -326,6 +327,8 @@ class Replayer(Node):
                         self._serve(reader, connection, rawdata, view)
             if not self.loop or first is None:
                 break
+            passes += 1
+            self.get_logger().info(f'pass {passes} done ({published} messages so far)')
         return published
 
     def wait_for_acks(self) -> bool:
