@@ -149,6 +149,30 @@ def test_a_whole_team_in_one_process_gives_the_same_run(tmp_path):
     assert np.max(np.abs(recorded.covs - reference.covs)) <= 1e-12
 
 
+def test_a_whole_team_in_one_process_in_real_time_decides_an_instant_together(tmp_path):
+    """Real time, all agents in one process: the simulator's fixes of one instant are
+    fused and decided together (team_node's real-time batching), and the run is as
+    safe and does its task as with one process per robot."""
+    scenario = load_scenario(n_robots=4, steps=300, seed=3)
+    result = run_team(scenario, str(tmp_path / 'run'), mode='realtime', progress=False,
+                      timeout_s=300, agents_per_process=4)
+    text = (tmp_path / 'run' / 'logs' / 'robots_0-3.log').read_text()
+    calls = re.search(r'agents \[0, 1, 2, 3\]: (\d+) decisions in (\d+) kernel calls, '
+                      r'(\d+) fixes fused in (\d+)', text)
+    assert calls, text[-2000:]
+    decisions, decide_calls, fused, fuse_calls = (int(calls[k]) for k in range(1, 5))
+    assert decisions == fused and decisions >= 4 * 250, text[-2000:]
+    # One call per robot and fix without the batching; a loaded machine may split an
+    # instant's fixes past NOW_WAIT_S, so not always one call an instant.
+    assert decide_calls <= 0.8 * decisions and fuse_calls <= 0.8 * fused, text[-2000:]
+    bag = read_bag(result.bag)
+    assert all(len(bag.topic_messages(f'/robot_{i}/belief')) >= 250 for i in range(4))
+    score = score_bag(result.bag)
+    assert score['collisions'] == 0, score
+    assert score['min_pair_distance'] >= scenario.collision_distance, score
+    assert score['converged'], score
+
+
 def test_a_run_with_the_belief_relay_gives_the_same_run(tmp_path):
     """Agents that take their teammates' beliefs from the relay's one message a step
     decide exactly as the reference runner, and the bag still holds every belief."""

@@ -379,6 +379,10 @@ class AgentNode(Node):
             self._fixes[stamp_ns(msg.header.stamp)] = msg
             self._try_start_step()
             return
+        if self.batch is not None:
+            # The process fuses and decides it with the fixes that come with it.
+            self.batch.request_now(self, msg)
+            return
         belief = self._fuse(msg, self._step_rt, publish=False)
         if belief is not None:
             # The command first: nothing a teammate does waits for this belief (each
@@ -683,12 +687,13 @@ class AgentNode(Node):
             self._publish_belief(out)
         return out
 
-    def _publish_belief(self, out: Belief):
+    def _publish_belief(self, out: Belief, share: bool = True):
+        # share: also hand it to the agents beside this one (false: already done).
         if self.outbox is not None:
             self.outbox.append((self.pub_belief, out))
         else:
             self.pub_belief.publish(out)
-        if self.share_belief is not None:
+        if share and self.share_belief is not None:
             self.share_belief(self.robot_id, out)
 
     def _neighbors(self, step, det):
@@ -763,9 +768,10 @@ class AgentNode(Node):
         else:
             self.act(step, self.core.decide(*inputs))
 
-    def act(self, step: int, d):
+    def act(self, step: int, d, report: bool = True):
         """Publish step ``step``'s decision ``d`` (:class:`AgentCore.decide`'s):
-        the command, clamped and zeroed by the fix watchdog, and the status."""
+        the command, clamped and zeroed by the fix watchdog, and the status (later,
+        by :meth:`report`, when ``report`` is false)."""
         v, omega = d.v, d.omega
         c = self.config
         if math.isfinite(d.speed_cap):
@@ -783,6 +789,13 @@ class AgentNode(Node):
         cmd = self._cmd_msg
         cmd.linear.x, cmd.angular.z = v, omega
         self.pub_cmd.publish(cmd)
+        if report:
+            self.report(step, d)
+
+    def report(self, step: int, d):
+        """Publish step ``step``'s safety status from the decision ``d`` and the
+        command :meth:`act` published (``_cmd_msg``)."""
+        v, omega = self._cmd_msg.linear.x, self._cmd_msg.angular.z
         r = d.safety
         st = self._status_msg
         st.header.stamp = self._own_stamp

@@ -122,6 +122,10 @@ class LocalBeliefs:
 #: fix and detections, or this long after the first did [s] (an agent whose fix
 #: was refused, or never came, does not hold the others longer).
 FUSE_WAIT_S = 0.02
+#: Real time: a fix waits at most this long [s] for the fixes expected with it
+#: (those of the agents whose previous fixes shared a stamp with its previous one).
+#: The settle timer's period bounds how late past it the batch goes.
+NOW_WAIT_S = 0.002
 
 
 class BatchDecider:
@@ -133,6 +137,14 @@ class BatchDecider:
     each publishes its belief and begins its step.  An agent with its neighbours'
     beliefs in submits its decision inputs (:meth:`submit`); once no agent of the
     process is still fusing or waiting, the submitted ones are decided in one call.
+
+    Real time: a fix (:meth:`request_now`) is fused and decided with the fixes
+    expected with it, in one call each: those of the agents whose previous fixes
+    had the same stamp as its previous one (a simulator or a motion-capture system
+    sends a team's fixes of one instant together), or whatever has come
+    ``NOW_WAIT_S`` after it.  A robot whose fixes come at their own times expects
+    no one and is decided at once.  The commands go out first, then the statuses
+    and beliefs.
     :meth:`settle` runs when the executor is done with a callback (and on a timer).
     """
 
@@ -148,6 +160,23 @@ class BatchDecider:
         self.decisions = 0
         self.fuse_calls = 0     # fuse calls, and fixes fused in them
         self.fused = 0
+        self.now_queue = {}     # real time: node -> fix, in arrival order
+        self.now_since = 0.0    # steady time of the first of them [s]
+        self.now_expected = ()  # the agents whose fixes the first expects
+        self._last_stamp = {}   # node -> stamp [ns] of its previous real-time fix
+
+    def request_now(self, node, fix):
+        """Real time: fuse and decide ``fix`` with those expected with it."""
+        if node in self.now_queue:
+            self.fuse_now()      # its previous fix first: one row per call
+        stamp = stamp_ns(fix.header.stamp)
+        if not self.now_queue:
+            self.now_since = time.monotonic()
+            prev = self._last_stamp.get(node)
+            self.now_expected = [n for n, s in self._last_stamp.items()
+                                 if s == prev and n is not node]
+        self._last_stamp[node] = stamp
+        self.now_queue[node] = fix
 
     def request_fuse(self, node, fix, det):
         if not self.fuse_queue:
@@ -166,6 +195,9 @@ class BatchDecider:
         if self.fuse_queue and (len(self.fuse_queue) >= len(self.nodes)
                                 or time.monotonic() - self.fuse_since > FUSE_WAIT_S):
             self.fuse()
+        if self.now_queue and (all(n in self.now_queue for n in self.now_expected)
+                               or time.monotonic() - self.now_since > NOW_WAIT_S):
+            self.fuse_now()
         if self.queue and not any(n._pending is not None or n._fusing for n in self.nodes):
             self.decide()
         if self.outbox:
@@ -175,24 +207,61 @@ class BatchDecider:
                 pub.publish(msg)
 
     def decide(self):
-        """Decide the submitted agents, a kernel call per kernel; each publishes."""
+        """Decide the submitted agents, a kernel call per kernel; each publishes its
+        command, then each its status."""
         queue, self.queue = self.queue, []
+        made = []
         for items in _by_kernel(queue):
             decisions = decide_together([node.core for node, _, _ in items],
                                         [inputs for _, _, inputs in items])
             self.calls += 1
             self.decisions += len(items)
             for (node, step, _), d in zip(items, decisions):
-                node.act(step, d)
+                node.act(step, d, report=False)
+                made.append((node, step, d))
+        for node, step, d in made:
+            node.report(step, d)
+
+    def fuse_now(self):
+        """Real time: fuse the queued fixes in one call, hand the beliefs to the agents
+        here, decide in one call, then publish the beliefs."""
+        queue, self.now_queue = list(self.now_queue.items()), {}
+        done = self._fuse_all(queue)
+        fused = []
+        for node, fix in queue:
+            belief = node._fuse(fix, node._step_rt, publish=False, done=done[id(node)])
+            if belief is not None:
+                if node.share_belief is not None:
+                    node.share_belief(node.robot_id, belief)
+                fused.append((node, belief))
+        for node, _ in fused:
+            node._decide(node._step_rt, node._latest_detections)
+        self.decide()
+        for node, belief in fused:
+            node._publish_belief(belief, share=False)
+            node._step_rt += 1
 
     def fuse(self):
         """Fuse the requested fixes, a kernel call per kernel; then each agent publishes
         its belief (handed to the others in process) and begins its step."""
         queue, self.fuse_queue = self.fuse_queue, []
+        done = self._fuse_all(queue)
+        # Every belief out (and on the board) before any agent begins its step.
+        begun = []
+        for node, fix, det in queue:
+            node._fusing = False
+            if node._fuse(fix, int(det.step), done=done[id(node)]) is not None:
+                begun.append((node, det))
+        for node, det in begun:
+            node.begin_step(int(det.step), det)
+
+    def _fuse_all(self, queue):
+        """Fuse the fixes of ``queue`` ((node, fix, ...) items), a kernel call per
+        kernel: {id(node): (estimator resets before, outcome)} for ``AgentNode._fuse``."""
         done = {}
         for items in _by_kernel(queue):
-            resets = [node.core.estimator_resets for node, _, _ in items]
-            inputs = [node.fix_inputs(fix) for node, fix, _ in items]
+            resets = [item[0].core.estimator_resets for item in items]
+            inputs = [item[0].fix_inputs(item[1]) for item in items]
             unit = [k for k, (_, ok) in enumerate(inputs) if ok]
             outcomes = [None] * len(items)
             if unit:
@@ -202,21 +271,14 @@ class BatchDecider:
                 self.fused += len(unit)
                 for k, outcome in zip(unit, fused):
                     outcomes[k] = outcome
-            for k, (node, _, _) in enumerate(items):
+            for k, node in enumerate(item[0] for item in items):
                 if outcomes[k] is None:       # not a unit quaternion: the prediction only
                     try:
                         outcomes[k] = node.core.refuse_fix(QUATERNION)
                     except ValueError as exc:
                         outcomes[k] = exc
                 done[id(node)] = (resets[k], outcomes[k])
-        # Every belief out (and on the board) before any agent begins its step.
-        begun = []
-        for node, fix, det in queue:
-            node._fusing = False
-            if node._fuse(fix, int(det.step), done=done[id(node)]) is not None:
-                begun.append((node, det))
-        for node, det in begun:
-            node.begin_step(int(det.step), det)
+        return done
 
 
 def _by_kernel(items):
