@@ -42,7 +42,7 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / 'scripts'))
 
-from bench_core import median_us  # noqa: E402  (also puts src/* on sys.path)
+from bench_core import median_us, paced_us  # noqa: E402  (also puts src/* on sys.path)
 
 import numpy as np  # noqa: E402
 
@@ -1306,9 +1306,12 @@ def main():
             core.on_fix([0.0, 0.0], R, 0.0, 1e-4)
             core.decide(nbrs)
         step_us = median_us(agent_step, 300)
+        paced = paced_us(agent_step, DT, 30 if args.quick else 90)
         table.section('Real-time mode latency (harness node, agents lockstep:=false)', 'ratio')
         table.row('agent core step, 3 neighbours (fix + law + QP), in-process', step_us, 'us',
                   '1.0x agent step')
+        table.row(f'... one every {DT * 1e3:.0f} ms, as in a run (CPU time)', paced, 'us',
+                  f'{paced / step_us:.1f}x agent step')
         floor_ms = bench_echo(table, args.quick)
         bench_latency(table, args.quick, args.full, step_us, floor_ms)
     print(f'# Wasser benchmark ({"quick" if args.quick else "normal"}'

@@ -38,6 +38,19 @@ def median_us(fn, repeat: int) -> float:
     return statistics.median(samples)
 
 
+def paced_us(fn, period: float, repeat: int) -> float:
+    """Median CPU time [us] of ``fn`` (its thread's) called once every ``period`` s, as
+    a node's callback is: on this shared machine, code run after a sleep finds cold
+    caches, and costs several times what it costs back to back (``median_us``)."""
+    samples = []
+    for _ in range(repeat):
+        time.sleep(period)
+        t0 = time.thread_time()
+        fn()
+        samples.append((time.thread_time() - t0) * 1e6)
+    return statistics.median(samples)
+
+
 def exact_vs_osqp(filt, rng, n_instances):
     """Median us of the exact local QP and of OSQP (set up once, updated) on the same rows.
 
@@ -173,6 +186,7 @@ def main():
         core.on_fix(core.belief().mean, R, core.belief().heading, 1e-3)
         core.decide(nbrs)
     rows.append(('whole agent step (fix, law, QP, mapping)', median_us(agent_step, repeat)))
+    rows.append(('... one every 33 ms (CPU time)', paced_us(agent_step, 0.033, 60)))
 
     print(f'{"what":48s} {"median us":>10s} {"x baseline":>10s}')
     for name, us in rows:

@@ -223,22 +223,24 @@ class BatchDecider:
             node.report(step, d)
 
     def fuse_now(self):
-        """Real time: fuse the queued fixes in one call, hand the beliefs to the agents
-        here, decide in one call, then publish the beliefs."""
+        """Real time: fuse the queued fixes in one call, decide in one call, then publish
+        the commands, the statuses and the beliefs.
+
+        Each agent decides with the latest beliefs of the others it has when its fix
+        comes (those of the previous instant), as agents in processes of their own do:
+        handing this instant's over first would hold every command back by it.
+        """
         queue, self.now_queue = list(self.now_queue.items()), {}
         done = self._fuse_all(queue)
         fused = []
         for node, fix in queue:
             belief = node._fuse(fix, node._step_rt, publish=False, done=done[id(node)])
             if belief is not None:
-                if node.share_belief is not None:
-                    node.share_belief(node.robot_id, belief)
+                node._decide(node._step_rt, node._latest_detections)
                 fused.append((node, belief))
-        for node, _ in fused:
-            node._decide(node._step_rt, node._latest_detections)
         self.decide()
         for node, belief in fused:
-            node._publish_belief(belief, share=False)
+            node._publish_belief(belief)
             node._step_rt += 1
 
     def fuse(self):
