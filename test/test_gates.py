@@ -286,6 +286,26 @@ def test_the_column_form_belief_check_is_the_per_belief_check():
             assert np.array_equal(cov[i], checked.cov) and clamped[i] == checked.clamped
     assert len(kinds) >= 10, kinds      # every check was exercised
     assert any(clamped[i] and reasons[i] is None for i in range(len(beliefs)))
+    # Only good ones: the all-good shortcut gives the same (clamped ones among them).
+    good = [b for i, b in enumerate(beliefs) if reasons[i] is None]
+    msg = deserialize_message(serialize_message(pack_team_beliefs(9, good)), TeamBeliefs)
+    reasons_g, cov_g, clamped_g = check_belief_rows(
+        msg.robot_id, msg.frame_id, msg.x, msg.y, msg.covariance, msg.heading, msg.fix_x,
+        msg.fix_y, msg.fix_covariance, msg.meeting_point, 2, 4, 'map', 1e-6, 0.01, 1e3)
+    assert reasons_g == [None] * len(good) and any(clamped_g)
+    for i, b in enumerate(good):
+        checked, _ = check_belief(b, int(b.robot_id), 2, 4, 'map', 1e-6, 0.01, 1e3)
+        assert np.array_equal(cov_g[i], checked.cov) and clamped_g[i] == checked.clamped
+    # ... and one bad belief among them sends every row through the row-by-row checks.
+    bad = next(b for i, b in enumerate(beliefs) if reasons[i] is not None)
+    msg = deserialize_message(serialize_message(pack_team_beliefs(9, good + [bad])),
+                              TeamBeliefs)
+    reasons_b, _, _ = check_belief_rows(
+        msg.robot_id, msg.frame_id, msg.x, msg.y, msg.covariance, msg.heading, msg.fix_x,
+        msg.fix_y, msg.fix_covariance, msg.meeting_point, 2, 4, 'map', 1e-6, 0.01, 1e3)
+    assert reasons_b[:-1] == [None] * len(good)
+    assert reasons_b[-1] == check_belief(bad, int(bad.robot_id), 2, 4, 'map', 1e-6, 0.01,
+                                         1e3)[1]
 
 
 # -- the range gate ------------------------------------------------------------------------

@@ -20,6 +20,12 @@ lockstep mode it computes step k's command once its own fix and detections of
 step k and the step-k beliefs of every robot it detects have arrived (or after
 ``neighbor_timeout``); in real-time mode it acts on each fix with the latest
 beliefs it has. The decision itself is :class:`wasser_agent.agent_core.AgentCore`.
+
+Its clock for the stamp checks (:meth:`AgentNode.now_ns`) is the node's (``/clock``
+with ``use_sim_time``) in real time; in lockstep it is the stamp of its latest fix,
+the simulator's time as its localization tells it, so that a lockstep agent needs no
+``/clock`` (``wasser run`` starts it with ``use_sim_time:=false``): one message a step
+fewer to wake up for.
 """
 import collections
 import math
@@ -269,6 +275,7 @@ class AgentNode(Node):
                         entry(lambda m, j=j: self._receive_belief(j, m)), qos))
         self._inputs = inputs         # fix, detections, teammates' beliefs (state_line)
         self._fixes_seen = 0
+        self._fix_clock = 0       # lockstep: stamp [ns] of the latest usable fix (now_ns)
         # Readers each side of a match must see: this agent's inputs (the simulator's or
         # the relay's and its teammates' writers), and its belief's readers elsewhere.
         self._unmatched = list(inputs)
@@ -329,10 +336,19 @@ class AgentNode(Node):
         matched = {sub.topic_name: sub.get_publisher_count() for sub in self._inputs[:3]}
         status = None if self.pub_status is None else self.pub_status.get_subscription_count()
         return (f'state: {self._fixes_seen} fixes received, step {self._step_rt} '
-                f'(real time) / pending {pending}, clock {self.get_clock().now().nanoseconds} '
-                f'ns, input publishers {matched}, belief readers '
+                f'(real time) / pending {pending}, clock {self.now_ns()} ns (node '
+                f'{self.get_clock().now().nanoseconds} ns), input publishers {matched}, '
+                f'belief readers '
                 f'{self.pub_belief.get_subscription_count()}, status readers {status}, '
                 f'{self.rejected} inputs rejected')
+
+    def now_ns(self) -> int:
+        """ROS time [ns] the stamps of received beliefs are checked against
+        (:func:`check_stamp`): the stamp of the latest fix in lockstep (0 before one,
+        which skips the future test), else the node's clock."""
+        if self.lockstep:
+            return self._fix_clock
+        return self.get_clock().now().nanoseconds
 
     def _status_publisher(self):
         return self.create_publisher(SafetyStatus, 'safety_status', _record_qos())
@@ -376,7 +392,9 @@ class AgentNode(Node):
             self._reject(reason)
             return
         if self.lockstep:
-            self._fixes[stamp_ns(msg.header.stamp)] = msg
+            stamp = stamp_ns(msg.header.stamp)
+            self._fix_clock = max(self._fix_clock, stamp)
+            self._fixes[stamp] = msg
             self._try_start_step()
             return
         if self.batch is not None:
@@ -450,15 +468,22 @@ class AgentNode(Node):
         mean = np.column_stack([x, y])
         fix = np.column_stack([fx, fy])
         fix_cov = fix4.reshape(-1, 2, 2)
-        now = self.get_clock().now().nanoseconds
-        sec, nsec = msg.stamp_sec, msg.stamp_nanosec
+        now = self.now_ns()
+        ids, sec, nsec = ids.tolist(), list(msg.stamp_sec), list(msg.stamp_nanosec)
         step = int(msg.step)
-        for r, i in enumerate(keep.tolist()):
-            checked = None if reasons[r] is not None else CheckedBelief(
-                mean[r], cov[r], fix[r], fix_cov[r], bool(clamped[r]), float(heading[r]),
-                meeting[r])
-            self._take_checked(int(ids[i]), int(sec[i]) * 1_000_000_000 + int(nsec[i]), step,
-                               checked, reasons[r], now)
+        latest = self._latest
+        # _take_checked of each, its rows as Python objects once.
+        for i, reason, m, cv, fx, fc, cl, hd, mp in zip(
+                keep.tolist(), reasons, list(mean), list(cov), list(fix), list(fix_cov),
+                clamped.tolist(), heading.tolist(), list(meeting)):
+            rid, stamp = ids[i], sec[i] * 1_000_000_000 + nsec[i]
+            if reason is None:
+                last = latest.get(rid)
+                reason = check_stamp(stamp, last[0] if last else None, now)
+            if reason is not None:
+                self._reject(reason)
+                continue
+            self._accept_belief(rid, stamp, step, CheckedBelief(m, cv, fx, fc, cl, hd, mp))
         self._try_finish_step()
 
     def _receive_belief(self, topic_id: int, msg: Belief, pre=None):
@@ -532,7 +557,7 @@ class AgentNode(Node):
         if reason is None:
             last = self._latest.get(rid)
             reason = check_stamp(stamp, last[0] if last else None,
-                                 self.get_clock().now().nanoseconds if now is None else now)
+                                 self.now_ns() if now is None else now)
         if reason is not None:
             self._reject(reason)
             return False
@@ -547,7 +572,7 @@ class AgentNode(Node):
             if per is None:
                 per = self._beliefs[rid] = {}
             per[step] = checked
-            if len(per) > 6:
+            if len(per) > 12:       # the last six steps kept, pruned now and then
                 for old in [k for k in per if k < step - 5]:
                     del per[old]
             if self._pending is not None and self._pending[0] == step:
@@ -720,7 +745,7 @@ class AgentNode(Node):
         t_det = stamp_ns(det.header.stamp)
         own_lag = abs(stamp_ns(self._own_stamp) - t_det)
         fresh, silent, found, unseen = [], [], [], {}
-        now = self.get_clock().now().nanoseconds
+        now = None if self.lockstep else self.get_clock().now().nanoseconds
         own = self.core.belief() if ids else None    # what every range is checked against
         for j in ids:
             last = self._local_belief(j)

@@ -153,6 +153,16 @@ def check_belief_rows(robot_id, frame_id: Sequence[str], x, y, cov, heading, fix
     meeting = np.asarray(meeting, float).reshape(n, 2)
     values = np.column_stack([np.asarray(v, float) for v in (x, y, fix_x, fix_y)]) \
         if n else np.zeros((0, 4))
+    heading = np.asarray(heading, float)
+    good = _all_good(rid, frame_id, values, heading, meeting, cov, fix_cov, own_id, n_robots,
+                     frame, c_min, c_max, cov_factor) if n else None
+    if good is not None:
+        lo, hi = good
+        clamped = (lo < c_min) | (hi > c_max)
+        cov2 = cov.reshape(n, 2, 2).copy()
+        for i in np.flatnonzero(lo < c_min):
+            cov2[i], _ = clamp_eigenvalues(cov2[i], c_min, math.inf)
+        return [None] * n, cov2, clamped
     reasons = np.full(n, '', dtype=object)
     # From the last check to the first, so the first failing one is what stays.
     with np.errstate(all='ignore'):
@@ -166,7 +176,7 @@ def check_belief_rows(robot_id, frame_id: Sequence[str], x, y, cov, heading, fix
     cov_reason = _covariance_reasons(cov)
     reasons[cov_reason != ''] = cov_reason[cov_reason != '']
     reasons[~np.all(np.isfinite(meeting), axis=1)] = 'non-finite meeting point'
-    reasons[~np.isfinite(np.asarray(heading, float))] = 'non-finite heading'
+    reasons[~np.isfinite(heading)] = 'non-finite heading'
     reasons[~np.all(np.isfinite(values), axis=1)] = 'non-finite mean'
     reasons[np.array([f != frame for f in frame_id], bool)] = 'wrong frame'
     reasons[rid >= n_robots] = 'unknown robot id'
@@ -176,6 +186,33 @@ def check_belief_rows(robot_id, frame_id: Sequence[str], x, y, cov, heading, fix
     for i in np.flatnonzero((lo < c_min) & (reasons == '')):
         cov2[i], _ = clamp_eigenvalues(cov2[i], c_min, math.inf)
     return [r or None for r in reasons.tolist()], cov2, clamped
+
+
+def _all_good(rid, frame_id, values, heading, meeting, cov, fix_cov, own_id, n_robots, frame,
+              c_min, c_max, cov_factor, tol: float = 1e-9):
+    """The eigenvalues (lo, hi) of the covariances ``cov`` (n, 4) when every belief of
+    :func:`check_belief_rows` passes every check, else None: the common case in a few
+    array operations, with the same tests (:func:`_covariance_reasons`, the gate)."""
+    if not (np.isfinite(values).all() and np.isfinite(heading).all()
+            and np.isfinite(meeting).all() and all(f == frame for f in frame_id)
+            and bool((rid < n_robots).all()) and not bool((rid == own_id).any())):
+        return None
+    both = np.concatenate((cov, fix_cov))
+    if not np.isfinite(both).all():
+        return None
+    a, b, b2, d = both.T
+    if not (bool((a > 0.0).all()) and bool((d > 0.0).all())):
+        return None
+    with np.errstate(all='ignore'):
+        s = np.max(np.abs(both), axis=1)      # > 0 where a > 0: s1 of _covariance_reasons
+        if ((a / s) * (d / s) - (b / s) * (b2 / s) <= 0.0).any() or \
+                (np.abs(b - b2) > tol * np.maximum(1.0, np.maximum(np.abs(b), np.abs(b2)))).any():
+            return None
+    lo, hi = _eigenvalue_rows(both)
+    if not (bool((lo >= c_min / cov_factor).all()) and bool((hi <= cov_factor * c_max).all())):
+        return None
+    n = len(cov)
+    return lo[:n], hi[:n]
 
 
 def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[float],

@@ -19,7 +19,7 @@ exactly those of K separate ``agent_node`` processes, except that
 (docs/performance.md, "How beliefs travel" and "One kernel per process").
 
     python -m wasser_agent.team_node --ros-args --params-file agents.yaml \\
-        -p robot_ids:=[0,1,2,3] -p lockstep:=true -p use_sim_time:=true
+        -p robot_ids:=[0,1,2,3] -p lockstep:=true -p use_sim_time:=false
 """
 import time
 
@@ -85,7 +85,7 @@ class LocalBeliefs:
         checker = self.checker[sender]
         if checker is None:
             return              # alone in the process: nobody here takes it
-        now = checker.get_clock().now().nanoseconds
+        now = checker.now_ns()
         pre = (*checker.check_belief(belief, sender), now)
         stamp, step = stamp_ns(belief.header.stamp), int(belief.step)
         self.latest[sender] = (belief, pre, stamp, step)

@@ -420,8 +420,10 @@ def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep:
     ~23 discovery endpoints, which a run never calls), for many agent processes on one
     host, where every endpoint is announced to every other participant.
     """
+    # In lockstep an agent's clock is its fixes' stamps (AgentNode.now_ns): no /clock,
+    # one message a step fewer for every agent.
     common = ['--params-file', agents_file, '-p', f'lockstep:={str(lockstep).lower()}',
-              '-p', 'use_sim_time:=true']
+              '-p', f'use_sim_time:={str(not lockstep).lower()}']
     if announce:
         common += ['-p', 'announce_when_matched:=true']
     if lean:
