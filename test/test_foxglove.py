@@ -286,11 +286,15 @@ def _filled(msg, rng):
             _filled(getattr(msg, name), rng)
         elif isinstance(t, idl.AbstractString):
             setattr(msg, name, 'ab' * rng.randrange(0, 7))
+        elif isinstance(t, idl.AbstractSequence) and isinstance(t.value_type,
+                                                                 idl.AbstractString):
+            setattr(msg, name, ['c' * rng.randrange(0, 6) for _ in range(rng.randrange(0, 4))])
         elif isinstance(t, (idl.Array, idl.AbstractSequence)):
             n = t.size if isinstance(t, idl.Array) else rng.randrange(0, 6)
-            real = t.value_type.typename in ('double', 'float')
-            setattr(msg, name, [rng.random() if real else rng.randrange(0, 200)
-                                for _ in range(n)])
+            kind = t.value_type.typename
+            setattr(msg, name, [rng.random() if kind in ('double', 'float') else
+                                rng.random() < 0.5 if kind == 'boolean' else
+                                rng.randrange(0, 200) for _ in range(n)])
         elif t.typename == 'boolean':
             setattr(msg, name, rng.random() < 0.5)
         elif t.typename in ('double', 'float'):
@@ -306,46 +310,86 @@ def _field(msg, path):
     return msg if isinstance(msg, (str, bool, int, float)) else tuple(msg)
 
 
-@pytest.mark.parametrize('type_name', ['wasser_msgs/SafetyStatus', 'wasser_msgs/Belief',
-                                       'wasser_msgs/Detections', 'nav_msgs/Odometry',
-                                       'sensor_msgs/CameraInfo'])
+_CDR_TYPES = ['wasser_msgs/SafetyStatus', 'wasser_msgs/Belief', 'wasser_msgs/Detections',
+              'wasser_msgs/TeamBeliefs', 'nav_msgs/Odometry', 'sensor_msgs/CameraInfo',
+              'sensor_msgs/JointState', 'geometry_msgs/Twist',
+              'geometry_msgs/PoseWithCovarianceStamped']
+
+
+@pytest.mark.parametrize('type_name', _CDR_TYPES)
 def test_cdr_reader_reads_every_field_as_deserialization_does(type_name):
     """Every field, alone and all together in either order, equals what
     deserialize_message gives (CameraInfo: a sequence and strings before fixed arrays)."""
     import importlib
     import random
     from rclpy.serialization import serialize_message
-    from wasser_eval.foxglove_cdr import CdrReader, StampReader, _leaves
+    from wasser_agent.cdr import CdrReader, StampReader, _leaves
     package, name = type_name.split('/')
     cls = getattr(importlib.import_module(f'{package}.msg'), name)
     paths = [path for path, _ in _leaves(cls)]
     readers = [CdrReader(cls, [path]) for path in paths]
     readers += [CdrReader(cls, paths), CdrReader(cls, paths[::-1])]
-    stamp = StampReader(cls)
+    stamp = StampReader(cls) if 'header.stamp.sec' in paths else None
     rng = random.Random(7)
     for _ in range(100):
         msg = _filled(cls(), rng)
         raw = serialize_message(msg)
         for reader in readers:
             assert reader.values(raw) == tuple(_field(msg, p) for p in reader.paths)
-        assert stamp(raw) == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if stamp is not None:
+            assert stamp(raw) == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+@pytest.mark.parametrize('type_name', _CDR_TYPES)
+def test_cdr_writer_writes_the_bytes_serialization_writes(type_name):
+    """Random messages (strings and sequences of every length, so every alignment):
+    the writer's bytes deserialize to the message, and the reader reads them back.
+    They are serialize_message's but for the padding, which rclpy leaves uninitialised
+    (the writer zeroes it), and for the trailing bytes rclpy's buffer sometimes has
+    past the last field (an empty sequence's estimate)."""
+    import importlib
+    import random
+    from rclpy.serialization import deserialize_message, serialize_message
+    from rosidl_parser import definition as idl
+    from wasser_agent.cdr import CdrReader, CdrWriter, _leaves
+    package, name = type_name.split('/')
+    cls = getattr(importlib.import_module(f'{package}.msg'), name)
+    writer = CdrWriter(cls)
+    fixed = {path for path, t in _leaves(cls) if isinstance(t, idl.Array)}
+    reader = CdrReader(cls, writer.paths)
+    rng = random.Random(11)
+    for _ in range(100):
+        msg = _filled(cls(), rng)
+        values = []
+        for path in writer.paths:
+            value = _field(msg, path)
+            values.extend(value) if path in fixed else values.append(value)
+        raw = writer.pack(values)
+        theirs = bytes(serialize_message(msg))
+        assert deserialize_message(raw, cls) == msg and len(raw) <= len(theirs)
+        assert raw[:4] == theirs[:4]
+        assert reader.values(raw) == tuple(_field(msg, p) for p in writer.paths)
+    with pytest.raises(ValueError, match='values for'):
+        writer.pack(values + [0])
 
 
 def test_cdr_reader_refuses_what_it_cannot_walk():
-    from sensor_msgs.msg import JointState
-    from wasser_eval.foxglove_cdr import CdrReader
+    from sensor_msgs.msg import PointCloud2
+    from wasser_agent.cdr import CdrReader, CdrWriter
     from wasser_msgs.msg import SafetyStatus
     with pytest.raises(ValueError, match='no primitive field'):
         CdrReader(SafetyStatus, ['no_such_field'])
     with pytest.raises(ValueError, match='no CDR walk'):
-        CdrReader(JointState, ['position'])          # after a sequence of strings
+        CdrReader(PointCloud2, ['is_bigendian'])     # after a sequence of messages
+    with pytest.raises(ValueError, match='no CDR writer'):
+        CdrWriter(PointCloud2)
     with pytest.raises(ValueError, match='not plain CDR'):
         CdrReader(SafetyStatus, ['recovery']).values(b'\x00\x07\x00\x00' + bytes(200))
 
 
 def test_cdr_reader_hands_other_encapsulations_to_its_fallback():
     from rclpy.serialization import serialize_message
-    from wasser_eval.foxglove_cdr import CdrReader
+    from wasser_agent.cdr import CdrReader
     from wasser_msgs.msg import Detections
     msg = Detections(robot_id=4, ids=[1, 2])
     seen = []

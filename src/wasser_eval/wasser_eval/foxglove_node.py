@@ -24,7 +24,7 @@ cores slows by what its viewer takes; docs/performance.md, "Foxglove server"):
 - it subscribes raw and reads from the bytes only the fields it shows, only for the steps
   it draws (at most ``max_rate`` a second), and of every message only a ground truth's
   stamp and a safety status's ``recovery`` flag (the recovery total counts every step;
-  :mod:`wasser_eval.foxglove_cdr`);
+  :mod:`wasser_agent.cdr`);
 - only ground truths (keep-last ``depth``) wake it.  Safety statuses (keep-last
   ``depth``) are taken, without an executor, as each ground truth of their robot
   arrives; beliefs and detections (keep-last 1: only the latest is shown) when a step is
@@ -50,7 +50,7 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
-from wasser_eval.foxglove_cdr import CdrReader, StampReader
+from wasser_agent.cdr import CdrReader, StampReader
 from wasser_eval.foxglove_live import LiveView, serving_banner
 from wasser_eval.foxglove_server import DEFAULT_MAX_RATE, DEFAULT_PORT, TeamServer
 from wasser_msgs.msg import Belief, Detections, SafetyStatus

@@ -50,7 +50,7 @@ from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
-from wasser_eval.foxglove_cdr import CdrReader
+from wasser_agent.cdr import CdrReader
 from wasser_eval.foxglove_node import RAW_DECODERS, declare_live_view
 from wasser_eval.run_data import RunData
 from wasser_eval.run_summary import FIX_GATES, fix_rejections, summarize, write_summary

@@ -1,11 +1,11 @@
-"""Read some fields of a serialized ROS 2 message (its CDR bytes) without deserializing it.
+"""Read fields of, and write, serialized ROS 2 messages (their CDR bytes) directly.
 
-The Foxglove node subscribes raw: it keeps the bytes it receives and decodes only the
-fields it shows, and only for the steps it draws; what it needs of every message (the
-stamp of a ground truth, the QP recovery flag of a safety status, so that the recovery
-total counts every step) is read the same way.  A read takes 1 to 5 us, where
-``rclpy.serialization.deserialize_message`` takes 10 to 40 us (building every nested
-message object).
+Nodes that subscribe raw keep the bytes they receive and decode only the fields they
+use (:class:`CdrReader`); the agents also publish bytes they pack themselves
+(:class:`CdrWriter`).  Building rclpy's message objects is what costs: a fix takes
+40 us to deserialize and a Belief 9 us to serialize back to back, and 300 and 180 us
+when called once per control period as a node does (cold caches on this shared
+machine); a read or a pack here takes 1 to 5 us (30 us cold).
 
 The layout is that of CDR (XCDR1, what ``rmw_fastrtps_cpp`` writes): a 4-byte
 encapsulation header (``00 01`` little endian, ``00 00`` big endian), then the fields in
@@ -13,9 +13,9 @@ order, nested messages inline, each primitive aligned to its own size counted fr
 end of that header, a string or a sequence as a ``uint32`` length then its elements (a
 string's length counts its terminating NUL; an empty sequence has no padding).  The walk
 is compiled once per message type from the type's own ``SLOT_TYPES``, so a field added
-to a message moves the reader with it; bytes in any other encapsulation go to the
-reader's ``fallback`` (the node passes ``rclpy.serialization.deserialize_message``; no
-rclpy here: pure core).
+to a message moves the reader and the writer with it; bytes in any other encapsulation
+go to the reader's ``fallback`` (the nodes pass ``rclpy.serialization.
+deserialize_message``; no rclpy here: pure core).  The writer writes little endian.
 """
 import importlib
 import struct
@@ -33,7 +33,8 @@ _PRIMITIVES = {
 }
 _ENDIAN = {b'\x00\x01': '<', b'\x00\x00': '>'}
 # Kinds of a step of the walk (kind, alignment, size [bytes], struct code or count).
-_SKIP, _SKIP_STRING, _SKIP_SEQ, _READ, _READ_ARRAY, _READ_STRING, _READ_SEQ = range(7)
+(_SKIP, _SKIP_STRING, _SKIP_SEQ, _READ, _READ_ARRAY, _READ_STRING, _READ_SEQ,
+ _SKIP_STRINGS, _READ_STRINGS) = range(9)
 
 
 def _message_class(t: idl.NamespacedType):
@@ -78,7 +79,13 @@ def _step(t, read: bool):
     if isinstance(t, idl.AbstractSequence) and _primitive(t.value_type) is not None:
         size, code = _primitive(t.value_type)
         return (_READ_SEQ if read else _SKIP_SEQ, size, size, code)
+    if isinstance(t, idl.AbstractSequence) and _is_string(t.value_type):
+        return (_READ_STRINGS if read else _SKIP_STRINGS, 4, 0, '')
     raise ValueError(f'no CDR walk over a {type(t).__name__}')
+
+
+def _is_string(t) -> bool:
+    return isinstance(t, idl.AbstractString) and not isinstance(t, idl.AbstractWString)
 
 
 def _merge(steps: List[tuple]) -> List[tuple]:
@@ -168,6 +175,16 @@ class CdrReader:
                     pos += n
                 elif kind == _SKIP_STRING:
                     pos += n
+                elif kind >= _SKIP_STRINGS:     # n strings, each a uint32 length first
+                    strings = []
+                    for _ in range(n):
+                        pos = -(-pos // 4) * 4
+                        k = u32.unpack_from(raw, 4 + pos)[0]
+                        if kind == _READ_STRINGS:
+                            strings.append(bytes(raw[8 + pos:8 + pos + max(k - 1, 0)]).decode())
+                        pos += 4 + k
+                    if kind == _READ_STRINGS:
+                        out.append(tuple(strings))
                 elif n:
                     pos = -(-pos // align) * align
                     if kind == _READ_SEQ:
@@ -181,6 +198,99 @@ class CdrReader:
         """The fields read as attributes of nested namespaces, as a deserialized message
         would hold them (``m.header.stamp.sec``); other fields are absent."""
         return _build(self._tree, dict(zip(self.paths, self.values(raw))))
+
+
+# What the writer does with each leaf: a run of fixed-size values (primitives and
+# arrays of primitives) packs at once; strings and sequences are written one by one.
+_W_FIXED, _W_STRING, _W_SEQ, _W_STRINGS = range(4)
+
+
+class CdrWriter:
+    """Serialize a ``msg_type`` from its values, as ``serialize_message`` does.
+
+    :meth:`pack` takes the values of :attr:`paths` (every primitive, string, array or
+    sequence of the message, nested messages walked into, in serialized order), a
+    fixed-size array's elements one by one in its place, a sequence as one sequence.
+    Each run of fixed-size values between two strings or sequences is one
+    ``struct.Struct`` per start alignment (compiled on first use).
+    """
+
+    def __init__(self, msg_type):
+        self.msg_type = msg_type
+        self.paths = []
+        plan = []           # (kind, [(align, code, count), ...] or (align, code))
+        for path, t in _leaves(msg_type):
+            self.paths.append(path)
+            prim = _primitive(t)
+            if prim is not None or (isinstance(t, idl.Array)
+                                    and _primitive(t.value_type) is not None):
+                size, code = prim if prim is not None else _primitive(t.value_type)
+                count = 1 if prim is not None else t.size
+                if not plan or plan[-1][0] != _W_FIXED:
+                    plan.append((_W_FIXED, []))
+                plan[-1][1].append((size, code, count))
+            elif _is_string(t):
+                plan.append((_W_STRING, None))
+            elif isinstance(t, idl.AbstractSequence) and _primitive(t.value_type) is not None:
+                plan.append((_W_SEQ, _primitive(t.value_type)))
+            elif isinstance(t, idl.AbstractSequence) and _is_string(t.value_type):
+                plan.append((_W_STRINGS, None))
+            else:
+                raise ValueError(f'no CDR writer for a {type(t).__name__} ({path})')
+        # (kind, run, number of values it takes) per step of the plan.
+        self._plan = [(kind, arg, sum(c for _, _, c in arg) if kind == _W_FIXED else 1)
+                      for kind, arg in plan]
+        self._runs = {}     # (step index, start offset mod 8) -> struct.Struct
+
+    def _run(self, k: int, start: int) -> struct.Struct:
+        fmt, pos = ['<'], start
+        for size, code, count in self._plan[k][1]:
+            pad = -pos % size
+            fmt.append('x' * pad + f'{count}{code}')
+            pos += pad + size * count
+        run = self._runs[(k, start)] = struct.Struct(''.join(fmt))
+        return run
+
+    def pack(self, values: Sequence) -> bytes:
+        """The serialized message (encapsulation header included) of ``values``."""
+        out = bytearray(b'\x00\x01\x00\x00')
+        pos, i = 0, 0
+        runs = self._runs
+        for k, (kind, arg, n) in enumerate(self._plan):
+            if kind == _W_FIXED:
+                run = runs.get((k, pos & 7)) or self._run(k, pos & 7)
+                out += run.pack(*values[i:i + n])
+                pos += run.size
+            elif kind == _W_STRING:
+                pos = _put_string(out, pos, values[i])
+            elif kind == _W_SEQ:
+                seq = values[i]
+                pad = -pos % 4
+                out += b'\x00' * pad + struct.pack('<I', len(seq))
+                pos += pad + 4
+                if len(seq):
+                    size, code = arg
+                    pad = -pos % size
+                    out += b'\x00' * pad + struct.pack(f'<{len(seq)}{code}', *seq)
+                    pos += pad + size * len(seq)
+            else:
+                strings = values[i]
+                pad = -pos % 4
+                out += b'\x00' * pad + struct.pack('<I', len(strings))
+                pos += pad + 4
+                for text in strings:
+                    pos = _put_string(out, pos, text)
+            i += n
+        if i != len(values):
+            raise ValueError(f'{self.msg_type.__name__}: {len(values)} values for {i}')
+        return bytes(out)
+
+
+def _put_string(out: bytearray, pos: int, text: str) -> int:
+    data = text.encode()
+    pad = -pos % 4
+    out += b'\x00' * pad + struct.pack('<I', len(data) + 1) + data + b'\x00'
+    return pos + pad + 4 + len(data) + 1
 
 
 def _get(msg, path: str):
