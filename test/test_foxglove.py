@@ -369,8 +369,11 @@ def test_cdr_writer_writes_the_bytes_serialization_writes(type_name):
         assert deserialize_message(raw, cls) == msg and len(raw) <= len(theirs)
         assert raw[:4] == theirs[:4]
         assert reader.values(raw) == tuple(_field(msg, p) for p in writer.paths)
+        assert writer.pack_fields({p: _field(msg, p) for p in writer.paths}) == raw
     with pytest.raises(ValueError, match='values for'):
         writer.pack(values + [0])
+    with pytest.raises(KeyError):
+        writer.pack_fields({p: _field(msg, p) for p in writer.paths[1:]})
 
 
 def test_cdr_reader_refuses_what_it_cannot_walk():

@@ -33,6 +33,7 @@ import random
 import signal
 import time
 from dataclasses import fields
+from types import SimpleNamespace
 
 import numpy as np
 import rclpy
@@ -44,10 +45,12 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_service import ParameterService
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.serialization import deserialize_message
 
 from wasser_agent.belief_relay_node import team_beliefs_qos, unpack_team_beliefs
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, FixRejected, NeighborBelief
+from wasser_agent.cdr import CdrReader, CdrWriter, message_paths
 from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, CheckedBelief, check_belief,
                                  check_belief_rows, check_fix, check_quaternion,
                                  check_stamp, clean_detections, detection_ranges,
@@ -109,6 +112,42 @@ PARAMETER_DOCS = {
 }
 #: Each rejection cause is logged at most once per this period [s].
 REJECT_LOG_PERIOD_S = 5.0
+
+# The agent subscribes and publishes raw (wasser_agent.cdr): its inputs are read into
+# namespaces with their messages' attribute paths, its outputs packed from values.
+# rclpy's message objects cost an agent more per period than its own step does.
+_READ = {cls: CdrReader(cls, message_paths(cls), deserialize_message)
+         for cls in (PoseWithCovarianceStamped, Detections, Belief, TeamBeliefs)}
+_BELIEF, _STATUS, _TWIST = CdrWriter(Belief), CdrWriter(SafetyStatus), CdrWriter(Twist)
+_STOP = _TWIST.pack([0.0] * 6)
+
+
+def _raw(cls, callback):
+    """``callback`` taking the namespace :class:`CdrReader` reads from raw ``cls`` bytes."""
+    read = _READ[cls].message
+    return lambda raw: callback(read(raw))
+
+
+def belief_record(sec, nanosec, frame, robot_id, step, own) -> SimpleNamespace:
+    """A belief as the agents keep and publish it: a wasser_msgs/Belief's attributes
+    (arrays as tuples) from ``own`` (AgentCore.on_fix's), stamped ``sec``, ``nanosec``."""
+    return SimpleNamespace(
+        header=SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec),
+                               frame_id=frame),
+        robot_id=robot_id, step=step, x=float(own.mean[0]), y=float(own.mean[1]),
+        covariance=tuple(own.cov.reshape(4).tolist()), heading=float(own.heading),
+        heading_variance=float(own.heading_var), covariance_clamped=bool(own.clamped),
+        fix_x=float(own.fix[0]), fix_y=float(own.fix[1]),
+        fix_covariance=tuple(own.fix_cov.reshape(4).tolist()),
+        meeting_point=(float(own.meeting[0]), float(own.meeting[1])))
+
+
+def belief_bytes(b) -> bytes:
+    """The serialized wasser_msgs/Belief of a :func:`belief_record`."""
+    return _BELIEF.pack([b.header.stamp.sec, b.header.stamp.nanosec, b.header.frame_id,
+                         b.robot_id, b.step, b.x, b.y, *b.covariance, b.heading,
+                         b.heading_variance, b.covariance_clamped, b.fix_x, b.fix_y,
+                         *b.fix_covariance, *b.meeting_point])
 _POSITIVE = ('dt', 'd_th', 'cbf_gain', 'sensing_range', 'v_max', 'omega_max', 'k_omega',
              'weight_floor', 'c_min', 'c_max')
 
@@ -245,8 +284,8 @@ class AgentNode(Node):
         self.frame_id = self.config.frame   # the scenario's, like every config field
         self.core = (make_core(self.robot_id, self.config) if make_core is not None
                      else AgentCore(self.robot_id, self.config))
-        # Refilled and published every step (rclpy serializes at publish).
-        self._cmd_msg, self._status_msg = Twist(), SafetyStatus()
+        self._cmd = (0.0, 0.0)       # (v, omega) of the last command published
+        self._own_stamp = (0, 0)     # (sec, nanosec) of the latest fused fix
         #: Set by a team_node: takes this agent's decision inputs and decides several
         #: agents in one kernel call (submit, then settle after each callback).
         self.batch = None
@@ -261,18 +300,22 @@ class AgentNode(Node):
         self.pub_status = None if announce else self._status_publisher()
         entry = self._entry
         inputs = [
-            self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(self._on_fix), qos),
-            self.create_subscription(Detections, 'detections', entry(self._on_detections), qos)]
+            self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(
+                _raw(PoseWithCovarianceStamped, self._on_fix)), qos, raw=True),
+            self.create_subscription(Detections, 'detections', entry(
+                _raw(Detections, self._on_detections)), qos, raw=True)]
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
         if team_topic:
             inputs.append(self.create_subscription(
-                TeamBeliefs, team_topic, entry(self._on_team_beliefs), team_beliefs_qos()))
+                TeamBeliefs, team_topic, entry(_raw(TeamBeliefs, self._on_team_beliefs)),
+                team_beliefs_qos(), raw=True))
         else:
             for j in range(self.config.n_robots):
                 if j != self.robot_id and j not in self.local_ids:
                     inputs.append(self.create_subscription(
                         Belief, self.belief_topic.format(id=j),
-                        entry(lambda m, j=j: self._receive_belief(j, m)), qos))
+                        entry(_raw(Belief, lambda m, j=j: self._receive_belief(j, m))), qos,
+                        raw=True))
         self._inputs = inputs         # fix, detections, teammates' beliefs (state_line)
         self._fixes_seen = 0
         self._fix_clock = 0       # lockstep: stamp [ns] of the latest usable fix (now_ns)
@@ -643,7 +686,7 @@ class AgentNode(Node):
         if not self._stopped_for_silence and \
                 _wall() - self._last_fix_wall > self.fix_timeout:
             # No localization: the robot must not keep its last command.
-            self.pub_cmd.publish(Twist())
+            self.pub_cmd.publish(_STOP)
             self._stopped_for_silence = True
             self.get_logger().warning(f'no fix for {self.fix_timeout} s: commanding zero '
                                       'velocity until fixes resume')
@@ -695,19 +738,9 @@ class AgentNode(Node):
             self.get_logger().warning(
                 f'estimator re-initialised from the fix after {self.config.gate_reset_after} '
                 f'consecutive innovation rejections ({self.core.estimator_resets} so far)')
-        out = Belief()
-        out.header.stamp = msg.header.stamp
-        out.header.frame_id = self.frame_id
-        out.robot_id = self.robot_id
-        out.step = step
-        out.x, out.y = float(own.mean[0]), float(own.mean[1])
-        out.covariance = own.cov.reshape(4).tolist()
-        out.heading, out.heading_variance = float(own.heading), float(own.heading_var)
-        out.covariance_clamped = bool(own.clamped)
-        out.fix_x, out.fix_y = float(own.fix[0]), float(own.fix[1])
-        out.fix_covariance = own.fix_cov.reshape(4).tolist()
-        out.meeting_point = [float(own.meeting[0]), float(own.meeting[1])]
-        self._own_stamp = msg.header.stamp
+        stamp = msg.header.stamp
+        self._own_stamp = (int(stamp.sec), int(stamp.nanosec))
+        out = belief_record(*self._own_stamp, self.frame_id, self.robot_id, step, own)
         if publish:
             self._publish_belief(out)
         return out
@@ -715,9 +748,9 @@ class AgentNode(Node):
     def _publish_belief(self, out: Belief, share: bool = True):
         # share: also hand it to the agents beside this one (false: already done).
         if self.outbox is not None:
-            self.outbox.append((self.pub_belief, out))
+            self.outbox.append((self.pub_belief, belief_bytes(out)))
         else:
-            self.pub_belief.publish(out)
+            self.pub_belief.publish(belief_bytes(out))
         if share and self.share_belief is not None:
             self.share_belief(self.robot_id, out)
 
@@ -743,7 +776,7 @@ class AgentNode(Node):
             self.local_board.pull(self, ids)
         ranges = detection_ranges(det.ids, det.ranges, self.robot_id, c.n_robots)
         t_det = stamp_ns(det.header.stamp)
-        own_lag = abs(stamp_ns(self._own_stamp) - t_det)
+        own_lag = abs(self._own_stamp[0] * 1_000_000_000 + self._own_stamp[1] - t_det)
         fresh, silent, found, unseen = [], [], [], {}
         now = None if self.lockstep else self.get_clock().now().nanoseconds
         own = self.core.belief() if ids else None    # what every range is checked against
@@ -811,48 +844,42 @@ class AgentNode(Node):
             # and finished late (its neighbours' beliefs arrived, or their wait timed
             # out) must not set the robot moving again on stale localization.
             v, omega = 0.0, 0.0
-        cmd = self._cmd_msg
-        cmd.linear.x, cmd.angular.z = v, omega
-        self.pub_cmd.publish(cmd)
+        self._cmd = (v, omega)
+        self.pub_cmd.publish(_TWIST.pack([v, 0.0, 0.0, 0.0, 0.0, omega]))
         if report:
             self.report(step, d)
 
     def report(self, step: int, d):
         """Publish step ``step``'s safety status from the decision ``d`` and the
-        command :meth:`act` published (``_cmd_msg``)."""
-        v, omega = self._cmd_msg.linear.x, self._cmd_msg.angular.z
+        command :meth:`act` published."""
+        v, omega = self._cmd
         r = d.safety
-        st = self._status_msg
-        st.header.stamp = self._own_stamp
-        st.header.frame_id = self.frame_id
-        st.robot_id, st.step = self.robot_id, step
-        st.u_nominal = [float(x) for x in d.u_nom]
-        st.u_applied = [float(x) for x in r.u]
-        st.linear_velocity, st.angular_velocity = v, omega
-        st.active_collision, st.active_connectivity = r.n_collision, r.n_connectivity
-        st.active_obstacle, st.active_boundary = r.n_obstacle, r.n_boundary
-        st.active_speed = r.n_speed
-        st.min_barrier = float(r.min_barrier)
-        st.solver_status = r.status
-        st.solve_time_us = float(r.solve_time_us)
-        st.fallback = bool(r.fallback)
-        st.recovery = r.status == 'recovery'
-        st.recovery_rate = float(r.recovery_rate)
-        st.covariance_above_c_max = min(self.core.estimator.n_above_c_max, 2 ** 32 - 1)
-        st.n_neighbors = d.n_neighbors
-        st.weight_saturations = min(d.n_saturated, 65535)
-        st.rejected_messages = self.rejected
         g = self.gate_counts
-        st.rejected_innovation = min(g['innovation'], 2 ** 32 - 1)
-        st.rejected_outside_arena = min(g['outside_arena'], 2 ** 32 - 1)
-        st.rejected_quaternion = min(g['quaternion'], 2 ** 32 - 1)
-        st.rejected_covariance = min(g['covariance'], 2 ** 32 - 1)
-        st.rejected_range_mismatch = min(g['range_mismatch'], 2 ** 32 - 1)
-        st.estimator_resets = min(self.core.estimator_resets, 2 ** 32 - 1)
+        u32 = 2 ** 32 - 1
+        status = _STATUS.pack_fields({
+            'header.stamp.sec': self._own_stamp[0], 'header.stamp.nanosec': self._own_stamp[1],
+            'header.frame_id': self.frame_id, 'robot_id': self.robot_id, 'step': step,
+            'u_nominal': [float(x) for x in d.u_nom], 'u_applied': [float(x) for x in r.u],
+            'linear_velocity': v, 'angular_velocity': omega,
+            'active_collision': r.n_collision, 'active_connectivity': r.n_connectivity,
+            'active_obstacle': r.n_obstacle, 'active_boundary': r.n_boundary,
+            'active_speed': r.n_speed, 'min_barrier': float(r.min_barrier),
+            'solver_status': r.status, 'solve_time_us': float(r.solve_time_us),
+            'fallback': bool(r.fallback), 'recovery': r.status == 'recovery',
+            'recovery_rate': float(r.recovery_rate),
+            'covariance_above_c_max': min(self.core.estimator.n_above_c_max, u32),
+            'n_neighbors': d.n_neighbors, 'weight_saturations': min(d.n_saturated, 65535),
+            'rejected_messages': min(self.rejected, u32),
+            'rejected_innovation': min(g['innovation'], u32),
+            'rejected_outside_arena': min(g['outside_arena'], u32),
+            'rejected_quaternion': min(g['quaternion'], u32),
+            'rejected_covariance': min(g['covariance'], u32),
+            'rejected_range_mismatch': min(g['range_mismatch'], u32),
+            'estimator_resets': min(self.core.estimator_resets, u32)})
         if self.pub_status is None:     # deciding before every input was matched
             self._announce_timer.cancel()
             self.pub_status = self._status_publisher()
-        self.pub_status.publish(st)
+        self.pub_status.publish(status)
 
     def _note_unseen(self, cap: float):
         """Count (and now and then log) a step with robots known only by their range."""

@@ -64,6 +64,12 @@ def _leaves(cls, prefix: str = '') -> Iterator[Tuple[str, object]]:
             yield path, t
 
 
+def message_paths(cls) -> List[str]:
+    """The dotted path of each value of ``cls`` in serialized order (what a
+    :class:`CdrReader` of the whole message reads, and a :class:`CdrWriter` packs)."""
+    return [path for path, _ in _leaves(cls)]
+
+
 def _step(t, read: bool):
     """The walk's step over (or reading) one value of IDL type ``t``."""
     prim = _primitive(t)
@@ -237,6 +243,7 @@ class CdrWriter:
                 plan.append((_W_STRINGS, None))
             else:
                 raise ValueError(f'no CDR writer for a {type(t).__name__} ({path})')
+        self._arrays = {path for path, t in _leaves(msg_type) if isinstance(t, idl.Array)}
         # (kind, run, number of values it takes) per step of the plan.
         self._plan = [(kind, arg, sum(c for _, _, c in arg) if kind == _W_FIXED else 1)
                       for kind, arg in plan]
@@ -284,6 +291,24 @@ class CdrWriter:
         if i != len(values):
             raise ValueError(f'{self.msg_type.__name__}: {len(values)} values for {i}')
         return bytes(out)
+
+
+    def pack_fields(self, fields: dict) -> bytes:
+        """:meth:`pack` of ``fields`` (path -> value, a fixed-size array as a sequence).
+
+        Raises
+        ------
+        KeyError
+            When a field of the message is not given.
+        """
+        values, arrays = [], self._arrays
+        for path in self.paths:
+            value = fields[path]
+            if path in arrays:
+                values.extend(value)
+            else:
+                values.append(value)
+        return self.pack(values)
 
 
 def _put_string(out: bytearray, pos: int, text: str) -> int:
