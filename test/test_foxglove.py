@@ -286,8 +286,8 @@ def _filled(msg, rng):
             _filled(getattr(msg, name), rng)
         elif isinstance(t, idl.AbstractString):
             setattr(msg, name, 'ab' * rng.randrange(0, 7))
-        elif isinstance(t, idl.AbstractSequence) and isinstance(t.value_type,
-                                                                 idl.AbstractString):
+        elif isinstance(t, idl.AbstractSequence) and \
+                isinstance(t.value_type, idl.AbstractString):
             setattr(msg, name, ['c' * rng.randrange(0, 6) for _ in range(rng.randrange(0, 4))])
         elif isinstance(t, (idl.Array, idl.AbstractSequence)):
             n = t.size if isinstance(t, idl.Array) else rng.randrange(0, 6)

@@ -148,6 +148,8 @@ def belief_bytes(b) -> bytes:
                          b.robot_id, b.step, b.x, b.y, *b.covariance, b.heading,
                          b.heading_variance, b.covariance_clamped, b.fix_x, b.fix_y,
                          *b.fix_covariance, *b.meeting_point])
+
+
 _POSITIVE = ('dt', 'd_th', 'cbf_gain', 'sensing_range', 'v_max', 'omega_max', 'k_omega',
              'weight_floor', 'c_min', 'c_max')
 

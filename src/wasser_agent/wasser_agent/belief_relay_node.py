@@ -30,12 +30,17 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 
+from wasser_agent.cdr import CdrReader, CdrWriter, message_paths
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_msgs.msg import Belief, TeamBeliefs
 
 #: Default topic of the gathered beliefs.
 TEAM_BELIEFS_TOPIC = '/wasser/team_beliefs'
+# Raw in and out (wasser_agent.cdr): the relay is on every lockstep step's path.
+_BELIEF = CdrReader(Belief, message_paths(Belief), deserialize_message)
+_TEAM = CdrWriter(TeamBeliefs)
 
 
 def team_beliefs_qos(depth: int = 50) -> QoSProfile:
@@ -71,11 +76,13 @@ class BeliefRelay(Node):
         self.dropped = 0
         for j in range(self.n):
             self.create_subscription(Belief, belief_topic.format(id=j),
-                                     lambda m, j=j: self._on_belief(j, m), team_beliefs_qos())
+                                     lambda raw, j=j: self._on_belief(j, _BELIEF.message(raw)),
+                                     team_beliefs_qos(), raw=True)
         self.create_timer(0.05, self._flush_late, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'relaying the beliefs of {self.n} robots to {output}')
 
-    def _on_belief(self, j: int, msg: Belief):
+    def _on_belief(self, j: int, msg):
+        # msg: a wasser_msgs/Belief, or its fields read from the bytes (_BELIEF).
         step = int(msg.step)
         if int(msg.robot_id) != j or step <= self._sent:
             self.dropped += 1      # another robot's claim, or a step already sent
@@ -102,31 +109,43 @@ class BeliefRelay(Node):
         got = self._steps.pop(step)
         self._first.pop(step, None)
         self._sent = max(self._sent, step)
-        self.pub.publish(pack_team_beliefs(step, [got[j] for j in sorted(got)]))
+        self.pub.publish(_TEAM.pack_fields(team_beliefs_fields(
+            step, [got[j] for j in sorted(got)])))
 
 
-def pack_team_beliefs(step: int, beliefs) -> TeamBeliefs:
-    """The TeamBeliefs of ``beliefs`` (wasser_msgs/Belief, ascending robot id) at ``step``.
+def team_beliefs_fields(step: int, beliefs) -> dict:
+    """The TeamBeliefs of ``beliefs`` (wasser_msgs/Belief or their fields, ascending robot
+    id) at ``step``, by field path (``CdrWriter.pack_fields``).
 
     Entry i of each array is field by field ``beliefs[i]``; the header is the first one's.
     """
+    head = beliefs[0].header
+    return {
+        'header.stamp.sec': head.stamp.sec, 'header.stamp.nanosec': head.stamp.nanosec,
+        'header.frame_id': head.frame_id, 'step': step,
+        'robot_id': [b.robot_id for b in beliefs],
+        'frame_id': [b.header.frame_id for b in beliefs],
+        'stamp_sec': [b.header.stamp.sec for b in beliefs],
+        'stamp_nanosec': [b.header.stamp.nanosec for b in beliefs],
+        'x': [b.x for b in beliefs], 'y': [b.y for b in beliefs],
+        'covariance': [v for b in beliefs for v in b.covariance],
+        'heading': [b.heading for b in beliefs],
+        'heading_variance': [b.heading_variance for b in beliefs],
+        'covariance_clamped': [b.covariance_clamped for b in beliefs],
+        'fix_x': [b.fix_x for b in beliefs], 'fix_y': [b.fix_y for b in beliefs],
+        'fix_covariance': [v for b in beliefs for v in b.fix_covariance],
+        'meeting_point': [v for b in beliefs for v in b.meeting_point]}
+
+
+def pack_team_beliefs(step: int, beliefs) -> TeamBeliefs:
+    """:func:`team_beliefs_fields` as a wasser_msgs/TeamBeliefs message."""
     out = TeamBeliefs()
-    out.header = beliefs[0].header
-    out.step = step
-    out.robot_id = [b.robot_id for b in beliefs]
-    out.frame_id = [b.header.frame_id for b in beliefs]
-    out.stamp_sec = [b.header.stamp.sec for b in beliefs]
-    out.stamp_nanosec = [b.header.stamp.nanosec for b in beliefs]
-    out.x = [b.x for b in beliefs]
-    out.y = [b.y for b in beliefs]
-    out.covariance = [v for b in beliefs for v in b.covariance]
-    out.heading = [b.heading for b in beliefs]
-    out.heading_variance = [b.heading_variance for b in beliefs]
-    out.covariance_clamped = [b.covariance_clamped for b in beliefs]
-    out.fix_x = [b.fix_x for b in beliefs]
-    out.fix_y = [b.fix_y for b in beliefs]
-    out.fix_covariance = [v for b in beliefs for v in b.fix_covariance]
-    out.meeting_point = [v for b in beliefs for v in b.meeting_point]
+    for path, value in team_beliefs_fields(step, beliefs).items():
+        *parents, name = path.split('.')
+        target = out
+        for parent in parents:
+            target = getattr(target, parent)
+        setattr(target, name, value)
     return out
 
 

@@ -70,6 +70,12 @@ def message_paths(cls) -> List[str]:
     return [path for path, _ in _leaves(cls)]
 
 
+def fields_of(msg) -> dict:
+    """``msg``'s values by :func:`message_paths` (arrays and sequences as tuples): the
+    ``fields`` of :meth:`CdrWriter.pack_fields`, to refill and pack."""
+    return {path: _get(msg, path) for path in message_paths(type(msg))}
+
+
 def _step(t, read: bool):
     """The walk's step over (or reading) one value of IDL type ``t``."""
     prim = _primitive(t)
@@ -291,7 +297,6 @@ class CdrWriter:
         if i != len(values):
             raise ValueError(f'{self.msg_type.__name__}: {len(values)} values for {i}')
         return bytes(out)
-
 
     def pack_fields(self, fields: dict) -> bytes:
         """:meth:`pack` of ``fields`` (path -> value, a fixed-size array as a sequence).

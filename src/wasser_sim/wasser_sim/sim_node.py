@@ -38,11 +38,13 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, String
 
 from wasser_agent.belief_relay_node import TEAM_BELIEFS_TOPIC
+from wasser_agent.cdr import CdrReader, CdrWriter, fields_of
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
@@ -54,6 +56,12 @@ from wasser_sim.world import World
 UNMEASURED_VARIANCE = 1e6
 #: History of the simulator's reliable publishers: ~2 s of steps at 150 steps/s.
 WRITER_DEPTH = 300
+
+_STATUS = CdrReader(SafetyStatus, ['step', 'linear_velocity', 'angular_velocity'],
+                    deserialize_message)
+_TWIST = CdrReader(Twist, ['linear.x', 'angular.z'], deserialize_message)
+_FIX, _DETECTIONS = CdrWriter(PoseWithCovarianceStamped), CdrWriter(Detections)
+_ODOMETRY = CdrWriter(Odometry)
 
 
 class SimulatorNode(Node):
@@ -134,24 +142,27 @@ class SimulatorNode(Node):
                                                       reliable))
             self.pub_det.append(self.create_publisher(Detections, f'{ns}/detections', reliable))
             self.pub_gt.append(self.create_publisher(Odometry, f'{ns}/ground_truth', reliable))
+            # Raw: the fields read from the bytes (wasser_agent.cdr), no message object.
             self.create_subscription(SafetyStatus, f'{ns}/safety_status',
-                                     lambda m, i=i: self._on_status(i, m), reliable)
+                                     lambda raw, i=i: self._on_status(i, *_STATUS.values(raw)),
+                                     reliable, raw=True)
             if self.mode == 'realtime':
                 # Lockstep takes each command from the status that names its step.
                 self.create_subscription(Twist, f'{ns}/cmd_vel',
-                                         lambda m, i=i: self._on_cmd_vel(i, m), reliable)
-        # One message of each kind per robot, refilled every step (rclpy serializes at
-        # publish): building 30 messages a step from scratch was a third of its cost.
-        self._fix_msg = [PoseWithCovarianceStamped() for _ in range(self.n)]
-        self._det_msg = [Detections() for _ in range(self.n)]
-        self._odom_msg = [Odometry() for _ in range(self.n)]
+                                         lambda raw, i=i: self._on_cmd_vel(i, *_TWIST.values(raw)),
+                                         reliable, raw=True)
+        # The fields of one message of each kind per robot, refilled every step and packed
+        # (wasser_agent.cdr): rclpy's conversion of 3 N messages a step was most of its cost.
+        self._fix_fields, self._det_fields, self._odom_fields = [], [], []
         for i in range(self.n):
-            self._fix_msg[i].header.frame_id = self.frame_id
-            self._det_msg[i].header.frame_id = self.frame_id
-            self._det_msg[i].robot_id = i
-            self._det_msg[i].sensing_range = float(self.scenario.sensing_range)
-            self._odom_msg[i].header.frame_id = self.frame_id
-            self._odom_msg[i].child_frame_id = f'robot_{i}/base_link'
+            fix, det, odom = PoseWithCovarianceStamped(), Detections(), Odometry()
+            fix.header.frame_id = det.header.frame_id = odom.header.frame_id = self.frame_id
+            det.robot_id = i
+            det.sensing_range = float(self.scenario.sensing_range)
+            odom.child_frame_id = f'robot_{i}/base_link'
+            self._fix_fields.append(fields_of(fix))
+            self._det_fields.append(fields_of(det))
+            self._odom_fields.append(fields_of(odom))
         self._cov = [0.0] * 36
         self._cov[14] = self._cov[21] = self._cov[28] = UNMEASURED_VARIANCE
         if estop_topic:
@@ -268,36 +279,39 @@ class SimulatorNode(Node):
         cov = self._cov
         step = self.step
         for i in range(self.n):
-            fix = self._fix_msg[i]
-            fix.header.stamp = stamp
-            pose = fix.pose.pose
-            pose.position.x, pose.position.y = float(fx.z[i, 0]), float(fx.z[i, 1])
-            pose.orientation.z, pose.orientation.w = yaw_quaternion(float(fx.heading[i]))
+            fix = self._fix_fields[i]
+            fix['header.stamp.sec'], fix['header.stamp.nanosec'] = stamp.sec, stamp.nanosec
+            fix['pose.pose.position.x'] = float(fx.z[i, 0])
+            fix['pose.pose.position.y'] = float(fx.z[i, 1])
+            fix['pose.pose.orientation.z'], fix['pose.pose.orientation.w'] = \
+                yaw_quaternion(float(fx.heading[i]))
             cov[0], cov[1] = float(fx.R[i, 0, 0]), float(fx.R[i, 0, 1])
             cov[6], cov[7] = float(fx.R[i, 1, 0]), float(fx.R[i, 1, 1])
             cov[35] = float(fx.heading_var[i])
-            fix.pose.covariance = cov
-            det = self._det_msg[i]
-            det.header.stamp, det.step = stamp, step
+            fix['pose.covariance'] = cov
+            det = self._det_fields[i]
+            det['header.stamp.sec'], det['header.stamp.nanosec'] = stamp.sec, stamp.nanosec
+            det['step'] = step
             ids, ranges = sens.detected(i)
-            det.ids = ids.tolist()
-            det.ranges = ranges.tolist()
-            self.pub_det[i].publish(det)
-            self.pub_fix[i].publish(fix)
+            det['ids'], det['ranges'] = ids.tolist(), ranges.tolist()
+            self.pub_det[i].publish(_DETECTIONS.pack_fields(det))
+            self.pub_fix[i].publish(_FIX.pack_fields(fix))
         # The ground truths last: the agents (the step's critical path) need only the
         # fixes and detections, and can start on them while these go out.
         for i in range(self.n):
             self.pub_gt[i].publish(self._odometry(i, stamp))
         self.t_step = time.monotonic()
 
-    def _odometry(self, i, stamp) -> Odometry:
-        odom = self._odom_msg[i]
-        odom.header.stamp = stamp
+    def _odometry(self, i, stamp) -> bytes:
+        """Robot ``i``'s ground truth at ``stamp``: a serialized nav_msgs/Odometry."""
+        odom = self._odom_fields[i]
+        odom['header.stamp.sec'], odom['header.stamp.nanosec'] = stamp.sec, stamp.nanosec
         x, y, th = self.world.poses[i]
-        odom.pose.pose.position.x, odom.pose.pose.position.y = float(x), float(y)
-        odom.pose.pose.orientation.z, odom.pose.pose.orientation.w = yaw_quaternion(float(th))
-        odom.twist.twist.linear.x, odom.twist.twist.angular.z = self.last_cmd[i]
-        return odom
+        odom['pose.pose.position.x'], odom['pose.pose.position.y'] = float(x), float(y)
+        odom['pose.pose.orientation.z'], odom['pose.pose.orientation.w'] = \
+            yaw_quaternion(float(th))
+        odom['twist.twist.linear.x'], odom['twist.twist.angular.z'] = self.last_cmd[i]
+        return _ODOMETRY.pack_fields(odom)
 
     def _event(self, text: str):
         self.get_logger().warning(text)
@@ -316,13 +330,14 @@ class SimulatorNode(Node):
 
     # -- lockstep ------------------------------------------------------------------
 
-    def _on_status(self, i: int, msg: SafetyStatus):
-        if self.mode != 'lockstep' or not self.started or int(msg.step) != self.step:
+    def _on_status(self, i: int, step: int, v: float, omega: float):
+        """Robot ``i``'s safety status of ``step``, commanding ``v``, ``omega``."""
+        if self.mode != 'lockstep' or not self.started or step != self.step:
             return
         if i in self.silent:
             self.silent.discard(i)
             self._event(f'step {self.step}: robot {i} is commanding again')
-        self.commands[i] = (float(msg.linear_velocity), float(msg.angular_velocity))
+        self.commands[i] = (float(v), float(omega))
         if len(self.commands) + len(self.silent - set(self.commands)) >= self.n:
             self._advance()
 
@@ -346,9 +361,9 @@ class SimulatorNode(Node):
 
     # -- real time -------------------------------------------------------------------
 
-    def _on_cmd_vel(self, i: int, msg: Twist):
+    def _on_cmd_vel(self, i: int, v: float, omega: float):
         if self.mode == 'realtime':
-            self.latest_cmd[i] = (float(msg.linear.x), float(msg.angular.z), time.monotonic())
+            self.latest_cmd[i] = (float(v), float(omega), time.monotonic())
 
     def _realtime_tick(self):
         if self.done.done():
