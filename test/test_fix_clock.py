@@ -1,5 +1,6 @@
-"""A lockstep agent checks the stamps of what it receives against its fixes' stamps:
-it needs no /clock (wasser run starts it with use_sim_time:=false)."""
+"""An agent in process: a lockstep agent checks the stamps of what it receives against
+its fixes' stamps, needing no /clock (wasser run starts it with use_sim_time:=false);
+bytes that do not read as their message are rejected, not a crash."""
 import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
 
@@ -55,6 +56,34 @@ def test_a_lockstep_agent_checks_belief_stamps_against_its_latest_fix(monkeypatc
         # An older fix does not turn the clock back.
         node._on_fix(_fix(frame, 99 * S))
         assert node.now_ns() == 100 * S
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.shutdown()
+        reservation.release()
+
+
+def test_bytes_that_do_not_read_as_their_message_are_rejected(monkeypatch):
+    from rclpy.serialization import serialize_message
+    reservation = DomainReservation()
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    rclpy.init(domain_id=reservation.domain_id)
+    node = None
+    try:
+        node = AgentNode(robot_id=0, namespace='/robot_0')
+        on_fix, on_detections, on_belief = (sub.callback for sub in node._inputs[:3])
+        good = bytes(serialize_message(_fix(node.frame_id, 5 * S)))
+        on_fix(good[:40])                                   # truncated
+        on_detections(b'\x00\x01\x00\x00')                  # a header, nothing else
+        bad_text = bytearray(serialize_message(_belief(node.frame_id, 1, 5 * S, 0)))
+        bad_text[16:18] = b'\xff\xfe'                        # the frame id, not UTF-8
+        on_belief(bytes(bad_text))
+        assert node.rejected_by == {
+            'malformed PoseWithCovarianceStamped (error)': 1,
+            'malformed Detections (error)': 1,
+            'malformed Belief (UnicodeDecodeError)': 1}, node.rejected_by
+        on_fix(good)                                        # and the next good one is used
+        assert node.now_ns() == 5 * S
     finally:
         if node is not None:
             node.destroy_node()

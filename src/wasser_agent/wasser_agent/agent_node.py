@@ -31,6 +31,7 @@ import collections
 import math
 import random
 import signal
+import struct
 import time
 from dataclasses import fields
 from types import SimpleNamespace
@@ -122,10 +123,21 @@ _BELIEF, _STATUS, _TWIST = CdrWriter(Belief), CdrWriter(SafetyStatus), CdrWriter
 _STOP = _TWIST.pack([0.0] * 6)
 
 
-def _raw(cls, callback):
-    """``callback`` taking the namespace :class:`CdrReader` reads from raw ``cls`` bytes."""
+def _raw(cls, callback, reject):
+    """``callback`` taking the namespace :class:`CdrReader` reads from raw ``cls`` bytes;
+    bytes that do not read as one (truncated, not UTF-8 where a string is) go to
+    ``reject`` with the cause instead."""
     read = _READ[cls].message
-    return lambda raw: callback(read(raw))
+    cause = f'malformed {cls.__name__}'
+
+    def run(raw):
+        try:
+            msg = read(raw)
+        except (struct.error, ValueError, IndexError) as exc:   # UnicodeDecodeError too
+            reject(f'{cause} ({type(exc).__name__})')
+            return
+        callback(msg)
+    return run
 
 
 def belief_record(sec, nanosec, frame, robot_id, step, own) -> SimpleNamespace:
@@ -300,23 +312,26 @@ class AgentNode(Node):
         # With announce_when_matched the status publisher, which the simulator waits for
         # before step 0, appears only once this agent hears its inputs (_announce).
         self.pub_status = None if announce else self._status_publisher()
-        entry = self._entry
+
+        def entry(cls, callback):
+            # Raw bytes read into the message's fields, then, in a team_node, settle.
+            return self._entry(_raw(cls, callback, self._reject))
         inputs = [
             self.create_subscription(PoseWithCovarianceStamped, 'fix', entry(
-                _raw(PoseWithCovarianceStamped, self._on_fix)), qos, raw=True),
+                PoseWithCovarianceStamped, self._on_fix), qos, raw=True),
             self.create_subscription(Detections, 'detections', entry(
-                _raw(Detections, self._on_detections)), qos, raw=True)]
+                Detections, self._on_detections), qos, raw=True)]
         self.local_ids = frozenset(int(j) for j in local_ids) - {self.robot_id}
         if team_topic:
             inputs.append(self.create_subscription(
-                TeamBeliefs, team_topic, entry(_raw(TeamBeliefs, self._on_team_beliefs)),
+                TeamBeliefs, team_topic, entry(TeamBeliefs, self._on_team_beliefs),
                 team_beliefs_qos(), raw=True))
         else:
             for j in range(self.config.n_robots):
                 if j != self.robot_id and j not in self.local_ids:
                     inputs.append(self.create_subscription(
                         Belief, self.belief_topic.format(id=j),
-                        entry(_raw(Belief, lambda m, j=j: self._receive_belief(j, m))), qos,
+                        entry(Belief, lambda m, j=j: self._receive_belief(j, m)), qos,
                         raw=True))
         self._inputs = inputs         # fix, detections, teammates' beliefs (state_line)
         self._fixes_seen = 0
@@ -361,10 +376,10 @@ class AgentNode(Node):
         self._stopped_for_silence = False
         # Steady clock: with use_sim_time a dead simulator stops /clock, and a
         # sim-time timer would then never notice that the fixes stopped.
-        self.create_timer(0.05, entry(self._check_timeout),
+        self.create_timer(0.05, self._entry(self._check_timeout),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         if self.belief_delay > 0.0:
-            self.create_timer(0.005, entry(self._deliver_delayed),
+            self.create_timer(0.005, self._entry(self._deliver_delayed),
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'robot {self.robot_id}: {self.config.controller} {self.config.task}, '

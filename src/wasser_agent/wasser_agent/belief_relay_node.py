@@ -22,6 +22,7 @@ with the beliefs it has: a silent robot costs its teammates their own
 agent acts on each fix with the latest beliefs, which per-robot topics give it
 without the relay's hop.
 """
+import struct
 import time
 
 import rclpy
@@ -76,10 +77,18 @@ class BeliefRelay(Node):
         self.dropped = 0
         for j in range(self.n):
             self.create_subscription(Belief, belief_topic.format(id=j),
-                                     lambda raw, j=j: self._on_belief(j, _BELIEF.message(raw)),
+                                     lambda raw, j=j: self._on_raw(j, raw),
                                      team_beliefs_qos(), raw=True)
         self.create_timer(0.05, self._flush_late, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'relaying the beliefs of {self.n} robots to {output}')
+
+    def _on_raw(self, j: int, raw: bytes):
+        try:
+            msg = _BELIEF.message(raw)
+        except (struct.error, ValueError, IndexError):    # bytes that are no Belief
+            self.dropped += 1
+            return
+        self._on_belief(j, msg)
 
     def _on_belief(self, j: int, msg):
         # msg: a wasser_msgs/Belief, or its fields read from the bytes (_BELIEF).
