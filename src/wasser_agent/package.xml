@@ -11,6 +11,7 @@
   <exec_depend>wasser_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
+  <exec_depend>rosidl_parser</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-filterpy</exec_depend>
   <exec_depend>python3-osqp</exec_depend>

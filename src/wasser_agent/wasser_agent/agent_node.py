@@ -133,7 +133,9 @@ def _raw(cls, callback, reject):
     def run(raw):
         try:
             msg = read(raw)
-        except (struct.error, ValueError, IndexError) as exc:   # UnicodeDecodeError too
+        except (struct.error, ValueError, IndexError, RuntimeError) as exc:
+            # UnicodeDecodeError is a ValueError; rclpy's RMWError (the fallback's, for
+            # bytes in no CDR encapsulation) a RuntimeError.
             reject(f'{cause} ({type(exc).__name__})')
             return
         callback(msg)
@@ -298,7 +300,6 @@ class AgentNode(Node):
         self.frame_id = self.config.frame   # the scenario's, like every config field
         self.core = (make_core(self.robot_id, self.config) if make_core is not None
                      else AgentCore(self.robot_id, self.config))
-        self._cmd = (0.0, 0.0)       # (v, omega) of the last command published
         self._own_stamp = (0, 0)     # (sec, nanosec) of the latest fused fix
         #: Set by a team_node: takes this agent's decision inputs and decides several
         #: agents in one kernel call (submit, then settle after each callback).
@@ -335,7 +336,8 @@ class AgentNode(Node):
                         raw=True))
         self._inputs = inputs         # fix, detections, teammates' beliefs (state_line)
         self._fixes_seen = 0
-        self._fix_clock = 0       # lockstep: stamp [ns] of the latest usable fix (now_ns)
+        self._fix_clock = 0       # lockstep: clock of now_ns [ns] (_try_start_step)
+        self._dt_ns = round(self.config.dt * 1e9)
         # Readers each side of a match must see: this agent's inputs (the simulator's or
         # the relay's and its teammates' writers), and its belief's readers elsewhere.
         self._unmatched = list(inputs)
@@ -404,8 +406,10 @@ class AgentNode(Node):
 
     def now_ns(self) -> int:
         """ROS time [ns] the stamps of received beliefs are checked against
-        (:func:`check_stamp`): the stamp of the latest fix in lockstep (0 before one,
-        which skips the future test), else the node's clock."""
+        (:func:`check_stamp`): in lockstep the stamp of the latest step this agent began
+        (its fix and detections of one stamp: one fix alone, spoofed or not, does not
+        move it) plus one period, 0 before one (which skips the future test); else the
+        node's clock."""
         if self.lockstep:
             return self._fix_clock
         return self.get_clock().now().nanoseconds
@@ -452,9 +456,7 @@ class AgentNode(Node):
             self._reject(reason)
             return
         if self.lockstep:
-            stamp = stamp_ns(msg.header.stamp)
-            self._fix_clock = max(self._fix_clock, stamp)
-            self._fixes[stamp] = msg
+            self._fixes[stamp_ns(msg.header.stamp)] = msg
             self._try_start_step()
             return
         if self.batch is not None:
@@ -650,6 +652,9 @@ class AgentNode(Node):
         fix, det = self._fixes.pop(stamp), self._detections.pop(stamp)
         for old in [s for s in self._fixes if s < stamp]:
             del self._fixes[old]
+        # The simulator's clock as this robot's steps tell it (a fix and detections of
+        # one stamp), a period ahead: a teammate's belief of the next step may come first.
+        self._fix_clock = max(self._fix_clock, stamp + self._dt_ns)
         if self.batch is not None:
             # The process fuses its agents' fixes together, then calls begin_step.
             self._fusing = True
@@ -861,15 +866,15 @@ class AgentNode(Node):
             # and finished late (its neighbours' beliefs arrived, or their wait timed
             # out) must not set the robot moving again on stale localization.
             v, omega = 0.0, 0.0
-        self._cmd = (v, omega)
         self.pub_cmd.publish(_TWIST.pack([v, 0.0, 0.0, 0.0, 0.0, omega]))
         if report:
-            self.report(step, d)
+            self.report(step, d, (v, omega))
+        return v, omega
 
-    def report(self, step: int, d):
+    def report(self, step: int, d, cmd):
         """Publish step ``step``'s safety status from the decision ``d`` and the
-        command :meth:`act` published."""
-        v, omega = self._cmd
+        command ``cmd`` = (v, omega) :meth:`act` published for it."""
+        v, omega = cmd
         r = d.safety
         g = self.gate_counts
         u32 = 2 ** 32 - 1
@@ -885,7 +890,8 @@ class AgentNode(Node):
             'fallback': bool(r.fallback), 'recovery': r.status == 'recovery',
             'recovery_rate': float(r.recovery_rate),
             'covariance_above_c_max': min(self.core.estimator.n_above_c_max, u32),
-            'n_neighbors': d.n_neighbors, 'weight_saturations': min(d.n_saturated, 65535),
+            'n_neighbors': min(d.n_neighbors, 65535),
+            'weight_saturations': min(d.n_saturated, 65535),
             'rejected_messages': min(self.rejected, u32),
             'rejected_innovation': min(g['innovation'], u32),
             'rejected_outside_arena': min(g['outside_arena'], u32),

@@ -85,7 +85,7 @@ class BeliefRelay(Node):
     def _on_raw(self, j: int, raw: bytes):
         try:
             msg = _BELIEF.message(raw)
-        except (struct.error, ValueError, IndexError):    # bytes that are no Belief
+        except (struct.error, ValueError, IndexError, RuntimeError):   # no Belief's bytes
             self.dropped += 1
             return
         self._on_belief(j, msg)

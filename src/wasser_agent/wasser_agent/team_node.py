@@ -85,7 +85,9 @@ class LocalBeliefs:
         checker = self.checker[sender]
         if checker is None:
             return              # alone in the process: nobody here takes it
-        now = checker.now_ns()
+        # Its sender's clock: an agent of this process never stamps ahead of its own, and
+        # another agent's (in lockstep its steps') may lag behind it.
+        now = self.nodes[sender].now_ns()
         pre = (*checker.check_belief(belief, sender), now)
         stamp, step = stamp_ns(belief.header.stamp), int(belief.step)
         self.latest[sender] = (belief, pre, stamp, step)
@@ -217,10 +219,9 @@ class BatchDecider:
             self.calls += 1
             self.decisions += len(items)
             for (node, step, _), d in zip(items, decisions):
-                node.act(step, d, report=False)
-                made.append((node, step, d))
-        for node, step, d in made:
-            node.report(step, d)
+                made.append((node, step, d, node.act(step, d, report=False)))
+        for node, step, d, cmd in made:
+            node.report(step, d, cmd)
 
     def fuse_now(self):
         """Real time: fuse the queued fixes in one call, decide in one call, then publish
@@ -319,9 +320,10 @@ def main(args=None):
                     # No agent elsewhere waits for them: the team's own beliefs go out
                     # after its commands, not before.
                     node.outbox = decider.outbox
-            # A fuse request left waiting for an agent whose fix never comes.
-            holder.create_timer(0.005, decider.settle,
-                                clock=Clock(clock_type=ClockType.STEADY_TIME))
+            # A fuse request left waiting for an agent whose fix never comes (on an agent:
+            # the holder is not spun).
+            nodes[0].create_timer(0.005, decider.settle,
+                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
         if local:
             board = LocalBeliefs(nodes)
             for node in nodes:

@@ -28,6 +28,8 @@ E-stop (``estop_topic``, as the bridge's): from a true until a false every robot
 command is integrated as zero. The steps go on in either mode (the agents keep
 deciding, so a lockstep run does not stall); only the applied commands are zero.
 """
+import math
+import struct
 import time
 
 import rclpy
@@ -144,12 +146,14 @@ class SimulatorNode(Node):
             self.pub_gt.append(self.create_publisher(Odometry, f'{ns}/ground_truth', reliable))
             # Raw: the fields read from the bytes (wasser_agent.cdr), no message object.
             self.create_subscription(SafetyStatus, f'{ns}/safety_status',
-                                     lambda raw, i=i: self._on_status(i, *_STATUS.values(raw)),
+                                     lambda raw, i=i: self._read(_STATUS, raw, i,
+                                                                 self._on_status),
                                      reliable, raw=True)
             if self.mode == 'realtime':
                 # Lockstep takes each command from the status that names its step.
                 self.create_subscription(Twist, f'{ns}/cmd_vel',
-                                         lambda raw, i=i: self._on_cmd_vel(i, *_TWIST.values(raw)),
+                                         lambda raw, i=i: self._read(_TWIST, raw, i,
+                                                                     self._on_cmd_vel),
                                          reliable, raw=True)
         # The fields of one message of each kind per robot, refilled every step and packed
         # (wasser_agent.cdr): rclpy's conversion of 3 N messages a step was most of its cost.
@@ -179,6 +183,8 @@ class SimulatorNode(Node):
         self.t_start = time.monotonic()
         self.t_step = 0.0
         self.timeouts = 0
+        self.malformed = 0                  # raw statuses and commands that did not read
+        self._malformed_logged = -math.inf
         self.silent = set()                 # lockstep: robots not waited for
         self._connected = set()             # robots the start check found connected
         self._start_timer = self.create_timer(0.1, self._wait_for_team)
@@ -329,6 +335,22 @@ class SimulatorNode(Node):
                         'again')
 
     # -- lockstep ------------------------------------------------------------------
+
+    def _read(self, reader, raw: bytes, i: int, callback):
+        """``callback(i, *fields)`` of robot ``i``'s raw message; bytes that do not read
+        as one are dropped and counted (``malformed``), logged at most every 5 s."""
+        try:
+            fields = reader.values(raw)
+        except (struct.error, ValueError, IndexError, RuntimeError) as exc:
+            self.malformed += 1
+            now = time.monotonic()
+            if now - self._malformed_logged >= 5.0:
+                self._malformed_logged = now
+                self.get_logger().warning(
+                    f'robot {i}: dropped a {reader.msg_type.__name__} that does not read '
+                    f'as one ({type(exc).__name__}; {self.malformed} so far)')
+            return
+        callback(i, *fields)
 
     def _on_status(self, i: int, step: int, v: float, omega: float):
         """Robot ``i``'s safety status of ``step``, commanding ``v``, ``omega``."""
