@@ -14,7 +14,9 @@ noisy, shared machine compare as ratios:
    a baseline predicted to take over 20 s per call is not run (said in its row);
 2. the reference runner (whole loop in one process): ms per step;
 3. the ROS system in lockstep: steps/s, real-time factor, CPU and memory per
-   agent process, sampled from /proc; and (section ``foxglove``) the real-time
+   agent process, sampled from /proc; by packing (``packing``); one agent per
+   process with the belief relay at N = 5, 10, 20 and the CPU each extra teammate
+   adds (``teammates``); and (section ``foxglove``) the real-time
    factor at N = 10 with ``--foxglove`` (served by the monitor) and a client on every
    channel, as a ratio to runs without it, alternated in the same invocation;
 4. real-time mode: latency from a fix being published to the command computed
@@ -706,6 +708,25 @@ def bench_packing(table: Table, quick: bool, full: bool):
                          else ''), cpu, 'ms', '')
 
 
+def bench_teammates(table: Table, quick: bool):
+    """One agent per process with the belief relay (issue 13's per-agent figure) at
+    N = 5, 10, 20 (5, 10 with --quick): agents' CPU per robot per step, and what each
+    extra teammate adds to it between two sizes."""
+    sizes, steps = ((5, 10), 150) if quick else ((5, 10, 20), 300)
+    cpu = {}
+    for n in sizes:
+        try:
+            rate, cpu[n], _ = _lockstep_run(n, steps, 1, relay=True)
+        except Exception as exc:  # a failed run is reported, the benchmark goes on
+            print(f'teammates N = {n}: {exc}', file=sys.stderr)
+            cpu[n], rate = math.nan, math.nan
+        table.row(f'ROS lockstep N = {n}, one agent per process, the relay ({steps} steps): '
+                  "agents' CPU per robot per step", cpu[n], 'ms', f'{rate * DT:.2f}x real time')
+    for a, b in zip(sizes, sizes[1:]):
+        table.row(f'... per extra teammate, N = {a} -> {b}', (cpu[b] - cpu[a]) / (b - a), 'ms',
+                  '')
+
+
 # -- 3b. ROS lockstep with the Foxglove server watched --------------------------------------
 
 _FOXGLOVE_PORT_RE = re.compile(rb'on ws://127\.0\.0\.1:(\d+) ')
@@ -1232,7 +1253,8 @@ def main():
     parser.add_argument('--full', action='store_true', help='also the ROS system at N = 50')
     parser.add_argument('--profile', action='store_true',
                         help='also print cProfile of run_reference at N = 50, 20 steps')
-    parser.add_argument('--only', default='safety,reference,ros,packing,foxglove,latency',
+    parser.add_argument('--only',
+                        default='safety,reference,ros,packing,teammates,foxglove,latency',
                         help='comma-separated sections to run (also: discovery, not run '
                              'by default; N = 100 with --full; packing at N = 50 with --full)')
     parser.add_argument('--safety-sizes', type=_sizes, default=SAFETY_SIZES,
@@ -1284,6 +1306,10 @@ def main():
     if 'packing' in only:
         table.section('ROS system, lockstep, by packing (no recording)', 'ratio to the first')
         bench_packing(table, args.quick, args.full)
+    if 'teammates' in only:
+        table.section('ROS system, lockstep, one agent per process with the relay, by team '
+                      'size (no recording)', 'note')
+        bench_teammates(table, args.quick)
     if 'foxglove' in only:
         table.section('ROS system, lockstep, with the Foxglove server (wasser run --foxglove)',
                       'ratio')
