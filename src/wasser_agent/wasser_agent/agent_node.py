@@ -31,7 +31,6 @@ import collections
 import math
 import random
 import signal
-import struct
 import time
 from dataclasses import fields
 from types import SimpleNamespace
@@ -51,7 +50,7 @@ from rclpy.serialization import deserialize_message
 from wasser_agent.belief_relay_node import team_beliefs_qos, unpack_team_beliefs
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, FixRejected, NeighborBelief
-from wasser_agent.cdr import CdrReader, CdrWriter, message_paths
+from wasser_agent.cdr import READ_ERRORS, CdrReader, CdrWriter, message_paths
 from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, CheckedBelief, check_belief,
                                  check_belief_rows, check_fix, check_quaternion,
                                  check_stamp, clean_detections, detection_ranges,
@@ -133,9 +132,7 @@ def _raw(cls, callback, reject):
     def run(raw):
         try:
             msg = read(raw)
-        except (struct.error, ValueError, IndexError, RuntimeError) as exc:
-            # UnicodeDecodeError is a ValueError; rclpy's RMWError (the fallback's, for
-            # bytes in no CDR encapsulation) a RuntimeError.
+        except READ_ERRORS as exc:
             reject(f'{cause} ({type(exc).__name__})')
             return
         callback(msg)

@@ -22,7 +22,6 @@ with the beliefs it has: a silent robot costs its teammates their own
 agent acts on each fix with the latest beliefs, which per-robot topics give it
 without the relay's hop.
 """
-import struct
 import time
 
 import rclpy
@@ -33,7 +32,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
-from wasser_agent.cdr import CdrReader, CdrWriter, message_paths
+from wasser_agent.cdr import READ_ERRORS, CdrReader, CdrWriter, message_paths
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_msgs.msg import Belief, TeamBeliefs
 
@@ -85,7 +84,7 @@ class BeliefRelay(Node):
     def _on_raw(self, j: int, raw: bytes):
         try:
             msg = _BELIEF.message(raw)
-        except (struct.error, ValueError, IndexError, RuntimeError):   # no Belief's bytes
+        except READ_ERRORS:         # bytes that are no Belief
             self.dropped += 1
             return
         self._on_belief(j, msg)

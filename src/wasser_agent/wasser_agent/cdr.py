@@ -32,6 +32,11 @@ _PRIMITIVES = {
     'double': (8, 'd'),
 }
 _ENDIAN = {b'\x00\x01': '<', b'\x00\x00': '>'}
+#: What a read of bytes that are not the message's raises: ``struct.error`` (truncated),
+#: ``ValueError`` (a string that is not UTF-8, a UnicodeDecodeError), ``IndexError``, and
+#: RuntimeError (rclpy's RMWError, from the ``fallback`` deserializer on bytes in no CDR
+#: encapsulation).  What a raw subscriber catches to drop such a sample.
+READ_ERRORS = (struct.error, ValueError, IndexError, RuntimeError)
 # Kinds of a step of the walk (kind, alignment, size [bytes], struct code or count).
 (_SKIP, _SKIP_STRING, _SKIP_SEQ, _READ, _READ_ARRAY, _READ_STRING, _READ_SEQ,
  _SKIP_STRINGS, _READ_STRINGS) = range(9)
@@ -82,7 +87,7 @@ def _step(t, read: bool):
     if prim is not None:
         size, code = prim
         return (_READ, size, size, code) if read else (_SKIP, size, size, '')
-    if isinstance(t, idl.AbstractString) and not isinstance(t, idl.AbstractWString):
+    if _is_string(t):
         return (_READ_STRING if read else _SKIP_STRING, 4, 0, '')
     if isinstance(t, idl.Array) and _primitive(t.value_type) is not None:
         size, code = _primitive(t.value_type)
@@ -230,26 +235,26 @@ class CdrWriter:
     def __init__(self, msg_type):
         self.msg_type = msg_type
         self.paths = []
-        plan = []           # (kind, [(align, code, count), ...] or (align, code))
+        self._arrays = set()
+        plan = []           # (kind, [(size, code, count), ...] or (size, code) or None)
         for path, t in _leaves(msg_type):
             self.paths.append(path)
-            prim = _primitive(t)
-            if prim is not None or (isinstance(t, idl.Array)
-                                    and _primitive(t.value_type) is not None):
-                size, code = prim if prim is not None else _primitive(t.value_type)
-                count = 1 if prim is not None else t.size
+            try:        # what the reader's walk makes of it (_step), read
+                kind, size, total, code = _step(t, True)
+            except ValueError:
+                raise ValueError(f'no CDR writer for a {type(t).__name__} ({path})') from None
+            if kind in (_READ, _READ_ARRAY):        # fixed size: joins the run before it
+                if kind == _READ_ARRAY:
+                    self._arrays.add(path)
                 if not plan or plan[-1][0] != _W_FIXED:
                     plan.append((_W_FIXED, []))
-                plan[-1][1].append((size, code, count))
-            elif _is_string(t):
+                plan[-1][1].append((size, code[-1], total // size))
+            elif kind == _READ_STRING:
                 plan.append((_W_STRING, None))
-            elif isinstance(t, idl.AbstractSequence) and _primitive(t.value_type) is not None:
-                plan.append((_W_SEQ, _primitive(t.value_type)))
-            elif isinstance(t, idl.AbstractSequence) and _is_string(t.value_type):
+            elif kind == _READ_SEQ:
+                plan.append((_W_SEQ, (size, code)))
+            else:                                   # _READ_STRINGS
                 plan.append((_W_STRINGS, None))
-            else:
-                raise ValueError(f'no CDR writer for a {type(t).__name__} ({path})')
-        self._arrays = {path for path, t in _leaves(msg_type) if isinstance(t, idl.Array)}
         # (kind, run, number of values it takes) per step of the plan.
         self._plan = [(kind, arg, sum(c for _, _, c in arg) if kind == _W_FIXED else 1)
                       for kind, arg in plan]

@@ -29,7 +29,6 @@ command is integrated as zero. The steps go on in either mode (the agents keep
 deciding, so a lockstep run does not stall); only the applied commands are zero.
 """
 import math
-import struct
 import time
 
 import rclpy
@@ -46,7 +45,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, String
 
 from wasser_agent.belief_relay_node import TEAM_BELIEFS_TOPIC
-from wasser_agent.cdr import CdrReader, CdrWriter, fields_of
+from wasser_agent.cdr import READ_ERRORS, CdrReader, CdrWriter, fields_of
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
@@ -341,7 +340,7 @@ class SimulatorNode(Node):
         as one are dropped and counted (``malformed``), logged at most every 5 s."""
         try:
             fields = reader.values(raw)
-        except (struct.error, ValueError, IndexError, RuntimeError) as exc:
+        except READ_ERRORS as exc:
             self.malformed += 1
             now = time.monotonic()
             if now - self._malformed_logged >= 5.0:
