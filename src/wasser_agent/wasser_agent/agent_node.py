@@ -22,10 +22,10 @@ step k and the step-k beliefs of every robot it detects have arrived (or after
 beliefs it has. The decision itself is :class:`wasser_agent.agent_core.AgentCore`.
 
 Its clock for the stamp checks (:meth:`AgentNode.now_ns`) is the node's (``/clock``
-with ``use_sim_time``) in real time; in lockstep it is the stamp of its latest fix,
-the simulator's time as its localization tells it, so that a lockstep agent needs no
-``/clock`` (``wasser run`` starts it with ``use_sim_time:=false``): one message a step
-fewer to wake up for.
+with ``use_sim_time``) in real time; in lockstep it is the stamp of the latest step it
+began (a fix and detections of one stamp, the simulator's time) plus one period, so
+that a lockstep agent needs no ``/clock`` (``wasser run`` starts it with
+``use_sim_time:=false``): one message a step fewer to wake up for.
 """
 import collections
 import math
@@ -764,13 +764,14 @@ class AgentNode(Node):
             self._publish_belief(out)
         return out
 
-    def _publish_belief(self, out: Belief, share: bool = True):
-        # share: also hand it to the agents beside this one (false: already done).
+    def _publish_belief(self, out):
+        """Publish ``out`` (a :func:`belief_record`), and hand it to the agents beside
+        this one in a team_node."""
         if self.outbox is not None:
             self.outbox.append((self.pub_belief, belief_bytes(out)))
         else:
             self.pub_belief.publish(belief_bytes(out))
-        if share and self.share_belief is not None:
+        if self.share_belief is not None:
             self.share_belief(self.robot_id, out)
 
     def _neighbors(self, step, det):

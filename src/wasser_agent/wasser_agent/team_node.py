@@ -162,7 +162,7 @@ class BatchDecider:
         self.decisions = 0
         self.fuse_calls = 0     # fuse calls, and fixes fused in them
         self.fused = 0
-        self.now_queue = {}     # real time: node -> fix, in arrival order
+        self.now_queue = {}     # real time: node -> fix, in arrival order (request_now)
         self.now_since = 0.0    # steady time of the first of them [s]
         self.now_expected = ()  # the agents whose fixes the first expects
         self._last_stamp = {}   # node -> stamp [ns] of its previous real-time fix
@@ -263,8 +263,8 @@ class BatchDecider:
         kernel: {id(node): (estimator resets before, outcome)} for ``AgentNode._fuse``."""
         done = {}
         for items in _by_kernel(queue):
-            resets = [item[0].core.estimator_resets for item in items]
-            inputs = [item[0].fix_inputs(item[1]) for item in items]
+            resets = [node.core.estimator_resets for node, *_ in items]
+            inputs = [node.fix_inputs(fix) for node, fix, *_ in items]
             unit = [k for k, (_, ok) in enumerate(inputs) if ok]
             outcomes = [None] * len(items)
             if unit:
@@ -274,7 +274,7 @@ class BatchDecider:
                 self.fused += len(unit)
                 for k, outcome in zip(unit, fused):
                     outcomes[k] = outcome
-            for k, node in enumerate(item[0] for item in items):
+            for k, (node, *_) in enumerate(items):
                 if outcomes[k] is None:       # not a unit quaternion: the prediction only
                     try:
                         outcomes[k] = node.core.refuse_fix(QUATERNION)
