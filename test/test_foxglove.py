@@ -21,6 +21,8 @@ from wasser_sim.launch import DomainReservation, ProcessGroup, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 N_ROBOTS, STEPS = 3, 300
+#: The replay's speed factor: slow, so that its length does not depend on the recording's.
+REPLAY_RATE = 0.25
 SUBPROTOCOL = 'foxglove.sdk.v1'
 CHANNELS = {'/wasser/scene': 'foxglove.SceneUpdate',
             '/wasser/transforms': 'foxglove.FrameTransforms',
@@ -96,6 +98,9 @@ def watch(port: int, proc, timeout: float) -> FoxgloveClient:
         while time.monotonic() < deadline and proc.poll() is None:
             if not client.receive(0.5):
                 break
+        # What the server sent before it stopped is still to be read: read to the close.
+        while time.monotonic() < deadline and client.receive(0.5):
+            pass
     return client
 
 
@@ -236,7 +241,7 @@ def test_replay_serves_a_bag_to_foxglove(live_run, tmp_path):
     try:
         replay = group.start('replay', [
             sys.executable, str(ROOT / 'scripts' / 'wasser'), 'replay', str(out),
-            '--foxglove', '0', '--wait-timeout', '60',
+            '--foxglove', '0', '--wait-timeout', '60', '--rate', str(REPLAY_RATE),
             '--topics', r'/robot_\d+/.*', '/wasser/scenario'], expected_exit=True)
         port = wait_for_port(log, replay.popen, 60)
         client = watch(port, replay.popen, 120)
@@ -246,7 +251,12 @@ def test_replay_serves_a_bag_to_foxglove(live_run, tmp_path):
         reservation.release()
     truth = truth_by_stamp(out / 'bag')
     scenes = client.messages.get('/wasser/scene', [])
-    assert len(scenes) >= 20
+    # The server draws at most 20 steps a second of the replay's wall time; the bag's
+    # (a lockstep run's) own time is its recording's, a second or two for these steps on
+    # a fast machine: slowed down REPLAY_RATE times, hundreds of steps could be drawn.
+    served = re.search(r'served (\d+) steps to Foxglove', log.read_text())
+    assert served is not None, log.read_text()[-2000:]
+    assert len(scenes) == int(served.group(1)) >= 20
     for log_time, scene in scenes:
         for e in scene['entities']:
             if e['id'].startswith('robot_'):

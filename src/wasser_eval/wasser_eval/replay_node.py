@@ -419,6 +419,7 @@ def main(argv: Optional[Sequence[str]] = None):
         if node is not None:
             if node.fox is not None:
                 node.fox.close()
+                node.get_logger().info(f'served {node.fox.published} steps to Foxglove')
             node.destroy_node()
         rclpy.try_shutdown()
     sys.exit(status)
