@@ -304,3 +304,55 @@ def test_read_bag_rejects_what_is_not_a_bag(tmp_path):
     fake_mcap.write_bytes(os.urandom(512))
     with pytest.raises(BagError, match='not a readable rosbag2 bag'):
         read_bag(fake_mcap)
+
+
+# ------------------------------------------------------------------ the clock last
+
+@pytest.mark.timeout(120)
+def test_a_recorder_of_every_topic_takes_the_clock_once_the_others_matched(tmp_path,
+                                                                            monkeypatch):
+    """A lockstep simulator starts step 0 once the recorder listens to /clock, so the
+    recorder takes /clock only when the topics it has found are matched to their
+    publishers.  Recording every topic it took /clock first (sorted first, with nothing
+    recorded yet): a run could start before the recorder knew its other topics."""
+    import rclpy
+    from geometry_msgs.msg import Twist
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+    from wasser_eval.recorder_node import Recorder
+    from wasser_sim.launch import DomainReservation
+
+    seen = {}
+    start = Recorder._start
+
+    def recording(self, topic, *args):
+        if topic == '/clock':
+            seen['others'] = {t: r.subscription.get_publisher_count()
+                              for t, r in self._recorded.items()}
+        return start(self, topic, *args)
+    monkeypatch.setattr(Recorder, '_start', recording)
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    reservation = DomainReservation()
+    rclpy.init(args=['--ros-args', '-p', f'output:={tmp_path / "bag"}'],
+               domain_id=reservation.domain_id)
+    nodes = []
+    try:
+        talker = rclpy.create_node('clock_talker')
+        nodes.append(talker)
+        talker.create_publisher(Clock, '/clock', 10)
+        talker.create_publisher(Twist, CMD_VEL, 10)
+        nodes.append(Recorder())
+        executor = SingleThreadedExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        deadline = time.monotonic() + 60
+        while 'others' not in seen and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.shutdown()
+        reservation.release()
+    assert 'others' in seen, 'the recorder never took /clock'
+    assert CMD_VEL in seen['others'], seen
+    assert all(count >= 1 for count in seen['others'].values()), seen

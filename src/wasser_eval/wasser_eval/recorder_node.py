@@ -131,7 +131,9 @@ class Recorder(Node):
     # ------------------------------------------------------------------ discovery
 
     def _discover(self):
-        for topic, types in self.get_topic_names_and_types():
+        # /clock last: it waits for the subscriptions the same look starts (_matched).
+        found = sorted(self.get_topic_names_and_types(), key=lambda tt: tt[0] == '/clock')
+        for topic, types in found:
             if (self._wanted and topic not in self._wanted) or topic in self._ignored:
                 continue
             publishers = [p for p in self.get_publishers_info_by_topic(topic)
@@ -162,6 +164,8 @@ class Recorder(Node):
         if self._wanted and not (self._wanted - {'/clock'} - self._ignored
                                  <= set(self._recorded)):
             return False
+        if not self._wanted and not self._recorded:
+            return False        # every topic: none seen yet but the clock
         return all(r.subscription.get_publisher_count() >= 1
                    for r in self._recorded.values())
 

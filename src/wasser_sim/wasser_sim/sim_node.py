@@ -86,6 +86,10 @@ class SimulatorNode(Node):
         self.record_topics = frozenset(p('record_topics', list(RECORD_TOPICS), ParameterDescriptor(
             description="the robots' topics the record node must listen to before step 0 "
                         '(a monitor needs fewer than a recorder)', read_only=True)).value)
+        self.record_team_beliefs = p('record_team_beliefs', True, ParameterDescriptor(
+            description="with a belief relay, the record node must listen to its topic too "
+                        '(a recorder does; a monitor does not take it)',
+            read_only=True)).value
         if not self.record_topics <= set(RECORD_TOPICS):
             raise ValueError(f"parameter 'record_topics': {sorted(self.record_topics)} "
                              f'names topics outside {list(RECORD_TOPICS)}')
@@ -220,6 +224,7 @@ class SimulatorNode(Node):
         if rec and not reached(self.pub_clock, '/clock', rec):
             return False
         if self.belief_relay and not ({agent(j) for j in range(self.n)}
+                                      | (rec if self.record_team_beliefs else set())
                                       <= self._endpoints(self.team_beliefs_topic)):
             return False
         # A robot found connected is not looked at again: at N = 100 one look at every

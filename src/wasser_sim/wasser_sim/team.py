@@ -297,6 +297,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
             if waits_for == 'monitor':
                 sim_extra['record_topics'] = monitor_topics(bool(fox), fixes=False)
+                sim_extra['record_team_beliefs'] = False
             if belief_relay:
                 group.python('belief_relay', 'wasser_agent.belief_relay_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
