@@ -309,8 +309,7 @@ def test_read_bag_rejects_what_is_not_a_bag(tmp_path):
 # ------------------------------------------------------------------ the clock last
 
 @pytest.mark.timeout(120)
-def test_a_recorder_of_every_topic_takes_the_clock_once_the_others_matched(tmp_path,
-                                                                            monkeypatch):
+def test_a_recorder_of_every_topic_takes_the_clock_last(tmp_path, monkeypatch):
     """A lockstep simulator starts step 0 once the recorder listens to /clock, so the
     recorder takes /clock only when the topics it has found are matched to their
     publishers.  Recording every topic it took /clock first (sorted first, with nothing

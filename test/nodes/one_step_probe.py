@@ -12,7 +12,7 @@ import sys
 import rclpy
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from rclpy.qos import QoSProfile, QoSReliabilityPolicy
+from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 
 from wasser_msgs.msg import Belief, Detections, SafetyStatus
 
@@ -29,10 +29,15 @@ def main():
     pub_fix = node.create_publisher(PoseWithCovarianceStamped, '/robot_0/fix', qos)
     pub_det = node.create_publisher(Detections, '/robot_0/detections', qos)
     got = {'beliefs': 0, 'statuses': 0}
+    # The agent offers both transient local: a sample it sent before its writer matched
+    # these readers still reaches them (volatile readers lost it under load).
+    latched = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE,
+                         durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
     node.create_subscription(Belief, '/robot_0/belief',
-                             lambda m: got.__setitem__('beliefs', got['beliefs'] + 1), qos)
+                             lambda m: got.__setitem__('beliefs', got['beliefs'] + 1), latched)
     node.create_subscription(SafetyStatus, '/robot_0/safety_status',
-                             lambda m: got.__setitem__('statuses', got['statuses'] + 1), qos)
+                             lambda m: got.__setitem__('statuses', got['statuses'] + 1),
+                             latched)
     spin_for(node, LIMIT_S, lambda: pub_fix.get_subscription_count() >= 1
              and pub_det.get_subscription_count() >= 1
              and node.count_publishers('/robot_0/safety_status') >= 1, SLICE_S)
