@@ -55,8 +55,12 @@ from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, CheckedBelief, check_b
                                  check_belief_rows, check_fix, check_quaternion,
                                  check_stamp, clean_detections, detection_ranges,
                                  inflate_for_age)
+from wasser_agent.process_cpu import ProcessCpu
 from wasser_agent.stamps import planar_yaw, stamp_ns
 from wasser_msgs.msg import Belief, Detections, SafetyStatus, TeamBeliefs
+
+#: This process's CPU time over its agents' decisions, logged at its end (process_cpu).
+PROCESS_CPU = ProcessCpu()
 
 #: Descriptions and ranges of the AgentConfig parameters (units in brackets).
 PARAMETER_DOCS = {
@@ -865,6 +869,7 @@ class AgentNode(Node):
             # out) must not set the robot moving again on stale localization.
             v, omega = 0.0, 0.0
         self.pub_cmd.publish(_TWIST.pack([v, 0.0, 0.0, 0.0, 0.0, omega]))
+        PROCESS_CPU.decided()
         if report:
             self.report(step, d, (v, omega))
         return v, omega
@@ -953,6 +958,8 @@ def main(args=None):
             if node.summary():
                 print(node.summary(), flush=True)
             node.destroy_node()
+        if PROCESS_CPU.line():
+            print(PROCESS_CPU.line(), flush=True)
         rclpy.try_shutdown()
 
 

@@ -29,7 +29,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 
 from wasser_agent.agent_core import AgentCore, decide_together, fuse_together
-from wasser_agent.agent_node import AgentNode, log_state_on_sigusr1
+from wasser_agent.agent_node import PROCESS_CPU, AgentNode, log_state_on_sigusr1
 from wasser_agent.inputs import QUATERNION, check_stamp
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
@@ -347,6 +347,8 @@ def main(args=None):
             node.destroy_node()
         if holder is not None:
             holder.destroy_node()
+        if PROCESS_CPU.line():
+            print(PROCESS_CPU.line(), flush=True)
         rclpy.try_shutdown()
 
 

@@ -30,6 +30,7 @@ deciding, so a lockstep run does not stall); only the applied commands are zero.
 """
 import math
 import time
+from array import array
 
 import rclpy
 import yaml
@@ -49,6 +50,7 @@ from wasser_agent.cdr import READ_ERRORS, CdrReader, CdrWriter, fields_of
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
+from wasser_sim.latency import latency_line
 from wasser_sim.launch import RECORD_TOPICS
 from wasser_sim.scenario import load_scenario, scenario_from_dict
 from wasser_sim.world import World
@@ -181,6 +183,10 @@ class SimulatorNode(Node):
         self.step = 0
         self.commands = {}                  # lockstep: robot -> (v, omega) for self.step
         self.latest_cmd = [None] * self.n   # realtime: (v, omega, wall time)
+        # Real time: when each robot's latest fix went out (None once answered), and how
+        # long each answer took: the first command after a fix [s].
+        self._fix_sent = [None] * self.n
+        self.latencies = array('d')
         self.last_cmd = [(0.0, 0.0)] * self.n
         self.started = False
         self.t_start = time.monotonic()
@@ -288,6 +294,7 @@ class SimulatorNode(Node):
         sens = self.world.sensing()
         cov = self._cov
         step = self.step
+        realtime = self.mode == 'realtime'
         for i in range(self.n):
             fix = self._fix_fields[i]
             fix['header.stamp.sec'], fix['header.stamp.nanosec'] = stamp.sec, stamp.nanosec
@@ -305,7 +312,10 @@ class SimulatorNode(Node):
             ids, ranges = sens.detected(i)
             det['ids'], det['ranges'] = ids.tolist(), ranges.tolist()
             self.pub_det[i].publish(_DETECTIONS.pack_fields(det))
-            self.pub_fix[i].publish(_FIX.pack_fields(fix))
+            packed = _FIX.pack_fields(fix)
+            if realtime:
+                self._fix_sent[i] = time.monotonic()
+            self.pub_fix[i].publish(packed)
         # The ground truths last: the agents (the step's critical path) need only the
         # fixes and detections, and can start on them while these go out.
         for i in range(self.n):
@@ -389,7 +399,12 @@ class SimulatorNode(Node):
 
     def _on_cmd_vel(self, i: int, v: float, omega: float):
         if self.mode == 'realtime':
-            self.latest_cmd[i] = (float(v), float(omega), time.monotonic())
+            now = time.monotonic()
+            self.latest_cmd[i] = (float(v), float(omega), now)
+            sent = self._fix_sent[i]
+            if sent is not None:
+                self.latencies.append(now - sent)
+                self._fix_sent[i] = None
 
     def _realtime_tick(self):
         if self.done.done():
@@ -424,6 +439,8 @@ class SimulatorNode(Node):
                                    f'({self.step / max(elapsed, 1e-9):.1f} steps/s), '
                                    f'{self.timeouts} command timeouts, '
                                    f'{self.estop_steps} steps held by the e-stop')
+            if self.mode == 'realtime':
+                self.get_logger().info(latency_line(self.latencies, self.step * self.n))
             self.done.set_result(0)
         else:
             self._publish_step()

@@ -15,9 +15,11 @@ from typing import Callable, Dict, List, Optional, Tuple
 import yaml
 
 from wasser_agent.agent_core import AgentConfig
+from wasser_agent.process_cpu import read_cpu_lines
 from wasser_sim.launch import (DomainReservation, ProcessGroup, agent_parameters_yaml,
                                discovery_port, monitor_topics, ros_env,
                                with_discovery_server, write_discovery_profiles)
+from wasser_sim.latency import read_latency
 from wasser_sim.run_registry import RunRecord
 from wasser_sim.scenario import Scenario, agent_config, with_formation_slots
 from wasser_sim.world import World
@@ -67,6 +69,12 @@ class RunResult:
     discovery: str = 'simple'          # 'simple', or the discovery server's HOST:PORT
     agent_processes: int = 0
     processes: int = 0                 # every process of the run, a local server included
+    #: The agent processes' CPU time per decision (one robot's step), from their logs
+    #: (wasser_agent.process_cpu) [ms]; NaN when none logged it.
+    agent_cpu_ms: float = float('nan')
+    #: Real time: the simulator's fix -> cmd_vel median and 95th percentile [ms].
+    latency_ms: float = float('nan')
+    latency_p95_ms: float = float('nan')
 
     @property
     def steps_per_s(self) -> float:
@@ -315,8 +323,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
             if sim_first:
                 sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
                                    expected_exit=True)
-            start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
-                         agents_per_process, env=agent_env, announce=True, lean=sim_first)
+            agents = start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
+                                  agents_per_process, env=agent_env, announce=True,
+                                  lean=sim_first)
             if not sim_first:
                 sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
                                    expected_exit=True)
@@ -330,8 +339,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 done = _DONE_RE.findall(handle.read())
             stepping = float(done[-1][1]) if done else float('nan')
             # The recorder closes its bag on SIGINT/SIGTERM, the monitor writes its
-            # summary; agents just stop.
+            # summary; agents log their CPU time and stop.
             group.stop()
+            figures = _run_figures(agents.values(), sim)
         state = 'finished'
     except KeyboardInterrupt:
         state = 'interrupted'
@@ -345,7 +355,23 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
     return RunResult(out_dir, bag_dir if record else None, scenario.steps, wall,
                      reservation.domain_id, stepping, faults, log.step_times, monitor_file,
                      ready.get('s', float('nan')), server or 'simple', n_agent_procs,
-                     len(group.procs))
+                     len(group.procs), **figures)
+
+
+def _run_figures(agents, sim) -> dict:
+    """RunResult's agent_cpu_ms, latency_ms and latency_p95_ms from the logs of the
+    stopped agent processes (wasser_agent.process_cpu) and the simulator's
+    (wasser_sim.latency)."""
+    def read(managed) -> bytes:
+        try:
+            with open(managed.log_path, 'rb') as handle:
+                return handle.read()
+        except (OSError, TypeError):
+            return b''
+    cpu, decisions = read_cpu_lines(read(m) for m in agents)
+    median, p95, _ = read_latency(read(sim))
+    return {'agent_cpu_ms': cpu / decisions * 1e3 if decisions else float('nan'),
+            'latency_ms': median, 'latency_p95_ms': p95}
 
 
 def resolve_discovery(discovery: str, n_processes: int, n_robots: int = 0) -> str:

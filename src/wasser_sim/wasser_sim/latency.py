@@ -1,0 +1,37 @@
+"""Fix -> cmd_vel latency of a real-time run, as the simulator measures it.
+
+Each tick the simulator sends every robot its fix; the first command it receives from
+that robot afterwards is the answer, and the time in between (two transports and the
+agent's step) is the robot's fix -> cmd_vel latency.  The simulator logs one line at the
+end (:func:`latency_line`), which ``wasser run`` reads back (:func:`read_latency`).
+
+No rclpy.
+"""
+import math
+import re
+from typing import Sequence, Tuple
+
+import numpy as np
+
+_LINE_RE = re.compile(rb'fix -> cmd_vel: median ([0-9.]+|nan) ms, 95th percentile '
+                      rb'([0-9.]+|nan) ms, (\d+) answers')
+
+
+def latency_line(latencies_s: Sequence[float], fixes: int) -> str:
+    """The simulator's last line on latency: ``latencies_s`` [s] of the answered fixes of
+    ``fixes`` sent."""
+    lat = np.asarray(latencies_s, float) * 1e3
+    median, p95 = ((float(np.median(lat)), float(np.percentile(lat, 95))) if lat.size
+                   else (math.nan, math.nan))
+    return (f'fix -> cmd_vel: median {median:.3f} ms, 95th percentile {p95:.3f} ms, '
+            f'{lat.size} answers to {fixes} fixes')
+
+
+def read_latency(log: bytes) -> Tuple[float, float, int]:
+    """(median [ms], 95th percentile [ms], answers) from a simulator's log; NaNs and 0
+    when it has no such line (a lockstep run)."""
+    found = _LINE_RE.findall(log)
+    if not found:
+        return math.nan, math.nan, 0
+    median, p95, n = found[-1]
+    return float(median), float(p95), int(n)
