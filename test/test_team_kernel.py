@@ -90,3 +90,27 @@ def test_a_robot_alone_decides_as_in_its_team(changes):
     # The run did something: the robots moved, and the filter was active.
     assert np.abs(team.poses[-1, :, :2] - team.poses[0, :, :2]).max() > 0.05
     assert team.active.sum() > 0
+
+
+@pytest.mark.parametrize('belief', ['ekf', 'raw'])
+def test_the_beliefs_of_some_rows_are_those_rows_of_the_team(belief):
+    """``published(rows)`` copies only those rows: the same values as the whole team's
+    beliefs at those rows, and copies (an agent may keep what it reads)."""
+    import dataclasses
+    config = dataclasses.replace(agent_config(load_scenario(n_robots=5)), belief=belief)
+    kernel = TeamKernel(config, list(range(5)))
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        a = rng.normal(size=(5, 2, 2)) * 0.05
+        R = a @ np.swapaxes(a, 1, 2) + 1e-6 * np.eye(2)
+        R[1] = 1e-9 * np.eye(2)                   # below c_min: clamped in 'ekf'
+        kernel.fuse(rng.uniform(-1, 1, (5, 2)), R, rng.uniform(-3, 3, 5),
+                    np.full(5, 1e-3))
+    team = kernel.published()
+    for rows in ([3], [1], [0, 4, 2]):
+        some = kernel.published(rows)
+        for name, got, want in zip(team._fields, some, team):
+            assert got.dtype == want.dtype and np.array_equal(got, want[rows]), name
+            got[...] = 0 if got.dtype == bool else np.nan
+        assert all(np.array_equal(a, b, equal_nan=True)
+                   for a, b in zip(kernel.published(), team)), 'a copy, not a view'
