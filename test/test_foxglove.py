@@ -256,7 +256,10 @@ def test_replay_serves_a_bag_to_foxglove(live_run, tmp_path):
     # a fast machine: slowed down REPLAY_RATE times, hundreds of steps could be drawn.
     served = re.search(r'served (\d+) steps to Foxglove', log.read_text())
     assert served is not None, log.read_text()[-2000:]
-    assert len(scenes) == int(served.group(1)) >= 20
+    # Every served step reaches the client, but for a few at the ends: one drawn while
+    # the subscription of the scene had not yet taken, those still queued at the stop.
+    assert int(served.group(1)) - 5 <= len(scenes) <= int(served.group(1))
+    assert len(scenes) >= 20, len(scenes)
     for log_time, scene in scenes:
         for e in scene['entities']:
             if e['id'].startswith('robot_'):

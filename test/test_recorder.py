@@ -318,7 +318,7 @@ def test_a_recorder_of_every_topic_takes_the_clock_last(tmp_path, monkeypatch):
     from geometry_msgs.msg import Twist
     from rclpy.executors import SingleThreadedExecutor
     from rosgraph_msgs.msg import Clock
-    from wasser_eval.recorder_node import Recorder
+    from wasser_eval.recorder_node import CLOCK_DEFER_MAX_S, Recorder
     from wasser_sim.launch import DomainReservation
 
     seen = {}
@@ -328,6 +328,7 @@ def test_a_recorder_of_every_topic_takes_the_clock_last(tmp_path, monkeypatch):
         if topic == '/clock':
             seen['others'] = {t: r.subscription.get_publisher_count()
                               for t, r in self._recorded.items()}
+            seen['held_s'] = time.monotonic() - (self._clock_seen or time.monotonic())
         return start(self, topic, *args)
     monkeypatch.setattr(Recorder, '_start', recording)
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -355,3 +356,4 @@ def test_a_recorder_of_every_topic_takes_the_clock_last(tmp_path, monkeypatch):
     assert 'others' in seen, 'the recorder never took /clock'
     assert CMD_VEL in seen['others'], seen
     assert all(count >= 1 for count in seen['others'].values()), seen
+    assert seen['held_s'] < CLOCK_DEFER_MAX_S, 'taken by the fallback, not once matched'

@@ -31,20 +31,20 @@ def test_the_run_adds_up_its_processes_lines():
         b.decided()
     logs = [f'[INFO] robot 0: ...\n{a.line()}\n'.encode(), f'{b.line()}\n'.encode(),
             b'an agent killed before its end logs nothing\n']
-    assert read_cpu_lines(logs) == (pytest.approx(1.25), 3)
-    assert read_cpu_lines([]) == (0.0, 0)
+    assert read_cpu_lines(logs) == (pytest.approx(1.25), 3, 2)
+    assert read_cpu_lines([]) == (0.0, 0, 0)
 
 
 def test_the_latency_line_reads_back():
     rng = np.random.default_rng(0)
     lat = rng.uniform(0.5e-3, 4e-3, 997)
     line = latency_line(lat, 1000)
-    median, p95, n = read_latency(f'[INFO] [1.0] [simulator]: {line}\n'.encode())
-    assert n == 997 and line.endswith('997 answers to 1000 fixes')
+    median, p95, n, fixes = read_latency(f'[INFO] [1.0] [simulator]: {line}\n'.encode())
+    assert (n, fixes) == (997, 1000) and line.endswith('997 answers to 1000 fixes')
     assert median == pytest.approx(np.median(lat) * 1e3, abs=1e-3)
     assert p95 == pytest.approx(np.percentile(lat, 95) * 1e3, abs=1e-3)
     # No answer at all (every agent silent): NaN, not 0 ms.
-    median, p95, n = read_latency(latency_line([], 50).encode())
-    assert math.isnan(median) and math.isnan(p95) and n == 0
+    median, p95, n, fixes = read_latency(latency_line([], 50).encode())
+    assert math.isnan(median) and math.isnan(p95) and (n, fixes) == (0, 50)
     # A lockstep run has no such line.
-    assert read_latency(b'done: 300 steps in 1.0 s\n')[2] == 0
+    assert read_latency(b'done: 300 steps in 1.0 s\n')[2:] == (0, 0)

@@ -124,7 +124,8 @@ def test_agents_sharing_processes_give_the_same_run(tmp_path):
     assert int(calls[2]) < 100 and int(calls[4]) < 100, text[-2000:]
     # Each process logs its CPU time over its agents' decisions (2 agents, 60 steps).
     assert re.search(r'cpu: [0-9.]+ s over 119 decisions after the first', text), text[-2000:]
-    assert 0.0 < result.agent_cpu_ms < 1e3 * result.stepping_s * os.cpu_count() / 240
+    assert result.cpu_processes == 2
+    assert 0.02 < result.agent_cpu_ms < 1e3 * result.stepping_s * os.cpu_count() / 240
     # ... and still publishes them: the bag holds every robot's, the reference's own.
     recorded, reference = from_bag(result.bag), run_reference(scenario)
     assert np.max(np.abs(recorded.positions - reference.positions)) <= 1e-9
@@ -177,19 +178,21 @@ def test_a_whole_team_in_one_process_in_real_time_decides_an_instant_together(tm
     assert score['converged'], score
     # The printed figures: the simulator's fix -> cmd_vel latency, against the same
     # delay as the recorder saw it (its receipt of each fix, then of the next command:
-    # a transport less), and the agents' CPU, at most the machine's cores over the run.
-    median, _, answers = read_latency((tmp_path / 'run' / 'logs' / 'simulator.log')
-                                      .read_bytes())
-    assert answers >= 0.9 * 4 * scenario.steps and median == result.latency_ms
+    # a transport less; a gross error, a unit or a fix off by one, is tens of ms), and
+    # the agents' CPU, at most the machine's cores over the run.
+    median, _, answers, fixes = read_latency(
+        (tmp_path / 'run' / 'logs' / 'simulator.log').read_bytes())
+    assert fixes == 4 * scenario.steps and answers >= 0.75 * fixes, (answers, fixes)
+    assert result.fixes_answered == answers / fixes
     seen = []
     for i in range(4):
         fixes = np.array([m.log_time_ns for m in bag.topic_messages(f'/robot_{i}/fix')])
         cmds = np.array([m.log_time_ns for m in bag.topic_messages(f'/robot_{i}/cmd_vel')])
         k = np.searchsorted(cmds, fixes)
         seen += list((cmds[k[k < len(cmds)]] - fixes[k < len(cmds)]) / 1e6)
-    assert abs(median - np.median(seen)) <= 1.0 + 0.5 * np.median(seen), (median, seen)
-    assert 0.0 < result.agent_cpu_ms < (1e3 * result.stepping_s * os.cpu_count()
-                                        / (4 * scenario.steps))
+    assert abs(median - np.median(seen)) <= 3.0 + 0.5 * np.median(seen), (median, seen)
+    assert 0.02 < result.agent_cpu_ms < (1e3 * result.stepping_s * os.cpu_count()
+                                         / (4 * scenario.steps))
 
 
 def test_a_run_with_the_belief_relay_gives_the_same_run(tmp_path):

@@ -954,12 +954,12 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if PROCESS_CPU.line():
+            print(PROCESS_CPU.line(), flush=True)
         if node is not None:
             if node.summary():
                 print(node.summary(), flush=True)
             node.destroy_node()
-        if PROCESS_CPU.line():
-            print(PROCESS_CPU.line(), flush=True)
         rclpy.try_shutdown()
 
 

@@ -49,12 +49,14 @@ class ProcessCpu:
                 f'({cpu / n * 1e3:.3f} ms each)')
 
 
-def read_cpu_lines(logs: Iterable[bytes]) -> Tuple[float, int]:
-    """(CPU time [s], decisions) summed over processes' logs: the last cpu line of each."""
-    cpu, n = 0.0, 0
+def read_cpu_lines(logs: Iterable[bytes]) -> Tuple[float, int, int]:
+    """(CPU time [s], decisions, processes) summed over the processes' logs that have a
+    cpu line (the last of each; a process killed before its end has none)."""
+    cpu, n, processes = 0.0, 0, 0
     for text in logs:
         found = _LINE_RE.findall(text)
         if found:
             cpu += float(found[-1][0])
             n += int(found[-1][1])
-    return cpu, n
+            processes += 1
+    return cpu, n, processes

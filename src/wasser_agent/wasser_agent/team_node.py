@@ -337,6 +337,8 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if PROCESS_CPU.line():
+            print(PROCESS_CPU.line(), flush=True)
         if decider is not None and decider.decisions:
             print(f'agents {[n.robot_id for n in nodes]}: {decider.decisions} decisions in '
                   f'{decider.calls} kernel calls, {decider.fused} fixes fused in '
@@ -347,8 +349,6 @@ def main(args=None):
             node.destroy_node()
         if holder is not None:
             holder.destroy_node()
-        if PROCESS_CPU.line():
-            print(PROCESS_CPU.line(), flush=True)
         rclpy.try_shutdown()
 
 

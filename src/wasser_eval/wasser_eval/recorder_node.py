@@ -31,7 +31,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Set
+from typing import Dict, List, Optional, Set
 
 import rclpy
 import yaml
@@ -115,7 +115,7 @@ class Recorder(Node):
         self._recorded: Dict[str, _Recorded] = {}
         self._retired = set()                  # id() of the subscriptions _weaken replaced
         self._retired_subscriptions = []       # ... kept alive (see _weaken)
-        self._t_start = time.monotonic()
+        self._clock_seen: Optional[float] = None   # when /clock was first held back
         self._ignored: Set[str] = set()
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -158,8 +158,12 @@ class Recorder(Node):
                 self._weaken(topic, recorded, reliable, transient_local)
 
     def _matched(self) -> bool:
-        """Every wanted topic is recorded and matched to its publishers (or 10 s passed)."""
-        if time.monotonic() - self._t_start > CLOCK_DEFER_MAX_S:
+        """Every wanted topic is recorded and matched to its publishers, or /clock has
+        waited CLOCK_DEFER_MAX_S since it was first seen (asked only while it waits)."""
+        now = time.monotonic()
+        if self._clock_seen is None:
+            self._clock_seen = now
+        if now - self._clock_seen > CLOCK_DEFER_MAX_S:
             return True
         if self._wanted and not (self._wanted - {'/clock'} - self._ignored
                                  <= set(self._recorded)):

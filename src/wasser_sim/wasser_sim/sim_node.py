@@ -60,10 +60,13 @@ UNMEASURED_VARIANCE = 1e6
 #: History of the simulator's reliable publishers: ~2 s of steps at 150 steps/s.
 WRITER_DEPTH = 300
 
-_STATUS = CdrReader(SafetyStatus, ['step', 'linear_velocity', 'angular_velocity'],
+_STATUS = CdrReader(SafetyStatus, ['step', 'linear_velocity', 'angular_velocity',
+                                   'header.stamp.sec', 'header.stamp.nanosec'],
                     deserialize_message)
 _TWIST = CdrReader(Twist, ['linear.x', 'angular.z'], deserialize_message)
 _FIX, _DETECTIONS = CdrWriter(PoseWithCovarianceStamped), CdrWriter(Detections)
+#: Real time: the fixes of a robot kept for timing its answers (a status names one).
+_FIXES_KEPT = 16
 _ODOMETRY = CdrWriter(Odometry)
 
 
@@ -183,9 +186,11 @@ class SimulatorNode(Node):
         self.step = 0
         self.commands = {}                  # lockstep: robot -> (v, omega) for self.step
         self.latest_cmd = [None] * self.n   # realtime: (v, omega, wall time)
-        # Real time: when each robot's latest fix went out (None once answered), and how
-        # long each answer took: the first command after a fix [s].
-        self._fix_sent = [None] * self.n
+        # Real time: when each robot's recent fixes went out (stamp [ns] -> monotonic
+        # time [s]) and when its latest command came; a status names the fix it
+        # decided on (its stamp), and the command before it is that fix's answer.
+        self._fix_sent = [{} for _ in range(self.n)]
+        self._cmd_came = [None] * self.n
         self.latencies = array('d')
         self.last_cmd = [(0.0, 0.0)] * self.n
         self.started = False
@@ -280,8 +285,13 @@ class SimulatorNode(Node):
             self._start_timer.cancel()
             silent = [i for i in range(self.n) if ('/robot_{}'.format(i), 'agent') not in
                       self._endpoints(f'/robot_{i}/safety_status', publishers=True)]
+            unrecorded = (self.belief_relay and self.record_node and self.record_team_beliefs
+                          and ('/', self.record_node) not in
+                          self._endpoints(self.team_beliefs_topic))
             self._event(f'team not connected after {self.start_timeout} s; giving up'
-                        + (f'; no status publisher from robots {silent}' if silent else ''))
+                        + (f'; no status publisher from robots {silent}' if silent else '')
+                        + (f'; {self.record_node} does not listen to '
+                           f'{self.team_beliefs_topic}' if unrecorded else ''))
             self.done.set_result(2)
 
     # -- outputs -------------------------------------------------------------------
@@ -314,7 +324,10 @@ class SimulatorNode(Node):
             self.pub_det[i].publish(_DETECTIONS.pack_fields(det))
             packed = _FIX.pack_fields(fix)
             if realtime:
-                self._fix_sent[i] = time.monotonic()
+                sent = self._fix_sent[i]
+                sent[self.step * self.dt_ns] = time.monotonic()
+                if len(sent) > _FIXES_KEPT:
+                    del sent[next(iter(sent))]
             self.pub_fix[i].publish(packed)
         # The ground truths last: the agents (the step's critical path) need only the
         # fixes and detections, and can start on them while these go out.
@@ -366,9 +379,17 @@ class SimulatorNode(Node):
             return
         callback(i, *fields)
 
-    def _on_status(self, i: int, step: int, v: float, omega: float):
-        """Robot ``i``'s safety status of ``step``, commanding ``v``, ``omega``."""
-        if self.mode != 'lockstep' or not self.started or step != self.step:
+    def _on_status(self, i: int, step: int, v: float, omega: float, sec: int, nsec: int):
+        """Robot ``i``'s safety status of ``step``, commanding ``v``, ``omega``, decided on
+        the fix stamped ``sec``, ``nsec``."""
+        if self.mode == 'realtime':
+            # Its command came just before it (AgentNode.act, then report).
+            sent = self._fix_sent[i].pop(sec * 1_000_000_000 + nsec, None)
+            came, self._cmd_came[i] = self._cmd_came[i], None
+            if sent is not None and came is not None and came >= sent:
+                self.latencies.append(came - sent)
+            return
+        if not self.started or step != self.step:
             return
         if i in self.silent:
             self.silent.discard(i)
@@ -401,10 +422,7 @@ class SimulatorNode(Node):
         if self.mode == 'realtime':
             now = time.monotonic()
             self.latest_cmd[i] = (float(v), float(omega), now)
-            sent = self._fix_sent[i]
-            if sent is not None:
-                self.latencies.append(now - sent)
-                self._fix_sent[i] = None
+            self._cmd_came[i] = now
 
     def _realtime_tick(self):
         if self.done.done():

@@ -69,12 +69,15 @@ class RunResult:
     discovery: str = 'simple'          # 'simple', or the discovery server's HOST:PORT
     agent_processes: int = 0
     processes: int = 0                 # every process of the run, a local server included
-    #: The agent processes' CPU time per decision (one robot's step), from their logs
-    #: (wasser_agent.process_cpu) [ms]; NaN when none logged it.
+    #: The agent processes' CPU time per decision (one robot's step), from the logs of
+    #: the ``cpu_processes`` that logged it (wasser_agent.process_cpu) [ms]; NaN: none.
     agent_cpu_ms: float = float('nan')
-    #: Real time: the simulator's fix -> cmd_vel median and 95th percentile [ms].
+    cpu_processes: int = 0
+    #: Real time: the simulator's fix -> cmd_vel median and 95th percentile [ms], and
+    #: the fraction of its fixes whose answers it could time (wasser_sim.latency).
     latency_ms: float = float('nan')
     latency_p95_ms: float = float('nan')
+    fixes_answered: float = float('nan')
 
     @property
     def steps_per_s(self) -> float:
@@ -359,19 +362,19 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
 
 
 def _run_figures(agents, sim) -> dict:
-    """RunResult's agent_cpu_ms, latency_ms and latency_p95_ms from the logs of the
-    stopped agent processes (wasser_agent.process_cpu) and the simulator's
-    (wasser_sim.latency)."""
+    """RunResult's CPU and latency figures from the logs of the stopped agent processes
+    (wasser_agent.process_cpu) and the simulator's (wasser_sim.latency)."""
     def read(managed) -> bytes:
         try:
             with open(managed.log_path, 'rb') as handle:
                 return handle.read()
         except (OSError, TypeError):
             return b''
-    cpu, decisions = read_cpu_lines(read(m) for m in agents)
-    median, p95, _ = read_latency(read(sim))
+    cpu, decisions, processes = read_cpu_lines(read(m) for m in agents)
+    median, p95, answers, fixes = read_latency(read(sim))
     return {'agent_cpu_ms': cpu / decisions * 1e3 if decisions else float('nan'),
-            'latency_ms': median, 'latency_p95_ms': p95}
+            'cpu_processes': processes, 'latency_ms': median, 'latency_p95_ms': p95,
+            'fixes_answered': answers / fixes if fixes else float('nan')}
 
 
 def resolve_discovery(discovery: str, n_processes: int, n_robots: int = 0) -> str:
