@@ -126,9 +126,14 @@ def test_agents_command_zero_when_the_simulator_dies(tmp_path):
         while k and msgs[k - 1].msg.linear.x == 0.0 and msgs[k - 1].msg.angular.z == 0.0:
             k -= 1
         assert msgs[k].log_time_ns - kill_ns <= 1.5e9, 'zero command came too late'
-        # Commands already in flight at the kill may still land just after it.
-        moving = [m for m in msgs if m.log_time_ns > kill_ns + 0.3e9 and m.msg.linear.x != 0.0]
-        assert not moving
+        # Commands in flight at the kill may land after it, and a loaded recorder takes
+        # them late: the times are the recorder's, only the order is the agent's (one
+        # reliable writer). Nothing moving may follow the first stop after the kill.
+        after = [m for m in msgs if m.log_time_ns > kill_ns]
+        stop = next(k for k, m in enumerate(after)
+                    if m.msg.linear.x == 0.0 and m.msg.angular.z == 0.0)
+        moving = [m for m in after[stop:] if m.msg.linear.x != 0.0 or m.msg.angular.z != 0.0]
+        assert not moving, f'{len(moving)} moving commands after the stop'
 
 
 def test_a_step_finished_after_the_fix_watchdog_does_not_move_the_robot(tmp_path):
