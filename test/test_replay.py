@@ -247,8 +247,16 @@ def test_viz_draws_every_step_of_a_replayed_run(run_bag, tmp_path):
                            '-p', 'partial_after:=1.5')
         wait_for_log(procs, viz, 'drawing 3 robots', 30)
         wait_for_log(procs, recorder, 'recording /wasser/markers', 30)
-        player = replay(procs, run_bag, '--rate', '5', '--topics', '/wasser/scenario',
-                        r'/robot_\d+/(belief|detections|ground_truth)')
+        # About a step every 20 ms of the replay: a lockstep run records its steps
+        # faster than that (a few ms each), and a burst of every step at once lets a
+        # later step complete before an earlier one on a loaded machine. At least 0.5x:
+        # the scenario, recorded seconds before step 0, is replayed that much earlier.
+        truths = read_bag(run_bag, '/robot_0/ground_truth').topic_messages(
+            '/robot_0/ground_truth')
+        span_s = (truths[-1].log_time_ns - truths[0].log_time_ns) * 1e-9
+        rate = min(5.0, max(0.5, span_s / (STEPS * 0.02)))
+        player = replay(procs, run_bag, '--rate', f'{rate:.4g}', '--topics',
+                        '/wasser/scenario', r'/robot_\d+/(belief|detections|ground_truth)')
         rc, log = finish(procs, player)
         assert rc == 0 and 'fewer than' not in log, log
         time.sleep(2.0)  # the last step (ground truth only) is drawn after partial_after
