@@ -146,15 +146,10 @@ def team_beliefs_fields(step: int, beliefs) -> dict:
 
 
 def pack_team_beliefs(step: int, beliefs) -> TeamBeliefs:
-    """:func:`team_beliefs_fields` as a wasser_msgs/TeamBeliefs message."""
-    out = TeamBeliefs()
-    for path, value in team_beliefs_fields(step, beliefs).items():
-        *parents, name = path.split('.')
-        target = out
-        for parent in parents:
-            target = getattr(target, parent)
-        setattr(target, name, value)
-    return out
+    """:func:`team_beliefs_fields` as a wasser_msgs/TeamBeliefs message: the bytes the
+    relay publishes, read back."""
+    return deserialize_message(_TEAM.pack_fields(team_beliefs_fields(step, beliefs)),
+                               TeamBeliefs)
 
 
 def unpack_team_beliefs(msg: TeamBeliefs) -> list:
