@@ -234,9 +234,7 @@ class SimulatorNode(Node):
                     and publisher.get_subscription_count() >= len(wanted))
         if rec and not reached(self.pub_clock, '/clock', rec):
             return False
-        if self.belief_relay and not ({agent(j) for j in range(self.n)}
-                                      | (rec if self.record_team_beliefs else set())
-                                      <= self._endpoints(self.team_beliefs_topic)):
+        if self._off_relay_topic():
             return False
         # A robot found connected is not looked at again: at N = 100 one look at every
         # robot is some 800 graph queries, ten times a second, on the CPU the team's
@@ -266,6 +264,16 @@ class SimulatorNode(Node):
             self._connected.add(i)
         return True
 
+    def _off_relay_topic(self) -> list:
+        """With a belief relay, the nodes that must listen to its topic before step 0
+        (every agent, and the record node unless told otherwise) and do not yet."""
+        if not self.belief_relay:
+            return []
+        wanted = {(f'/robot_{j}', 'agent') for j in range(self.n)}
+        if self.record_node and self.record_team_beliefs:
+            wanted.add(('/', self.record_node))
+        return sorted(wanted - self._endpoints(self.team_beliefs_topic))
+
     def _rec_on(self, topic: str, rec: set) -> set:
         return rec if topic in self.record_topics else set()
 
@@ -285,13 +293,12 @@ class SimulatorNode(Node):
             self._start_timer.cancel()
             silent = [i for i in range(self.n) if ('/robot_{}'.format(i), 'agent') not in
                       self._endpoints(f'/robot_{i}/safety_status', publishers=True)]
-            unrecorded = (self.belief_relay and self.record_node and self.record_team_beliefs
-                          and ('/', self.record_node) not in
-                          self._endpoints(self.team_beliefs_topic))
+            off_relay = ', '.join(ns.rstrip('/') + '/' + name
+                                  for ns, name in self._off_relay_topic())
             self._event(f'team not connected after {self.start_timeout} s; giving up'
                         + (f'; no status publisher from robots {silent}' if silent else '')
-                        + (f'; {self.record_node} does not listen to '
-                           f'{self.team_beliefs_topic}' if unrecorded else ''))
+                        + (f'; not listening to {self.team_beliefs_topic}: {off_relay}'
+                           if off_relay else ''))
             self.done.set_result(2)
 
     # -- outputs -------------------------------------------------------------------
