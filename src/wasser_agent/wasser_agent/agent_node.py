@@ -954,8 +954,9 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if PROCESS_CPU.line():
-            print(PROCESS_CPU.line(), flush=True)
+        cpu_line = PROCESS_CPU.line()
+        if cpu_line:
+            print(cpu_line, flush=True)
         if node is not None:
             if node.summary():
                 print(node.summary(), flush=True)

@@ -337,8 +337,9 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if PROCESS_CPU.line():
-            print(PROCESS_CPU.line(), flush=True)
+        cpu_line = PROCESS_CPU.line()
+        if cpu_line:
+            print(cpu_line, flush=True)
         if decider is not None and decider.decisions:
             print(f'agents {[n.robot_id for n in nodes]}: {decider.decisions} decisions in '
                   f'{decider.calls} kernel calls, {decider.fused} fixes fused in '

@@ -339,12 +339,13 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                             on_ready=on_ready)
             wall = time.monotonic() - t0
             with open(sim.log_path, 'rb') as handle:
-                done = _DONE_RE.findall(handle.read())
+                sim_log = handle.read()
+            done = _DONE_RE.findall(sim_log)
             stepping = float(done[-1][1]) if done else float('nan')
             # The recorder closes its bag on SIGINT/SIGTERM, the monitor writes its
             # summary; agents log their CPU time and stop.
             group.stop()
-            figures = _run_figures(agents.values(), sim)
+            figures = _run_figures(agents.values(), sim_log)
         state = 'finished'
     except KeyboardInterrupt:
         state = 'interrupted'
@@ -361,9 +362,9 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                      len(group.procs), **figures)
 
 
-def _run_figures(agents, sim) -> dict:
+def _run_figures(agents, sim_log: bytes) -> dict:
     """RunResult's CPU and latency figures from the logs of the stopped agent processes
-    (wasser_agent.process_cpu) and the simulator's (wasser_sim.latency)."""
+    (wasser_agent.process_cpu) and the simulator's, ``sim_log`` (wasser_sim.latency)."""
     def read(managed) -> bytes:
         try:
             with open(managed.log_path, 'rb') as handle:
@@ -371,7 +372,7 @@ def _run_figures(agents, sim) -> dict:
         except (OSError, TypeError):
             return b''
     cpu, decisions, processes = read_cpu_lines(read(m) for m in agents)
-    median, p95, answers, fixes = read_latency(read(sim))
+    median, p95, answers, fixes = read_latency(sim_log)
     return {'agent_cpu_ms': cpu / decisions * 1e3 if decisions else float('nan'),
             'cpu_processes': processes, 'latency_ms': median, 'latency_p95_ms': p95,
             'fixes_answered': answers / fixes if fixes else float('nan')}
