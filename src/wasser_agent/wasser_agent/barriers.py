@@ -398,6 +398,52 @@ def _witnessed(j, k_lo, k_hi, base, d_i, qx, qy) -> np.ndarray:
     return out
 
 
+#: Candidates up to which one robot's edges are tested as one dense square (_rng_one).
+_RNG_DENSE = 48
+
+
+def _rng_one(p, q) -> np.ndarray:
+    """:func:`relative_neighborhood_edges` of one robot at ``p`` (2,) over its
+    candidates ``q`` (M, 2): every ordered pair at once, in an (M, M) square.
+
+    The same values and tests as :func:`_witnessed` (whose pairs are the square's
+    entries below the diagonal, in the nearest-first order): differences,
+    squares and their comparisons, elementwise, and :func:`numpy.hypot` near a tie.
+    """
+    qx, qy = q[:, 0], q[:, 1]
+    d_i = np.hypot(qx - p[0], qy - p[1])
+    m = len(d_i)
+    order = np.argsort(d_i, kind='stable')          # nearest first, ties in edge order
+    d_i, qx, qy = d_i[order], qx[order], qy[order]
+    dx = qx[:, None] - qx                           # [j, k]: q_j - q_k
+    dy = qy[:, None] - qy
+    d_j = d_i[:, None]
+    s2, d2 = dx * dx + dy * dy, d_j * d_j
+    tiny = d2 < 1e-200        # squares lose their precision to underflow
+    closer = (s2 < d2 * (1.0 - 1e-14)) & ~tiny
+    # A witness k is nearer the robot than j: before j in this order.
+    before = _lower(m)
+    tie = before & ~closer & ((s2 <= d2 * (1.0 + 1e-14)) | tiny)
+    if tie.any():
+        closer[tie] = np.hypot(dx[tie], dy[tie]) < np.broadcast_to(d_j, (m, m))[tie]
+    witness = closer & before & (d_i < d_j)
+    out = np.empty(m, bool)
+    out[order] = ~np.logical_or.reduce(witness, axis=1)
+    return out
+
+
+_LOWER = {}
+
+
+def _lower(m: int) -> np.ndarray:
+    """(m, m) bool: True below the diagonal ([j, k] with k < j), read-only, cached."""
+    got = _LOWER.get(m)
+    if got is None:
+        got = _LOWER[m] = np.tri(m, m, -1, bool)
+        got.flags.writeable = False
+    return got
+
+
 def relative_neighborhood_edges(p_i, owner, p_j, candidate) -> np.ndarray:
     """:func:`relative_neighborhood` of every robot of a batch, over an edge list.
 
@@ -431,6 +477,9 @@ def relative_neighborhood_edges(p_i, owner, p_j, candidate) -> np.ndarray:
     idx = np.flatnonzero(np.asarray(candidate, bool).reshape(-1))
     keep = np.zeros(len(p_j), bool)
     if not len(idx):
+        return keep
+    if len(p_i) == 1 and len(idx) <= _RNG_DENSE:
+        keep[idx] = _rng_one(p_i[0], p_j[idx])
         return keep
     o, q = owner[idx], p_j[idx]
     p = p_i[o]

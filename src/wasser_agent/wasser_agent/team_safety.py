@@ -341,6 +341,8 @@ class TeamSafetyFilter:
         """
         p = self.params
         n = q_i.shape[0]
+        if n == 1 and len(owner) <= min(self.max_neighbors, _PRUNE_EDGES) and valid[0]:
+            return self._rows_one(q_i, C_i, owner, q_j, C_j, keep, obstacles)
         n_dropped = np.zeros(n, np.intp)
         all_valid = bool(_all(valid, None))
         if len(owner) and not all_valid:
@@ -462,6 +464,83 @@ class TeamSafetyFilter:
             b[rows, width:] = self._spd_b
             kind[rows, width:] = 4
         return A, b, kind, min_barrier, n_dropped, (robot, start, pos, ax, ay, bf)
+
+    def _rows_one(self, q_i, C_i, owner, q_j, C_j, keep, obstacles):
+        """:meth:`_rows` of a batch of one valid robot within its neighbour budget.
+
+        The same values by the same operations (elementwise, and minima: exact), without
+        what a batch needs: its rows are already in block order, and its padded
+        rows are the binding ones themselves, then the speed polygon.
+        """
+        p = self.params
+        n_e = len(owner)
+        conn = (n_e > 0 and p.enable_connectivity and keep is not None
+                and bool(keep.any()))
+        col = n_e > 0 and p.enable_collision
+        # The robot's own rows first (their barriers, then the edges', into the minimum).
+        min_barrier = _full(1, math.inf)
+        n_obs = obstacles.shape[0] if p.enable_obstacles else 0
+        if n_obs:
+            dist_o, a_o = _unit(q_i[:, None, :] - obstacles[None, :, :2])
+            sig = np.sqrt(np.maximum(lambda_max_2x2(C_i), 0.0))
+            h_o = dist_o - ((obstacles[:, 2] + p.obstacle_d_th)[None, :]
+                            + (self.kappa * sig)[:, None])
+            min_barrier = np.minimum(min_barrier, h_o.min(axis=1))
+        if p.enable_boundary:
+            h_w = self._bnd_sign * q_i.take(self._bnd_idx, axis=1) - self._bnd_lo
+            min_barrier = np.minimum(min_barrier, h_w.min(axis=1))
+        # Candidate rows of each kind, in block order: (ax, ay, b, kind).
+        blocks = []
+        if n_e and (col or conn):
+            dist, a = _unit(q_i[0] - q_j)
+            h_e = None
+            if col:
+                lam = np.maximum(lambda_max_2x2(C_i[0] + C_j), 0.0)
+                h_col = dist - (p.d_th + self.kappa * np.sqrt(lam))   # eqs. (8)-(9)
+                blocks.append((a[:, 0], a[:, 1], h_col * (-0.5 * p.gamma), 0))
+                h_e = h_col
+            if conn:
+                h_con = self._reach - dist
+                h_e = _full(n_e, math.inf) if h_e is None else h_e
+                h_e = np.where(keep, np.minimum(h_e, h_con), h_e)
+                out = -a                # connectivity rows point the other way
+                blocks.append((out[:, 0], out[:, 1],
+                               np.where(keep, h_con * (-0.5 * p.gamma), -math.inf), 1))
+            np.minimum.at(min_barrier, owner, h_e)
+        if n_obs:
+            blocks.append((a_o[..., 0].ravel(), a_o[..., 1].ravel(), (h_o * -p.gamma).ravel(),
+                           2))
+        if p.enable_boundary:
+            blocks.append((self._bnd_A[:, 0], self._bnd_A[:, 1], (h_w * -p.gamma).ravel(), 3))
+        if len(blocks) == 1:
+            ax_c, ay_c, b_c, kind_k = blocks[0]
+            kind_c = _full(len(b_c), kind_k, np.intp)
+        elif blocks:
+            axs, ays, bs, kinds = zip(*blocks)
+            ax_c, ay_c, b_c = np.concatenate(axs), np.concatenate(ays), np.concatenate(bs)
+            kind_c = np.repeat(np.array(kinds, np.intp), [len(x) for x in bs])
+        else:
+            ax_c = ay_c = b_c = np.zeros(0)
+            kind_c = np.zeros(0, np.intp)
+        idx = (b_c > self._implied).nonzero()[0]
+        ax, ay, bf, kf = ax_c[idx], ay_c[idx], b_c[idx], kind_c[idx]
+        width = len(idx)
+        n_spd = len(self._spd_b) if p.enable_speed else 0
+        A = np.empty((1, width + n_spd, 2))
+        b = np.empty((1, width + n_spd))
+        kind = np.empty((1, width + n_spd), np.intp)
+        A[0, :width, 0] = ax
+        A[0, :width, 1] = ay
+        b[0, :width] = bf
+        kind[0, :width] = kf
+        if n_spd:
+            A[0, width:] = self._spd_A
+            b[0, width:] = self._spd_b
+            kind[0, width:] = 4
+        robot = np.zeros(width, np.intp)
+        start = np.array((0, width), np.intp)
+        pos = np.arange(width)
+        return A, b, kind, min_barrier, np.zeros(1, np.intp), (robot, start, pos, ax, ay, bf)
 
     def _per_robot(self, n, n_obs):
         """Robot of each obstacle row (n * n_obs,), and robot, ax, ay of each wall row (4 n,)."""
