@@ -198,6 +198,49 @@ def _predict_rows(X, P, v, omega, dt, Q):
     P[2, 2] = _HALF * (p22 + p22)
 
 
+def _predict_one(X, P, v, omega, dt, Q) -> bool:
+    """:func:`_predict_rows` of a block of one robot (k = 1), in Python floats.
+
+    The same operations in the same order on the same numbers (IEEE sums and
+    products, ``np.cos``/``np.sin`` of the same argument, ``np.mod``'s remainder
+    as Python's ``%`` computes it), so the same bits; False, with nothing written,
+    where the products overflow (``_predict_rows`` then takes its full form).
+    ``v``, ``omega``, ``dt`` are floats, ``Q`` the (3, 3, 1) process noise.
+    """
+    th = float(X[2, 0])
+    cs = _COS_SIN_ONE
+    cs[0] = th
+    np.cos(cs[:1], out=cs[1:2])
+    np.sin(cs[:1], out=cs[2:3])
+    dx = v * float(cs[1]) * dt                     # f12
+    dy = v * float(cs[2]) * dt                     # -f02
+    f02, f12 = dy * -1.0, dx * 1.0
+    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P[:, :, 0].tolist()
+    fp00, fp01, fp02 = p00 + f02 * p20, p01 + f02 * p21, p02 + f02 * p22
+    fp10, fp11, fp12 = p10 + f12 * p20, p11 + f12 * p21, p12 + f12 * p22
+    if not math.isfinite(fp00 + fp01 + fp02 + fp10 + fp11 + fp12):
+        return False
+    x0, x1 = float(X[0, 0]), float(X[1, 0])
+    X[0, 0], X[1, 0] = x0 + dx, x1 + dy
+    w = math.pi - (math.pi - (th + omega * dt)) % (2.0 * math.pi)
+    X[2, 0] = w + 2.0 * math.pi if w <= -math.pi else w
+    m00 = fp00 + fp02 * f02 + float(Q[0, 0, 0])
+    m01 = fp01 + fp02 * f12 + float(Q[0, 1, 0])
+    m10 = fp10 + fp12 * f02 + float(Q[1, 0, 0])
+    m11 = fp11 + fp12 * f12 + float(Q[1, 1, 0])
+    P[0, 0, 0], P[1, 1, 0] = 0.5 * (m00 + m00), 0.5 * (m11 + m11)
+    P[0, 1, 0], P[1, 0, 0] = 0.5 * (m01 + m10), 0.5 * (m10 + m01)
+    P[0, 2, 0] = P[2, 0, 0] = 0.5 * (fp02 + fp02)
+    P[1, 2, 0] = P[2, 1, 0] = 0.5 * (fp12 + fp12)
+    q22 = p22 + float(Q[2, 2, 0])
+    P[2, 2, 0] = 0.5 * (q22 + q22)
+    return True
+
+
+#: Scratch of _predict_one: the heading, then its cosine and sine.
+_COS_SIN_ONE = np.zeros(3)
+
+
 def _update_pos_rows(X, P, z, Rs, S):
     """EKF update in place of blocks X (3, k), P (3, 3, k) with position fixes, H = [I_2 0].
 
@@ -592,7 +635,8 @@ class TeamBelief:
                 and np.count_nonzero(np.isfinite(omega)) == k):
             # The common step: every robot moves, in place when all are stepped.
             X, P = self._blocks(sel)
-            _predict_rows(X, P, v, omega, _C(dt), self._q0)
+            if k != 1 or not _predict_one(X, P, float(v[0]), float(omega[0]), dt, self._q0):
+                _predict_rows(X, P, v, omega, _C(dt), self._q0)
             self._store(sel, X, P)
             self._refresh(P, sel)
             return np.zeros(k, np.int8)

@@ -115,21 +115,28 @@ class _Gains(NamedTuple):
     distance_floor: np.ndarray
 
 
-#: The last LawGains seen and its _Gains (a team's gains do not change); one tuple,
-#: so that a thread never reads one's gains with another's arrays.
-_GAINS = (None, None)
+#: The _Gains of each LawGains seen (frozen, so equal gains share their arrays; a team's
+#: gains do not change, and a process holds a few teams at most); and the last one
+#: asked for, as one tuple, so that a thread never reads one's gains with another's arrays.
+_GAINS = {}
+_LAST_GAINS = (None, None)
 
 
 def _gain_arrays(gains):
-    """The :class:`_Gains` of ``gains`` (recomputed when another LawGains comes)."""
-    global _GAINS
-    cached = _GAINS
-    if cached[0] is gains:
-        return cached[1]
-    out = _Gains(_const(-gains.k_spacing), _const(gains.k_target), _const(gains.v_max),
-                 _const(gains.target_cohesion * gains.v_max), _const(gains.contact_tolerance),
-                 _const(gains.outlier_factor), _const(gains.distance_floor))
-    _GAINS = (gains, out)
+    """The :class:`_Gains` of ``gains`` (made once per distinct LawGains)."""
+    global _LAST_GAINS
+    last = _LAST_GAINS
+    if last[0] is gains:
+        return last[1]
+    out = _GAINS.get(gains)
+    if out is None:
+        if len(_GAINS) > 16:
+            _GAINS.clear()
+        out = _GAINS[gains] = _Gains(
+            _const(-gains.k_spacing), _const(gains.k_target), _const(gains.v_max),
+            _const(gains.target_cohesion * gains.v_max), _const(gains.contact_tolerance),
+            _const(gains.outlier_factor), _const(gains.distance_floor))
+    _LAST_GAINS = (gains, out)
     return out
 
 
