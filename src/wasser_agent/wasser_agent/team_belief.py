@@ -222,8 +222,7 @@ def _predict_one(X, P, v, omega, dt, Q) -> bool:
         return False
     x0, x1 = float(X[0, 0]), float(X[1, 0])
     X[0, 0], X[1, 0] = x0 + dx, x1 + dy
-    w = math.pi - (math.pi - (th + omega * dt)) % (2.0 * math.pi)
-    X[2, 0] = w + 2.0 * math.pi if w <= -math.pi else w
+    X[2, 0] = _wrap_one(th + omega * dt)
     m00 = fp00 + fp02 * f02 + float(Q[0, 0, 0])
     m01 = fp01 + fp02 * f12 + float(Q[0, 1, 0])
     m10 = fp10 + fp12 * f02 + float(Q[1, 0, 0])
@@ -235,6 +234,12 @@ def _predict_one(X, P, v, omega, dt, Q) -> bool:
     q22 = p22 + float(Q[2, 2, 0])
     P[2, 2, 0] = 0.5 * (q22 + q22)
     return True
+
+
+def _wrap_one(a: float) -> float:
+    """:func:`_wrap` of one float: the same operations (``np.mod`` is Python's ``%``)."""
+    w = math.pi - (math.pi - a) % (2.0 * math.pi)
+    return w + 2.0 * math.pi if w <= -math.pi else w
 
 
 #: Scratch of _predict_one: the heading, then its cosine and sine.
@@ -392,6 +397,7 @@ class TeamBelief:
             ('gate_hi', min(self._gate_hi, 1e300)), ('nis_gate', self.nis_gate),
             ('x_lo', xmin - m), ('x_hi', xmax + m), ('y_lo', ymin - m), ('y_hi', ymax + m))}
         self._q0 = self.Q[:, :, None].copy()      # component-major (3, 3, 1)
+        self._fast_f = {name: float(val) for name, val in self._fast.items()}
 
         # Component-major stores: row j of _xc is state entry j of every robot;
         # x, P and _cov are views of them, made on access (a stored view would
@@ -874,6 +880,8 @@ class TeamBelief:
         heading = np.asarray(heading, float).reshape(k)
         heading_var = np.asarray(heading_var, float).reshape(k)
         X, P = self._blocks(sel)
+        if k == 1 and self._fuse_one(sel, X, P, z, R, heading, heading_var):
+            return np.zeros(1, np.int8)
         zc = np.ascontiguousarray(z.T)
         Rc = np.ascontiguousarray(R.transpose(1, 2, 0))
         S = self._all_pass(sel, X, P, zc, Rc, heading, heading_var)
@@ -905,6 +913,116 @@ class TeamBelief:
                 self.streak[sel] = 0
             return np.zeros(k, np.int8)
         return self._fuse_rows(self._rows(rows), z, R, heading, heading_var)
+
+    def _fuse_one(self, sel, X, P, z, R, heading, heading_var) -> bool:
+        """:meth:`fuse`'s common step for one robot, in Python floats; False (nothing
+        changed) where it is not that step (:meth:`_all_pass` fails, a product
+        overflows, an eigenvalue is near a bound): :meth:`fuse` then goes on as for
+        a batch.
+
+        The operations of :meth:`_all_pass`, :func:`_update_pos_rows`,
+        :func:`_update_heading_rows` and :meth:`_refresh_steps` on the one row, in
+        their order (``np.hypot`` of the same arguments; a product's sum of terms
+        left to right, as :func:`_mm` adds them), so the same bits.
+        """
+        if not self.ready[0 if sel is None else sel[0]]:
+            return False
+        f = self._fast_f
+        z0, z1 = float(z[0, 0]), float(z[0, 1])
+        (r00, r01), (r10, r11) = R[0].tolist()
+        th, hv = float(heading[0]), float(heading_var[0])
+        # _all_pass
+        h00, h01, h10, h11 = 0.5 * r00, 0.5 * r01, 0.5 * r10, 0.5 * r11
+        half = h00 + h11
+        rad = float(np.hypot(h00 - h11, h01 + h10))
+        lo, hi = half - rad, half + rad
+        tol = _NEAR * hi
+        if not ((lo - f['gate_lo'] > tol) and (f['gate_hi'] - hi > tol) and r01 == r10
+                and lo > 1e-8 * hi and hv > 0.0 and math.isfinite(th * hv)
+                and f['x_lo'] <= z0 <= f['x_hi'] and f['y_lo'] <= z1 <= f['y_hi']):
+            return False
+        x0, x1, x2 = X[:, 0].tolist()
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P[:, :, 0].tolist()
+        nx, ny = z0 - x0, z1 - x1
+        s00, s01, s10, s11 = p00 + r00, p01 + r01, p10 + r10, p11 + r11
+        b = 0.5 * (s01 + s10)
+        det = s00 * s11 - b * b
+        if not (s00 > 0.0 and det > 0.0):
+            return False
+        q = (s11 * nx * nx - 2.0 * b * nx * ny + s00 * ny * ny) / det
+        if not q <= f['nis_gate']:
+            return False
+        # _update_pos_rows: K = P H^T S^-1 by the adjugate, Joseph form, symmetrised.
+        d = s00 * s11 - s01 * s10
+        n00, n01, n10, n11 = s00 / d, s01 / d, s10 / d, s11 / d
+        i00, i01, i10, i11 = n11 * 1.0, n01 * -1.0, n10 * -1.0, n00 * 1.0
+        k00, k01 = p00 * i00 + p01 * i10, p00 * i01 + p01 * i11
+        k10, k11 = p10 * i00 + p11 * i10, p10 * i01 + p11 * i11
+        k20, k21 = p20 * i00 + p21 * i10, p20 * i01 + p21 * i11
+        y0, y1 = z0 - x0, z1 - x1
+        x0 = x0 + (k00 * y0 + k01 * y1)
+        x1 = x1 + (k10 * y0 + k11 * y1)
+        x2 = _wrap_one(x2 + (k20 * y0 + k21 * y1))
+        a00, a01, a10, a11, a20, a21 = 1.0 - k00, 0.0 - k01, 0.0 - k10, 1.0 - k11, \
+            0.0 - k20, 0.0 - k21
+        ap = [[a00 * p00 + a01 * p10, a00 * p01 + a01 * p11, a00 * p02 + a01 * p12],
+              [a10 * p00 + a11 * p10, a10 * p01 + a11 * p11, a10 * p02 + a11 * p12],
+              [a20 * p00 + a21 * p10 + p20, a20 * p01 + a21 * p11 + p21,
+               a20 * p02 + a21 * p12 + p22]]
+        if not math.isfinite(sum(sum(row) for row in ap)):
+            return False
+        A2 = ((a00, a01), (a10, a11), (a20, a21))
+        K = ((k00, k01), (k10, k11), (k20, k21))
+        Rs = ((r00, r01), (r10, r11))
+        KR = [(kr[0] * Rs[0][0] + kr[1] * Rs[1][0], kr[0] * Rs[0][1] + kr[1] * Rs[1][1])
+              for kr in K]
+        # (I - K H) P (I - K H)^T: column 2 of I - K H is e_2, an addition.
+        T = [[ap[i][0] * A2[j][0] + ap[i][1] * A2[j][1] for j in range(3)] for i in range(3)]
+        for i in range(3):
+            T[i][2] = T[i][2] + ap[i][2]
+        T = [[T[i][j] + (KR[i][0] * K[j][0] + KR[i][1] * K[j][1]) for j in range(3)]
+             for i in range(3)]
+        P1 = [[0.5 * (T[i][j] + T[j][i]) for j in range(3)] for i in range(3)]
+        e0 = (P1[0][0], P1[1][1], P1[0][1] + P1[1][0])
+        # _update_heading_rows: K = P e_2 / (P22 + var), Joseph form, symmetrised.
+        inv = 1.0 / (P1[2][2] + hv)
+        kh = [P1[i][2] * inv for i in range(3)]
+        innov = _wrap_one(th - x2)
+        x0, x1, x2 = x0 + kh[0] * innov, x1 + kh[1] * innov, x2 + kh[2] * innov
+        x2 = _wrap_one(x2)
+        a22 = 1.0 - kh[2]
+        AP = [[P1[r][j] - kh[r] * P1[2][j] for j in range(3)] for r in range(2)]
+        AP.append([a22 * P1[2][j] for j in range(3)])
+        if not math.isfinite(sum(sum(row) for row in AP)):
+            return False
+        T = [[AP[i][j] - AP[i][2] * kh[j] for j in range(2)] + [AP[i][2] * a22]
+             for i in range(3)]
+        T = [[T[i][j] + (kh[i] * hv) * kh[j] for j in range(3)] for i in range(3)]
+        P2 = [[0.5 * (T[i][j] + T[j][i]) for j in range(3)] for i in range(3)]
+        e1 = (P2[0][0], P2[1][1], P2[0][1] + P2[1][0])
+        # _refresh_steps' common case, for the two steps.
+        for a, c, off in (e0, e1):
+            off = off * 0.5
+            half = 0.5 * (a + c)
+            rad = float(np.hypot(0.5 * (a - c), off))
+            lo, hi = half - rad, half + rad
+            tol = _NEAR * hi
+            if not (lo - f['c_min'] > tol and f['c_max'] - hi > tol):
+                return False
+        X[0, 0], X[1, 0], X[2, 0] = x0, x1, x2
+        P[:, :, 0] = P2
+        self._store(sel, X, P)
+        r = 0 if sel is None else sel[0]
+        a, c, off = e1
+        C = self._Cc
+        C[0, 0, r], C[1, 1, r] = a, c
+        C[0, 1, r] = C[1, 0, r] = off * 0.5
+        self._above[r] = self._clamped[r] = False
+        self.rejection[r] = self.error[r] = None
+        self.last_z[r] = z[0]
+        self.last_R[r] = R[0]
+        self.streak[r] = 0
+        return True
 
     def _fuse_rows(self, idx, z, R, heading, heading_var):
         """:meth:`fuse` of any rows: the gates row by row, then each row's outcome."""
