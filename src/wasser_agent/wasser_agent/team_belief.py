@@ -641,8 +641,15 @@ class TeamBelief:
                 and np.count_nonzero(np.isfinite(omega)) == k):
             # The common step: every robot moves, in place when all are stepped.
             X, P = self._blocks(sel)
-            if k != 1 or not _predict_one(X, P, float(v[0]), float(omega[0]), dt, self._q0):
-                _predict_rows(X, P, v, omega, _C(dt), self._q0)
+            if k == 1 and _predict_one(X, P, float(v[0]), float(omega[0]), dt, self._q0):
+                self._store(sel, X, P)
+                a, c, off2 = float(P[0, 0, 0]), float(P[1, 1, 0]), float(P[0, 1, 0] + P[1, 0, 0])
+                if self._inside_bounds(a, c, off2):
+                    self._expose_one(0 if sel is None else sel[0], a, c, off2)
+                else:
+                    self._refresh(P, sel)
+                return np.zeros(k, np.int8)
+            _predict_rows(X, P, v, omega, _C(dt), self._q0)
             self._store(sel, X, P)
             self._refresh(P, sel)
             return np.zeros(k, np.int8)
@@ -1000,29 +1007,37 @@ class TeamBelief:
         T = [[T[i][j] + (kh[i] * hv) * kh[j] for j in range(3)] for i in range(3)]
         P2 = [[0.5 * (T[i][j] + T[j][i]) for j in range(3)] for i in range(3)]
         e1 = (P2[0][0], P2[1][1], P2[0][1] + P2[1][0])
-        # _refresh_steps' common case, for the two steps.
-        for a, c, off in (e0, e1):
-            off = off * 0.5
-            half = 0.5 * (a + c)
-            rad = float(np.hypot(0.5 * (a - c), off))
-            lo, hi = half - rad, half + rad
-            tol = _NEAR * hi
-            if not (lo - f['c_min'] > tol and f['c_max'] - hi > tol):
-                return False
+        if not (self._inside_bounds(*e0) and self._inside_bounds(*e1)):
+            return False
         X[0, 0], X[1, 0], X[2, 0] = x0, x1, x2
         P[:, :, 0] = P2
         self._store(sel, X, P)
         r = 0 if sel is None else sel[0]
-        a, c, off = e1
-        C = self._Cc
-        C[0, 0, r], C[1, 1, r] = a, c
-        C[0, 1, r] = C[1, 0, r] = off * 0.5
-        self._above[r] = self._clamped[r] = False
+        self._expose_one(r, *e1)
         self.rejection[r] = self.error[r] = None
         self.last_z[r] = z[0]
         self.last_R[r] = R[0]
         self.streak[r] = 0
         return True
+
+    def _inside_bounds(self, a, c, off2) -> bool:
+        """:meth:`_refresh_steps`' common case for one robot's step, in floats: the
+        eigenvalues of [[a, off], [off, c]] (``off2 = 2 off``, as P[0, 1] + P[1, 0])
+        clear of c_min and c_max by the margin, so nothing is clamped or counted."""
+        f = self._fast_f
+        off = off2 * 0.5
+        half = 0.5 * (a + c)
+        rad = float(np.hypot(0.5 * (a - c), off))
+        lo, hi = half - rad, half + rad
+        tol = _NEAR * hi
+        return lo - f['c_min'] > tol and f['c_max'] - hi > tol
+
+    def _expose_one(self, r, a, c, off2):
+        """:meth:`_expose` of row ``r`` in :meth:`_inside_bounds`' case."""
+        C = self._Cc
+        C[0, 0, r], C[1, 1, r] = a, c
+        C[0, 1, r] = C[1, 0, r] = off2 * 0.5
+        self._above[r] = self._clamped[r] = False
 
     def _fuse_rows(self, idx, z, R, heading, heading_var):
         """:meth:`fuse` of any rows: the gates row by row, then each row's outcome."""
