@@ -129,7 +129,10 @@ def lookahead_to_unicycle_array(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
     v = np.minimum(np.maximum(ux * c + uy * s, -v_max), v_max)
     omega = np.minimum(np.maximum((uy * c - ux * s) / lookahead, -omega_max), omega_max)
     lw = lookahead * omega
-    return v, omega, np.stack((v * c - lw * s, v * s + lw * c), axis=1)
+    realized = np.empty((len(v), 2))
+    np.subtract(v * c, lw * s, out=realized[:, 0])
+    np.add(v * s, lw * c, out=realized[:, 1])
+    return v, omega, realized
 
 
 def unicycle_step(pose, v, omega, dt):
