@@ -151,8 +151,9 @@ def check_belief_rows(robot_id, frame_id: Sequence[str], x, y, cov, heading, fix
     cov = np.asarray(cov, float).reshape(n, 4)
     fix_cov = np.asarray(fix_cov, float).reshape(n, 4)
     meeting = np.asarray(meeting, float).reshape(n, 2)
-    values = np.column_stack([np.asarray(v, float) for v in (x, y, fix_x, fix_y)]) \
-        if n else np.zeros((0, 4))
+    values = np.empty((n, 4))
+    for k, v in enumerate((x, y, fix_x, fix_y)):
+        values[:, k] = v
     heading = np.asarray(heading, float)
     good = _all_good(rid, frame_id, values, heading, meeting, cov, fix_cov, own_id, n_robots,
                      frame, c_min, c_max, cov_factor) if n else None
@@ -192,27 +193,35 @@ def _all_good(rid, frame_id, values, heading, meeting, cov, fix_cov, own_id, n_r
               c_min, c_max, cov_factor, tol: float = 1e-9):
     """The eigenvalues (lo, hi) of the covariances ``cov`` (n, 4) when every belief of
     :func:`check_belief_rows` passes every check, else None: the common case in a few
-    array operations, with the same tests (:func:`_covariance_reasons`, the gate)."""
-    if not (np.isfinite(values).all() and np.isfinite(heading).all()
-            and np.isfinite(meeting).all() and all(f == frame for f in frame_id)
-            and bool((rid < n_robots).all()) and not bool((rid == own_id).any())):
-        return None
-    both = np.concatenate((cov, fix_cov))
-    if not np.isfinite(both).all():
-        return None
-    a, b, b2, d = both.T
-    if not (bool((a > 0.0).all()) and bool((d > 0.0).all())):
-        return None
-    with np.errstate(all='ignore'):
-        s = np.max(np.abs(both), axis=1)      # > 0 where a > 0: s1 of _covariance_reasons
-        if ((a / s) * (d / s) - (b / s) * (b2 / s) <= 0.0).any() or \
-                (np.abs(b - b2) > tol * np.maximum(1.0, np.maximum(np.abs(b), np.abs(b2)))).any():
-            return None
-    lo, hi = _eigenvalue_rows(both)
-    if not (bool((lo >= c_min / cov_factor).all()) and bool((hi <= cov_factor * c_max).all())):
+    array operations, with the same tests (:func:`_covariance_reasons`, the gate).
+
+    Every number is finite where their sum is (a sum that overflows only sends the
+    beliefs to the checks one by one), so no test below meets a NaN.
+    """
+    if not all(f == frame for f in frame_id):
         return None
     n = len(cov)
+    both = np.concatenate((cov, fix_cov))
+    if not (math.isfinite(np.add.reduce(values, None) + np.add.reduce(heading)
+                          + np.add.reduce(meeting, None) + np.add.reduce(both, None))
+            and int(np.maximum.reduce(rid)) < n_robots and own_id not in rid.tolist()):
+        return None
+    a, b, b2, d = both.T
+    if not min(np.minimum.reduce(a), np.minimum.reduce(d)) > 0.0:
+        return None
+    s = np.maximum.reduce(np.abs(both), axis=1)   # > 0: s1 of _covariance_reasons
+    if _any((a / s) * (d / s) - (b / s) * (b2 / s) <= 0.0) or \
+            _any(np.abs(b - b2) > tol * np.maximum(1.0, np.maximum(np.abs(b), np.abs(b2)))):
+        return None
+    lo, hi = _eigenvalue_rows(both)
+    if not (np.minimum.reduce(lo) >= c_min / cov_factor
+            and np.maximum.reduce(hi) <= cov_factor * c_max):
+        return None
     return lo[:n], hi[:n]
+
+
+#: ndarray.any without its Python-level wrapper.
+_any = np.logical_or.reduce
 
 
 def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[float],
