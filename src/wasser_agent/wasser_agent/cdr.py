@@ -160,10 +160,17 @@ class CdrReader:
                              if code} for e in _ENDIAN.values()}
         self._u32 = {e: struct.Struct(e + 'I') for e in _ENDIAN.values()}
         self._tree = _tree(self.paths)
+        # The walk of little-endian bytes (what every ROS 2 host writes) as straight-line
+        # code, compiled once; other bytes take the walk itself (_walk).
+        self._values, self._message = _compiled(self)
 
     def values(self, raw: bytes) -> tuple:
         """The fields' values in ``raw`` (the serialized message, encapsulation included),
         in the order of ``paths``."""
+        return self._values(raw)
+
+    def _walk(self, raw: bytes) -> tuple:
+        """:meth:`values` by walking :attr:`_steps` (any encapsulation)."""
         endian = _ENDIAN.get(bytes(raw[:2]))
         if endian is None:          # not plain CDR: deserialize the whole message
             if self.fallback is None:
@@ -214,7 +221,96 @@ class CdrReader:
     def message(self, raw: bytes) -> SimpleNamespace:
         """The fields read as attributes of nested namespaces, as a deserialized message
         would hold them (``m.header.stamp.sec``); other fields are absent."""
-        return _build(self._tree, dict(zip(self.paths, self.values(raw))))
+        return self._message(raw)
+
+
+def _compiled(reader: CdrReader):
+    """``(values, message)`` of ``reader`` as compiled functions.
+
+    :meth:`CdrReader.values` for little-endian CDR is the walk of ``reader._steps``
+    unrolled: offsets known until the first string or sequence are constants, each
+    primitive read by its own ``struct.Struct``; any other encapsulation goes to
+    :meth:`CdrReader._walk`.  :meth:`CdrReader.message` builds the namespaces of
+    ``reader._tree`` in one expression.  The same reads as the walk, in the same
+    order (so the same values, and the same errors on truncated bytes).
+    """
+    env = {'walk': reader._walk, 'NS': SimpleNamespace, 'U32': struct.Struct('<I').unpack_from,
+           'unpack_from': struct.unpack_from, 'LE': b'\x00\x01'}
+    body = ['    if bytes(raw[:2]) != LE:', '        return walk(raw)']
+    static = 0          # the position while it is known, else None (in ``pos``)
+    names = []
+
+    def emit(*lines):
+        body.extend('    ' + line for line in lines)
+
+    def align(a):
+        if a > 1:
+            emit(f'pos = -(-pos // {a}) * {a}')
+
+    for kind, a, size, code in reader._steps:
+        if kind == _SKIP:
+            if static is not None:
+                static = -(-static // a) * a + size
+            else:
+                align(a)
+                emit(f'pos += {size}')
+            continue
+        if kind in (_READ, _READ_ARRAY):
+            v = f'v{len(names)}'
+            names.append(v)
+            env['S' + v] = struct.Struct('<' + code).unpack_from
+            tail = '[0]' if kind == _READ else ''
+            if static is not None:
+                static = -(-static // a) * a
+                emit(f'{v} = S{v}(raw, {4 + static}){tail}')
+                static += size
+            else:
+                align(a)
+                emit(f'{v} = S{v}(raw, 4 + pos){tail}', f'pos += {size}')
+            continue
+        # A uint32 length first.
+        if static is not None:
+            emit(f'pos = {static}')
+            static = None
+        align(4)
+        emit('n = U32(raw, 4 + pos)[0]', 'pos += 4')
+        reads = kind in (_READ_STRING, _READ_SEQ, _READ_STRINGS)
+        v = f'v{len(names)}'
+        if reads:
+            names.append(v)
+        if kind == _READ_STRING:
+            emit(f'{v} = bytes(raw[4 + pos:4 + pos + max(n - 1, 0)]).decode()', 'pos += n')
+        elif kind == _SKIP_STRING:
+            emit('pos += n')
+        elif kind >= _SKIP_STRINGS:
+            emit('strings = []', 'for _ in range(n):', '    pos = -(-pos // 4) * 4',
+                 '    k = U32(raw, 4 + pos)[0]')
+            if kind == _READ_STRINGS:
+                emit('    strings.append(bytes(raw[8 + pos:8 + pos + max(k - 1, 0)]).decode())')
+            emit('    pos += 4 + k')
+            if kind == _READ_STRINGS:
+                emit(f'{v} = tuple(strings)')
+        else:
+            emit('if n:')
+            if a > 1:
+                emit(f'    pos = -(-pos // {a}) * {a}')
+            if kind == _READ_SEQ:
+                emit(f"    {v} = unpack_from('<%d{code}' % n, raw, 4 + pos)")
+            emit(f'    pos += n * {size}')
+            if kind == _READ_SEQ:
+                emit('else:', f'    {v} = ()')
+    ordered = [names[k] for k in reader._slot]
+    body.append(f'    return ({", ".join(ordered)},)' if ordered else '    return ()')
+    index = {path: k for k, path in enumerate(reader.paths)}
+
+    def build(tree):
+        return 'NS(' + ', '.join(
+            f'{name}=p[{index[sub]}]' if isinstance(sub, str) else f'{name}={build(sub)}'
+            for name, sub in tree.items()) + ')'
+    source = '\n'.join(['def values(raw):'] + body + [
+        '', 'def message(raw):', '    p = values(raw)', f'    return {build(reader._tree)}'])
+    exec(compile(source, f'<CdrReader {reader.msg_type.__name__}>', 'exec'), env)
+    return env['values'], env['message']
 
 
 # What the writer does with each leaf: a run of fixed-size values (primitives and
@@ -343,11 +439,6 @@ def _tree(paths) -> dict:
             node = node.setdefault(name, {})
         node[leaf] = path
     return tree
-
-
-def _build(tree: dict, values: dict) -> SimpleNamespace:
-    return SimpleNamespace(**{name: values[sub] if isinstance(sub, str) else
-                              _build(sub, values) for name, sub in tree.items()})
 
 
 class StampReader:
