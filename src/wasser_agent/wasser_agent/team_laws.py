@@ -591,6 +591,10 @@ def _cone_rows(A, U):
     components of every vector are the rows of one array, one operation for both.
     """
     tol, ntol = _TOL, _NTOL
+    if A.shape[2] == 1:
+        # One robot (an agent's step): solve_qp2's scalar search is the answer itself,
+        # for a fraction of the dense work over every pair of rows.
+        return solve_qp2(A[:, :, 0].T, np.zeros(A.shape[1]), U[:, 0], _QP_TOL).u.reshape(2, 1)
     sq = A * A
     norm = np.sqrt(sq[0] + sq[1])
     m, R = norm.shape
