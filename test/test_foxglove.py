@@ -389,6 +389,42 @@ def test_cdr_writer_writes_the_bytes_serialization_writes(type_name):
         writer.pack_fields({p: _field(msg, p) for p in writer.paths[1:]})
 
 
+@pytest.mark.parametrize('type_name', _CDR_TYPES)
+def test_the_compiled_reader_reads_damaged_bytes_as_the_walk(type_name):
+    """Truncated, overwritten and padded bytes: the compiled reader gives the walk's
+    values, or raises where the walk raises (one of READ_ERRORS, the same class)."""
+    import importlib
+    import random
+    from rclpy.serialization import serialize_message
+    from wasser_agent.cdr import READ_ERRORS, CdrReader, _leaves
+    package, name = type_name.split('/')
+    cls = getattr(importlib.import_module(f'{package}.msg'), name)
+    reader = CdrReader(cls, [path for path, _ in _leaves(cls)])
+    rng = random.Random(13)
+
+    def read(f, raw):
+        try:
+            return f(raw)
+        except READ_ERRORS as exc:
+            return type(exc)
+    errors = 0
+    for _ in range(150):
+        raw = bytearray(serialize_message(_filled(cls(), rng)))
+        how = rng.random()
+        if how < 0.4:
+            raw = raw[:rng.randrange(len(raw))]
+        elif how < 0.8:
+            for _ in range(rng.randrange(1, 5)):
+                raw[rng.randrange(4, len(raw))] = rng.randrange(256)
+        else:
+            raw += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 20)))
+        walked = read(reader._walk, bytes(raw))
+        errors += isinstance(walked, type)
+        # (repr: a damaged double may read as a NaN, which equals nothing)
+        assert repr(read(reader.values, bytes(raw))) == repr(walked)
+    assert errors > 10          # the damage did reach the error paths
+
+
 def test_cdr_reader_refuses_what_it_cannot_walk():
     from sensor_msgs.msg import PointCloud2
     from wasser_agent.cdr import CdrReader, CdrWriter

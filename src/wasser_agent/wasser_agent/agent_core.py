@@ -254,6 +254,11 @@ class AgentCore:
         return int(self.kernel.belief.resets[self.row])
 
     @property
+    def n_above_c_max(self) -> int:
+        """Exposed covariances above c_max so far (reported, not cut)."""
+        return int(self.kernel.belief.n_above_c_max[self.row])
+
+    @property
     def nis_gate(self) -> float:
         """Chi-square(2) quantile of the innovation gate."""
         return self.kernel.belief.nis_gate
@@ -377,9 +382,7 @@ class AgentCore:
 
     def belief(self) -> OwnBelief:
         """The belief N(m_i, C_i) to publish ('raw' mode: the last fix itself)."""
-        p = self.kernel.published(self._rows)
-        return OwnBelief(p.mean[0], p.cov[0], float(p.heading[0]), float(p.heading_var[0]),
-                         bool(p.clamped[0]), p.fix[0], p.fix_cov[0], p.meeting[0])
+        return _own_belief(self.kernel.published(self._rows), 0)
 
     def decide(self, neighbors: Sequence[NeighborBelief],
                keep_clear: Sequence[NeighborBelief] = (), unseen=()) -> Decision:
@@ -402,6 +405,12 @@ class AgentCore:
         c = self.config
         return unseen_speed_cap(ranges, c.d_th + c.barrier_sigmas * c.range_noise,
                                 c.cbf_gain, c.v_max)
+
+
+def _own_belief(p, b: int) -> OwnBelief:
+    """Row ``b`` of :meth:`TeamKernel.published` beliefs ``p`` as an OwnBelief."""
+    return OwnBelief(p.mean[b], p.cov[b], float(p.heading[b]), float(p.heading_var[b]),
+                     bool(p.clamped[b]), p.fix[b], p.fix_cov[b], p.meeting[b])
 
 
 def _check_shared(cores):
@@ -431,12 +440,16 @@ def fuse_together(cores: Sequence[AgentCore], fixes) -> list:
     status = kernel.fuse(z, R, np.array([float(fixes[k][2]) for k in order]),
                          np.array([float(fixes[k][3]) for k in order]), rows)
     out = [None] * len(cores)
+    p = None
     for b, k in enumerate(order):
         try:
             kernel.belief.raise_for(status[b:b + 1], rows[b:b + 1])
-            out[k] = cores[k].belief()
         except (FixRejected, ValueError) as exc:
             out[k] = exc
+            continue
+        if p is None:       # every fused row's belief in one call (core.belief() of each)
+            p = kernel.published(rows)
+        out[k] = _own_belief(p, b)
     return out
 
 
@@ -450,16 +463,10 @@ def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
     kernel = _check_shared(cores)
     order = sorted(range(len(cores)), key=lambda k: cores[k].row)
     rows = [cores[k].row for k in order]
-    parts = [neighbor_edges(inputs[k][0], inputs[k][1]) for k in order]
+    nb = neighbor_edges(*inputs[order[0]][:2]) if len(order) == 1 else \
+        _group_edges([inputs[k] for k in order])
     caps = [cores[k].unseen_cap(inputs[k][2]) if len(inputs[k]) > 2 else math.inf
             for k in order]
-    if len(parts) == 1:
-        nb = parts[0]
-    else:
-        owners = [np.full(len(p.owner), b, np.intp) for b, p in enumerate(parts)]
-        nb = Neighbors(np.concatenate(owners),
-                       *(np.concatenate([getattr(p, f) for p in parts])
-                         for f in Neighbors._fields[1:-1]))
     capped = any(math.isfinite(cap) for cap in caps)
     d = kernel.decide(nb, rows=None if kernel.n == len(rows) == 1 else rows,
                       v_cap=caps if capped else None)
@@ -475,6 +482,23 @@ def neighbor_edges(neighbors: Sequence[NeighborBelief],
     """One robot's :class:`wasser_agent.team_kernel.Neighbors`: its neighbours, then the
     robots it keeps clear of."""
     every = list(neighbors) + list(keep_clear)
+    return _edges(every, np.zeros(len(every), np.intp), np.arange(len(every)) >= len(neighbors))
+
+
+def _group_edges(inputs) -> Neighbors:
+    """The :func:`neighbor_edges` of several robots (``inputs[b]`` = (neighbours,
+    keep_clear, ...) of robot ``b`` of the call) one after the other, as one edge list."""
+    every, owner, clear = [], [], []
+    for b, (neighbors, keep_clear, *_) in enumerate(inputs):
+        every += neighbors
+        every += keep_clear
+        owner += [b] * (len(neighbors) + len(keep_clear))
+        clear += [False] * len(neighbors) + [True] * len(keep_clear)
+    return _edges(every, np.array(owner, np.intp), np.array(clear, bool))
+
+
+def _edges(every, owner, clear) -> Neighbors:
+    """Neighbors of the beliefs ``every`` (edge order), their ``owner`` and ``clear``."""
     if not every:
         return Neighbors.empty()
     e = len(every)
@@ -482,10 +506,9 @@ def neighbor_edges(neighbors: Sequence[NeighborBelief],
     meeting = np.array([nb.meeting if nb.meeting is not None else (np.nan, np.nan)
                         for nb in every], float).reshape(e, 2)
     return Neighbors(
-        np.zeros(e, np.intp), np.array([nb.robot_id for nb in every], np.intp),
+        owner, np.array([nb.robot_id for nb in every], np.intp),
         np.array([nb.mean for nb in every], float).reshape(e, 2),
         np.array([nb.cov for nb in every], float).reshape(e, 2, 2),
         np.array([nb.fix for nb in every], float).reshape(e, 2),
         np.array([nb.fix_cov for nb in every], float).reshape(e, 2, 2),
-        np.array([nb.heading for nb in every], float), meeting, has,
-        np.arange(e) >= len(neighbors))
+        np.array([nb.heading for nb in every], float), meeting, has, clear)

@@ -892,7 +892,7 @@ class AgentNode(Node):
             'solver_status': r.status, 'solve_time_us': float(r.solve_time_us),
             'fallback': bool(r.fallback), 'recovery': r.status == 'recovery',
             'recovery_rate': float(r.recovery_rate),
-            'covariance_above_c_max': min(self.core.estimator.n_above_c_max, u32),
+            'covariance_above_c_max': min(self.core.n_above_c_max, u32),
             'n_neighbors': min(d.n_neighbors, 65535),
             'weight_saturations': min(d.n_saturated, 65535),
             'rejected_messages': min(self.rejected, u32),

@@ -1171,6 +1171,13 @@ class TeamBelief:
         """ndarray, shape (n, 2, 2): position covariances ``C_i`` [m^2], lifted to c_min."""
         return self._cov.copy()
 
+    def exposed(self, rows) -> tuple:
+        """(mean, cov, heading, heading_var, clamped) of robots ``rows`` (indices), as
+        copies: those rows of :attr:`mean`, :attr:`cov`, :attr:`heading`,
+        :attr:`heading_var` and :attr:`clamped`, without copying the others."""
+        return (self.x[rows, :2], self._cov[rows], self._xc[2, rows], self._Pc[2, 2, rows],
+                self._clamped[rows])
+
     @property
     def raw_cov(self) -> np.ndarray:
         """ndarray, shape (n, 2, 2): the filters' unclamped position covariances [m^2]."""
