@@ -288,6 +288,12 @@ class TeamSafetyFilter:
                                   self._sa1.tolist(), self._sc.tolist(),
                                   self._sslack.tolist(), spd_norm.tolist()))
         self._inner2 = qp2.inner_radius2(self._spd_rows)
+        # The speed polygon as Python floats, for _solve_one.
+        self._spd_one = list(zip(self._spd_A[:, 0].tolist(), self._spd_A[:, 1].tolist(),
+                                 self._spd_b.tolist()))
+        self._spd_unit = list(zip(self._sa0.tolist(), self._sa1.tolist(), self._sc.tolist()))
+        self._spd_slack = self._sslack.tolist()
+        self._normals_one = list(zip(self._nx.tolist(), self._ny.tolist()))
         # Every u with |u| > _radius fails a speed row by far more than the solver's
         # tolerance (by cos(pi / n) (|u| - v_max) >= 4e-6 v_max): the recovery's
         # proofs of infeasibility need only look inside this disc (qp2._bisect_rows).
@@ -651,6 +657,12 @@ class TeamSafetyFilter:
         with np.errstate(invalid='ignore', divide='ignore', over='ignore'):
             A, b, kind, min_barrier, n_dropped, flat = self._rows(q_i, C_i, owner, q_j, C_j,
                                                                   keep, obstacles, valid)
+            one = self._solve_one(A, b, kind, u_nom, flat) if n == 1 and valid[0] else None
+            if one is not None:
+                self._A, self._b, self._kind = A, b, kind
+                u, code, solve_time, active = one
+                return TeamSafetyResult(u, u_nom, _STATUS[code], _FALLBACK[code], active,
+                                        min_barrier, solve_time, n_dropped, _full(1, 1.0))
             code = np.zeros(n, np.intp)            # index into _STATUS: 'skipped'
             rate = _full(n, 1.0)
             solve_time = np.zeros(n)
@@ -671,6 +683,68 @@ class TeamSafetyFilter:
         self._A, self._b, self._kind = A, b, kind
         return TeamSafetyResult(u, u_nom, _STATUS[code], _FALLBACK[code], self._count_active(u),
                                 min_barrier, solve_time, n_dropped, rate)
+
+    def _solve_one(self, A, b, kind, u_nom, flat):
+        """The rest of :meth:`solve` for a batch of one valid robot, in Python floats:
+        ``(u, code, solve_time, active)``, or None when its QP is not feasible (or a
+        row is one qp2 does not take as is): :meth:`solve` then goes on as for a batch.
+
+        :meth:`_nominal_holds`, :meth:`_prepare`, :meth:`_qp_each`,
+        :meth:`_into_polygon` and :meth:`_count_active` on its one row list: the
+        same operations in the same order (``math.sqrt`` and ``np.sqrt`` are both
+        correctly rounded), so the same bits.
+        """
+        ux, uy = u_nom[0].tolist()
+        _, _, _, ax, ay, bf = flat
+        ax, ay, bf = ax.tolist(), ay.tolist(), bf.tolist()
+        spd = self.params.enable_speed
+        holds = all(x * ux + y * uy >= c for x, y, c in zip(ax, ay, bf))
+        if holds and spd:
+            holds = all(x * ux + y * uy >= c for x, y, c in self._spd_one)
+        t0 = time.perf_counter()
+        if holds:
+            code, x, y = 0, ux, uy                  # 'skipped': u_nom itself
+        else:
+            tol = _QP_TOL
+            tu = tol * math.sqrt(ux * ux + uy * uy)
+            rows, r = [], []
+            at_u0 = True
+            for k, (x, y, c) in enumerate(zip(ax, ay, bf)):
+                norm = math.sqrt(x * x + y * y)
+                if not norm >= qp2._ZERO_ROW:
+                    return None                     # _prepare: the padded rows' solver
+                a0, a1, ck = x / norm, y / norm, c / norm
+                if not math.isfinite(ck + norm):
+                    return None
+                sk = tol * (1.0 + abs(ck))
+                rk = a0 * ux + a1 * uy - ck
+                rows.append((k, a0, a1, ck, sk, norm))
+                r.append(rk)
+                at_u0 = at_u0 and rk >= -(sk + tu)
+            r_spd = []
+            if spd:
+                r_spd = [s0 * ux + s1 * uy - sc for s0, s1, sc in self._spd_unit]
+                at_u0 = at_u0 and all(rs >= -(ss + tu)
+                                      for rs, ss in zip(r_spd, self._spd_slack))
+            if not at_u0:
+                best = qp2._search(rows, r, ux, uy, tol, False, self._spd_rows, r_spd,
+                                   self._inner2)
+                if best is None:
+                    return None                     # infeasible: the recovery
+                ux, uy = best[:2]
+            code, x, y = _SOLVED, ux, uy
+            if spd:                                 # _into_polygon
+                sc = max(nx * x + ny * y for nx, ny in self._normals_one) / self._vbound
+                if sc > 1.0:
+                    x, y = x / sc, y / sc
+        solve_time = np.array(((time.perf_counter() - t0) * 1e6,)) if code else np.zeros(1)
+        counts = [0] * len(ROW_KINDS)               # _count_active
+        tol = self.params.feas_tol
+        for (a0, a1), bk, kk in zip(A[0].tolist(), b[0].tolist(), kind[0].tolist()):
+            if abs(a0 * x + a1 * y - bk) <= tol:
+                counts[kk] += 1
+        return (np.array(((x, y),)), np.array((code,), np.intp), solve_time,
+                np.array((counts,), np.intp))
 
     def _nominal_holds(self, u_nom, flat):
         """Robots whose nominal satisfies every row exactly (``A u_nom >= b``), shape (n,).
