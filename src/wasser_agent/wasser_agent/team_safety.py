@@ -1135,6 +1135,10 @@ def team_to_unicycle(mapping: str, u, heading, *, lookahead: float, k_omega: flo
     u = np.asarray(u, dtype=float).reshape(-1, 2)
     heading = np.asarray(heading, dtype=float).reshape(-1)
     clip = clip and filt is not None
+    if mapping == 'lookahead' and len(u) == 1:
+        one = _lookahead_one(u, heading, lookahead, v_max, omega_max, clip)
+        if one is not None:
+            return one
     if mapping == 'lookahead':
         v, omega, realized = lookahead_to_unicycle_array(u, heading, lookahead, v_max,
                                                          omega_max)
@@ -1166,3 +1170,24 @@ def team_to_unicycle(mapping: str, u, heading, *, lookahead: float, k_omega: flo
         lo, hi = filt.speed_interval(np.stack((np.cos(heading), np.sin(heading)), axis=1))
         v = np.where(lo <= hi, np.minimum(np.maximum(v, lo), hi), 0.0)
     return v, omega
+
+
+def _lookahead_one(u, heading, lookahead, v_max, omega_max, clip):
+    """:func:`team_to_unicycle`'s look-ahead mapping of one robot in Python floats
+    (:func:`wasser_agent.unicycle.lookahead_to_unicycle_array`'s operations, its
+    cosine and sine the same numpy calls), or None where the turn rate clips and
+    ``clip`` asks for the rows' speed interval (the batch's path then)."""
+    cs = np.empty(2)
+    np.cos(heading, out=cs[0:1])
+    np.sin(heading, out=cs[1:2])
+    c, s = cs.tolist()
+    ux, uy = u[0].tolist()
+    v = min(max(ux * c + uy * s, -v_max), v_max)
+    omega = min(max((uy * c - ux * s) / lookahead, -omega_max), omega_max)
+    if clip:
+        lw = lookahead * omega
+        rx, ry = v * c - lw * s, v * s + lw * c
+        if not ((abs(rx - ux) <= 1e-12 or rx == ux) and (abs(ry - uy) <= 1e-12 or ry == uy)):
+            return None
+    return np.array((v,)), np.array((omega,))
+
