@@ -463,8 +463,7 @@ def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
     kernel = _check_shared(cores)
     order = sorted(range(len(cores)), key=lambda k: cores[k].row)
     rows = [cores[k].row for k in order]
-    nb = neighbor_edges(*inputs[order[0]][:2]) if len(order) == 1 else \
-        _group_edges([inputs[k] for k in order])
+    nb = _group_edges([inputs[k] for k in order])
     caps = [cores[k].unseen_cap(inputs[k][2]) if len(inputs[k]) > 2 else math.inf
             for k in order]
     capped = any(math.isfinite(cap) for cap in caps)
@@ -481,8 +480,7 @@ def neighbor_edges(neighbors: Sequence[NeighborBelief],
                    keep_clear: Sequence[NeighborBelief] = ()):
     """One robot's :class:`wasser_agent.team_kernel.Neighbors`: its neighbours, then the
     robots it keeps clear of."""
-    every = list(neighbors) + list(keep_clear)
-    return _edges(every, np.zeros(len(every), np.intp), np.arange(len(every)) >= len(neighbors))
+    return _group_edges([(neighbors, keep_clear)])
 
 
 def _group_edges(inputs) -> Neighbors:
@@ -494,11 +492,6 @@ def _group_edges(inputs) -> Neighbors:
         every += keep_clear
         owner += [b] * (len(neighbors) + len(keep_clear))
         clear += [False] * len(neighbors) + [True] * len(keep_clear)
-    return _edges(every, np.array(owner, np.intp), np.array(clear, bool))
-
-
-def _edges(every, owner, clear) -> Neighbors:
-    """Neighbors of the beliefs ``every`` (edge order), their ``owner`` and ``clear``."""
     if not every:
         return Neighbors.empty()
     e = len(every)
@@ -506,9 +499,10 @@ def _edges(every, owner, clear) -> Neighbors:
     meeting = np.array([nb.meeting if nb.meeting is not None else (np.nan, np.nan)
                         for nb in every], float).reshape(e, 2)
     return Neighbors(
-        owner, np.array([nb.robot_id for nb in every], np.intp),
+        np.array(owner, np.intp), np.array([nb.robot_id for nb in every], np.intp),
         np.array([nb.mean for nb in every], float).reshape(e, 2),
         np.array([nb.cov for nb in every], float).reshape(e, 2, 2),
         np.array([nb.fix for nb in every], float).reshape(e, 2),
         np.array([nb.fix_cov for nb in every], float).reshape(e, 2, 2),
-        np.array([nb.heading for nb in every], float), meeting, has, clear)
+        np.array([nb.heading for nb in every], float), meeting, has,
+        np.array(clear, bool))

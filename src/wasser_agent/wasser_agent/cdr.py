@@ -18,6 +18,7 @@ go to the reader's ``fallback`` (the nodes pass ``rclpy.serialization.
 deserialize_message``; no rclpy here: pure core).  The writer writes little endian.
 """
 import importlib
+import keyword
 import struct
 from types import SimpleNamespace
 from typing import Iterator, List, Sequence, Tuple
@@ -151,6 +152,8 @@ class CdrReader:
         for path in self.paths:
             if path not in order:
                 raise ValueError(f'{msg_type.__name__} has no primitive field {path!r}')
+        if len(set(self.paths)) < len(self.paths):
+            raise ValueError(f'{msg_type.__name__}: a field is named twice in {self.paths!r}')
         wanted = sorted(self.paths, key=order.index)
         last = order.index(wanted[-1])
         steps = [_step(t, name in self.paths) for name, t in leaves[:last + 1]]
@@ -283,7 +286,9 @@ def _compiled(reader: CdrReader):
         elif kind == _SKIP_STRING:
             emit('pos += n')
         elif kind >= _SKIP_STRINGS:
-            emit('strings = []', 'for _ in range(n):', '    pos = -(-pos // 4) * 4',
+            if kind == _READ_STRINGS:
+                emit('strings = []')
+            emit('for _ in range(n):', '    pos = -(-pos // 4) * 4',
                  '    k = U32(raw, 4 + pos)[0]')
             if kind == _READ_STRINGS:
                 emit('    strings.append(bytes(raw[8 + pos:8 + pos + max(k - 1, 0)]).decode())')
@@ -304,9 +309,12 @@ def _compiled(reader: CdrReader):
     index = {path: k for k, path in enumerate(reader.paths)}
 
     def build(tree):
-        return 'NS(' + ', '.join(
-            f'{name}=p[{index[sub]}]' if isinstance(sub, str) else f'{name}={build(sub)}'
-            for name, sub in tree.items()) + ')'
+        # Keywords where the names are identifiers, else a dict ('poses[0]', a keyword).
+        items = [(name, f'p[{index[sub]}]' if isinstance(sub, str) else build(sub))
+                 for name, sub in tree.items()]
+        if all(name.isidentifier() and not keyword.iskeyword(name) for name, _ in items):
+            return 'NS(' + ', '.join(f'{name}={value}' for name, value in items) + ')'
+        return 'NS(**{' + ', '.join(f'{name!r}: {value}' for name, value in items) + '})'
     source = '\n'.join(['def values(raw):'] + body + [
         '', 'def message(raw):', '    p = values(raw)', f'    return {build(reader._tree)}'])
     exec(compile(source, f'<CdrReader {reader.msg_type.__name__}>', 'exec'), env)

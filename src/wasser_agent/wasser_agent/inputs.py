@@ -153,7 +153,7 @@ def check_belief_rows(robot_id, frame_id: Sequence[str], x, y, cov, heading, fix
     meeting = np.asarray(meeting, float).reshape(n, 2)
     values = np.empty((n, 4))
     for k, v in enumerate((x, y, fix_x, fix_y)):
-        values[:, k] = v
+        values[:, k] = np.asarray(v, float).reshape(n)      # one value per belief
     heading = np.asarray(heading, float)
     good = _all_good(rid, frame_id, values, heading, meeting, cov, fix_cov, own_id, n_robots,
                      frame, c_min, c_max, cov_factor) if n else None
@@ -209,19 +209,17 @@ def _all_good(rid, frame_id, values, heading, meeting, cov, fix_cov, own_id, n_r
     a, b, b2, d = both.T
     if not min(np.minimum.reduce(a), np.minimum.reduce(d)) > 0.0:
         return None
-    s = np.maximum.reduce(np.abs(both), axis=1)   # > 0: s1 of _covariance_reasons
-    if _any((a / s) * (d / s) - (b / s) * (b2 / s) <= 0.0) or \
-            _any(np.abs(b - b2) > tol * np.maximum(1.0, np.maximum(np.abs(b), np.abs(b2)))):
-        return None
+    with np.errstate(all='ignore'):       # b - b2 may overflow: then asymmetric
+        s = np.maximum.reduce(np.abs(both), axis=1)   # > 0: s1 of _covariance_reasons
+        if np.logical_or.reduce((a / s) * (d / s) - (b / s) * (b2 / s) <= 0.0) or \
+                np.logical_or.reduce(np.abs(b - b2) > tol * np.maximum(
+                    1.0, np.maximum(np.abs(b), np.abs(b2)))):
+            return None
     lo, hi = _eigenvalue_rows(both)
     if not (np.minimum.reduce(lo) >= c_min / cov_factor
             and np.maximum.reduce(hi) <= cov_factor * c_max):
         return None
     return lo[:n], hi[:n]
-
-
-#: ndarray.any without its Python-level wrapper.
-_any = np.logical_or.reduce
 
 
 def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[float],

@@ -208,7 +208,7 @@ def _predict_one(X, P, v, omega, dt, Q) -> bool:
     ``v``, ``omega``, ``dt`` are floats, ``Q`` the (3, 3, 1) process noise.
     """
     th = float(X[2, 0])
-    cs = _COS_SIN_ONE
+    cs = np.empty(3)                               # the heading, its cosine and sine
     cs[0] = th
     np.cos(cs[:1], out=cs[1:2])
     np.sin(cs[:1], out=cs[2:3])
@@ -240,10 +240,6 @@ def _wrap_one(a: float) -> float:
     """:func:`_wrap` of one float: the same operations (``np.mod`` is Python's ``%``)."""
     w = math.pi - (math.pi - a) % (2.0 * math.pi)
     return w + 2.0 * math.pi if w <= -math.pi else w
-
-
-#: Scratch of _predict_one: the heading, then its cosine and sine.
-_COS_SIN_ONE = np.zeros(3)
 
 
 def _update_pos_rows(X, P, z, Rs, S):
@@ -937,6 +933,8 @@ class TeamBelief:
         f = self._fast_f
         z0, z1 = float(z[0, 0]), float(z[0, 1])
         (r00, r01), (r10, r11) = R[0].tolist()
+        if not max(abs(r00), abs(r01), abs(r10), abs(r11)) <= 1e300:
+            return False        # beyond the gate (gate_hi <= 1e300), or not finite
         th, hv = float(heading[0]), float(heading_var[0])
         # _all_pass
         h00, h01, h10, h11 = 0.5 * r00, 0.5 * r01, 0.5 * r10, 0.5 * r11
@@ -950,23 +948,24 @@ class TeamBelief:
             return False
         x0, x1, x2 = X[:, 0].tolist()
         (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P[:, :, 0].tolist()
-        nx, ny = z0 - x0, z1 - x1
+        y0, y1 = z0 - x0, z1 - x1                  # the innovation
         s00, s01, s10, s11 = p00 + r00, p01 + r01, p10 + r10, p11 + r11
         b = 0.5 * (s01 + s10)
         det = s00 * s11 - b * b
         if not (s00 > 0.0 and det > 0.0):
             return False
-        q = (s11 * nx * nx - 2.0 * b * nx * ny + s00 * ny * ny) / det
+        q = (s11 * y0 * y0 - 2.0 * b * y0 * y1 + s00 * y1 * y1) / det
         if not q <= f['nis_gate']:
             return False
         # _update_pos_rows: K = P H^T S^-1 by the adjugate, Joseph form, symmetrised.
         d = s00 * s11 - s01 * s10
+        if d == 0.0:
+            return False
         n00, n01, n10, n11 = s00 / d, s01 / d, s10 / d, s11 / d
         i00, i01, i10, i11 = n11 * 1.0, n01 * -1.0, n10 * -1.0, n00 * 1.0
         k00, k01 = p00 * i00 + p01 * i10, p00 * i01 + p01 * i11
         k10, k11 = p10 * i00 + p11 * i10, p10 * i01 + p11 * i11
         k20, k21 = p20 * i00 + p21 * i10, p20 * i01 + p21 * i11
-        y0, y1 = z0 - x0, z1 - x1
         x0 = x0 + (k00 * y0 + k01 * y1)
         x1 = x1 + (k10 * y0 + k11 * y1)
         x2 = _wrap_one(x2 + (k20 * y0 + k21 * y1))
@@ -992,6 +991,8 @@ class TeamBelief:
         P1 = [[0.5 * (T[i][j] + T[j][i]) for j in range(3)] for i in range(3)]
         e0 = (P1[0][0], P1[1][1], P1[0][1] + P1[1][0])
         # _update_heading_rows: K = P e_2 / (P22 + var), Joseph form, symmetrised.
+        if P1[2][2] + hv == 0.0:
+            return False
         inv = 1.0 / (P1[2][2] + hv)
         kh = [P1[i][2] * inv for i in range(3)]
         innov = _wrap_one(th - x2)
@@ -1172,8 +1173,8 @@ class TeamBelief:
         return self._cov.copy()
 
     def exposed(self, rows) -> tuple:
-        """(mean, cov, heading, heading_var, clamped) of robots ``rows`` (indices), as
-        copies: those rows of :attr:`mean`, :attr:`cov`, :attr:`heading`,
+        """(mean, cov, heading, heading_var, clamped) of robots ``rows`` (an index
+        array), as copies: those rows of :attr:`mean`, :attr:`cov`, :attr:`heading`,
         :attr:`heading_var` and :attr:`clamped`, without copying the others."""
         return (self.x[rows, :2], self._cov[rows], self._xc[2, rows], self._Pc[2, 2, rows],
                 self._clamped[rows])

@@ -115,27 +115,31 @@ class _Gains(NamedTuple):
     distance_floor: np.ndarray
 
 
-#: The _Gains of each LawGains seen (frozen, so equal gains share their arrays; a team's
-#: gains do not change, and a process holds a few teams at most); and the last one
-#: asked for, as one tuple, so that a thread never reads one's gains with another's arrays.
+#: (LawGains, its _Gains) by the LawGains' id (a team's gains do not change, and a
+#: process holds a few teams at most; the entry keeps its LawGains, so the id is not
+#: reused while it is there); and the last one asked for, as one tuple, so that a
+#: thread never reads one's gains with another's arrays.
 _GAINS = {}
 _LAST_GAINS = (None, None)
 
 
 def _gain_arrays(gains):
-    """The :class:`_Gains` of ``gains`` (made once per distinct LawGains)."""
+    """The :class:`_Gains` of ``gains`` (made once per LawGains object)."""
     global _LAST_GAINS
     last = _LAST_GAINS
     if last[0] is gains:
         return last[1]
-    out = _GAINS.get(gains)
-    if out is None:
+    entry = _GAINS.get(id(gains))
+    if entry is not None and entry[0] is gains:
+        out = entry[1]
+    else:
         if len(_GAINS) > 16:
             _GAINS.clear()
-        out = _GAINS[gains] = _Gains(
+        out = _Gains(
             _const(-gains.k_spacing), _const(gains.k_target), _const(gains.v_max),
             _const(gains.target_cohesion * gains.v_max), _const(gains.contact_tolerance),
             _const(gains.outlier_factor), _const(gains.distance_floor))
+        _GAINS[id(gains)] = (gains, out)
     _LAST_GAINS = (gains, out)
     return out
 
@@ -590,11 +594,11 @@ def _cone_rows(A, U):
     non-finite entry, and the whole batch goes to the solver itself.  The x and y
     components of every vector are the rows of one array, one operation for both.
     """
-    tol, ntol = _TOL, _NTOL
     if A.shape[2] == 1:
         # One robot (an agent's step): solve_qp2's scalar search is the answer itself,
         # for a fraction of the dense work over every pair of rows.
         return solve_qp2(A[:, :, 0].T, np.zeros(A.shape[1]), U[:, 0], _QP_TOL).u.reshape(2, 1)
+    tol, ntol = _TOL, _NTOL
     sq = A * A
     norm = np.sqrt(sq[0] + sq[1])
     m, R = norm.shape

@@ -1177,6 +1177,8 @@ def _lookahead_one(u, heading, lookahead, v_max, omega_max, clip):
     (:func:`wasser_agent.unicycle.lookahead_to_unicycle_array`'s operations, its
     cosine and sine the same numpy calls), or None where the turn rate clips and
     ``clip`` asks for the rows' speed interval (the batch's path then)."""
+    if not lookahead > 0.0:
+        return None                     # the batch's path (its numpy warnings and NaNs)
     cs = np.empty(2)
     np.cos(heading, out=cs[0:1])
     np.sin(heading, out=cs[1:2])
@@ -1190,4 +1192,3 @@ def _lookahead_one(u, heading, lookahead, v_max, omega_max, clip):
         if not ((abs(rx - ux) <= 1e-12 or rx == ux) and (abs(ry - uy) <= 1e-12 or ry == uy)):
             return None
     return np.array((v,)), np.array((omega,))
-
