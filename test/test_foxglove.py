@@ -431,6 +431,8 @@ def test_cdr_reader_refuses_what_it_cannot_walk():
     from wasser_msgs.msg import SafetyStatus
     with pytest.raises(ValueError, match='no primitive field'):
         CdrReader(SafetyStatus, ['no_such_field'])
+    with pytest.raises(ValueError, match='named twice'):
+        CdrReader(SafetyStatus, ['recovery', 'step', 'recovery'])
     with pytest.raises(ValueError, match='no CDR walk'):
         CdrReader(PointCloud2, ['is_bigendian'])     # after a sequence of messages
     with pytest.raises(ValueError, match='no CDR writer'):

@@ -525,3 +525,26 @@ def test_empty_rows_change_nothing():
     assert team.update_heading([], [], none).shape == (0,)
     assert team.nis(np.zeros((0, 2)), np.zeros((0, 2, 2)), none).shape == (0,)
     _assert_identical(team, before)
+
+
+def test_a_robot_alone_refuses_extreme_fixes_as_its_team_does_and_silently():
+    """Fixes a batch of one takes off its float path (entries beyond the gate's 1e300,
+    a singular innovation covariance, a zero heading variance): the same statuses and
+    bits as the robot fused in a team, and no numpy warning either way."""
+    import warnings
+    alone, team = TeamBelief(1, CONFIG), TeamBelief(3, CONFIG)
+    z0, R0 = np.array([[0.1, 0.2]]), np.array([np.eye(2) * 1e-3])
+    for belief, rows in ((alone, None), (team, [1])):
+        belief.fuse(z0, R0, [0.3], [1e-3], rows)
+    extreme = [(R0[0] * 1e305, 1e-3), (np.array([[1e308, -1e308], [-1e308, 1e308]]), 1e-3),
+               (np.zeros((2, 2)), 1e-3), (R0[0], 0.0), (R0[0], 1e-3)]
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        for R, hv in extreme:
+            got = alone.fuse(z0, R[None], [0.3], [hv])
+            want = team.fuse(z0, R[None], [0.3], [hv], [1])
+            assert np.array_equal(got, want), (R, hv)
+            assert alone.rejection[0] == team.rejection[1] and alone.error[0] == team.error[1]
+            assert np.array_equal(alone.x[0], team.x[1]) and np.array_equal(alone.P[0], team.P[1])
+            assert np.array_equal(alone.cov[0], team.cov[1])
+    assert alone.rejection[0] is None              # the last, an ordinary fix, was used
