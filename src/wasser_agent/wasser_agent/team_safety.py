@@ -356,21 +356,9 @@ class TeamSafetyFilter:
             owner, q_j, C_j = owner[ev], _take(q_j, ev), _take(C_j, ev)
             keep = None if keep is None else keep[ev]
         n_e = len(owner)
-        conn = (n_e > 0 and p.enable_connectivity and keep is not None
-                and bool(keep.any()))
-        col = n_e > 0 and p.enable_collision
+        conn, col = self._edge_kinds(n_e, keep)
         # The robots' own rows first (their barriers bound what an edge can change).
-        min_barrier = _full(n, math.inf)
-        n_obs = obstacles.shape[0] if p.enable_obstacles else 0
-        if n_obs:
-            dist_o, a_o = _unit(q_i[:, None, :] - obstacles[None, :, :2])
-            sig = np.sqrt(np.maximum(lambda_max_2x2(C_i), 0.0))
-            h_o = dist_o - ((obstacles[:, 2] + p.obstacle_d_th)[None, :]
-                            + (self.kappa * sig)[:, None])
-            min_barrier = np.minimum(min_barrier, h_o.min(axis=1))
-        if p.enable_boundary:
-            h_w = self._bnd_sign * q_i.take(self._bnd_idx, axis=1) - self._bnd_lo
-            min_barrier = np.minimum(min_barrier, h_w.min(axis=1))
+        min_barrier, n_obs, a_o, h_o, h_w = self._own_rows(q_i, C_i, obstacles)
         # Candidate rows of each kind, robot ascending: (robot, ax, ay, b, kind).
         blocks = []
         if n_e:
@@ -471,21 +459,20 @@ class TeamSafetyFilter:
             kind[rows, width:] = 4
         return A, b, kind, min_barrier, n_dropped, (robot, start, pos, ax, ay, bf)
 
-    def _rows_one(self, q_i, C_i, owner, q_j, C_j, keep, obstacles):
-        """:meth:`_rows` of a batch of one valid robot within its neighbour budget.
-
-        The same values by the same operations (elementwise, and minima: exact), without
-        what a batch needs: its rows are already in block order, and its padded
-        rows are the binding ones themselves, then the speed polygon.
-        """
+    def _edge_kinds(self, n_e, keep):
+        """(connectivity rows?, collision rows?) of ``n_e`` edges, ``keep`` those kept."""
         p = self.params
-        n_e = len(owner)
-        conn = (n_e > 0 and p.enable_connectivity and keep is not None
-                and bool(keep.any()))
-        col = n_e > 0 and p.enable_collision
-        # The robot's own rows first (their barriers, then the edges', into the minimum).
-        min_barrier = _full(1, math.inf)
+        conn = n_e > 0 and p.enable_connectivity and keep is not None and bool(keep.any())
+        return conn, n_e > 0 and p.enable_collision
+
+    def _own_rows(self, q_i, C_i, obstacles):
+        """Each robot's obstacle and wall barriers: ``(min_barrier (n,), n_obs, a_o, h_o,
+        h_w)``, the smallest of them, the obstacles' unit normals and barriers (n, K)
+        and the walls' barriers (n, 4) (None where those rows are off)."""
+        p = self.params
+        min_barrier = _full(q_i.shape[0], math.inf)
         n_obs = obstacles.shape[0] if p.enable_obstacles else 0
+        a_o = h_o = h_w = None
         if n_obs:
             dist_o, a_o = _unit(q_i[:, None, :] - obstacles[None, :, :2])
             sig = np.sqrt(np.maximum(lambda_max_2x2(C_i), 0.0))
@@ -495,6 +482,20 @@ class TeamSafetyFilter:
         if p.enable_boundary:
             h_w = self._bnd_sign * q_i.take(self._bnd_idx, axis=1) - self._bnd_lo
             min_barrier = np.minimum(min_barrier, h_w.min(axis=1))
+        return min_barrier, n_obs, a_o, h_o, h_w
+
+    def _rows_one(self, q_i, C_i, owner, q_j, C_j, keep, obstacles):
+        """:meth:`_rows` of a batch of one valid robot within its neighbour budget.
+
+        The same values by the same operations (elementwise, and minima: exact), without
+        what a batch needs: its rows are already in block order, and its padded
+        rows are the binding ones themselves, then the speed polygon.
+        """
+        p = self.params
+        n_e = len(owner)
+        conn, col = self._edge_kinds(n_e, keep)
+        # The robot's own rows first (their barriers, then the edges', into the minimum).
+        min_barrier, n_obs, a_o, h_o, h_w = self._own_rows(q_i, C_i, obstacles)
         # Candidate rows of each kind, in block order: (ax, ay, b, kind).
         blocks = []
         if n_e and (col or conn):
