@@ -93,6 +93,24 @@ def test_step_batched():
     np.testing.assert_allclose(out, [0.1, 0.0, 0.0])
 
 
+def test_the_one_robot_lookahead_mapping_is_the_arrays_bit_for_bit():
+    """lookahead_to_unicycle (Python floats, an agent's step) against the array form the
+    team kernel steps, on clipped and unclipped commands, ties at the limits included."""
+    from wasser_agent.unicycle import lookahead_to_unicycle, lookahead_to_unicycle_array
+    rng = np.random.default_rng(8)
+    v_max, w_max = 0.2, 3.6
+    u = rng.normal(size=(3000, 2)) * rng.choice([0.01, 0.2, 5.0], (3000, 1))
+    u[:50] = (v_max, 0.0)                          # exactly at the speed limit
+    theta = rng.uniform(-4.0, 4.0, 3000)
+    for la in (0.01, v_max / w_max):
+        v, w, realized = lookahead_to_unicycle_array(u, theta, la, v_max, w_max)
+        for k in range(len(u)):
+            got = lookahead_to_unicycle(u[k], theta[k], la, v_max, w_max)
+            bits = np.array((got[0], got[1], *got[2])).view(np.int64)
+            want = np.array((v[k], w[k], *realized[k])).view(np.int64)
+            assert np.array_equal(bits, want), k
+
+
 def test_lookahead_point_moves_at_u_exactly():
     """With l >= v_max / omega_max every |u| <= v_max is realized exactly by the point, and
     one Euler step of eq. (1) moves it by dt u up to lookahead_step_error."""

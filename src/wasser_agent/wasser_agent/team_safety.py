@@ -37,7 +37,8 @@ import numpy as np
 from wasser_agent import qp2
 from wasser_agent.barriers import (SafetyParams, _obstacle_rows, _unit, kappa_eps,
                                    lambda_max_2x2, relative_neighborhood_edges, speed_polygon)
-from wasser_agent.unicycle import lookahead_to_unicycle_array, to_unicycle
+from wasser_agent.unicycle import (lookahead_to_unicycle, lookahead_to_unicycle_array,
+                                   to_unicycle)
 
 __all__ = ['ROW_KINDS', 'SafetyResult', 'TeamSafetyResult', 'TeamSafetyFilter',
            'relative_neighborhood_edges', 'team_to_unicycle']
@@ -1174,22 +1175,13 @@ def team_to_unicycle(mapping: str, u, heading, *, lookahead: float, k_omega: flo
 
 
 def _lookahead_one(u, heading, lookahead, v_max, omega_max, clip):
-    """:func:`team_to_unicycle`'s look-ahead mapping of one robot in Python floats
-    (:func:`wasser_agent.unicycle.lookahead_to_unicycle_array`'s operations, its
-    cosine and sine the same numpy calls), or None where the turn rate clips and
-    ``clip`` asks for the rows' speed interval (the batch's path then)."""
-    if not lookahead > 0.0:
-        return None                     # the batch's path (its numpy warnings and NaNs)
-    cs = np.empty(2)
-    np.cos(heading, out=cs[0:1])
-    np.sin(heading, out=cs[1:2])
-    c, s = cs.tolist()
-    ux, uy = u[0].tolist()
-    v = min(max(ux * c + uy * s, -v_max), v_max)
-    omega = min(max((uy * c - ux * s) / lookahead, -omega_max), omega_max)
+    """:func:`team_to_unicycle`'s look-ahead mapping of one robot
+    (:func:`wasser_agent.unicycle.lookahead_to_unicycle`, the array form's numbers in
+    Python floats), or None where the turn rate clips and ``clip`` asks for the rows'
+    speed interval (the batch's path then)."""
+    v, omega, (rx, ry) = lookahead_to_unicycle(u[0], heading[0], lookahead, v_max, omega_max)
     if clip:
-        lw = lookahead * omega
-        rx, ry = v * c - lw * s, v * s + lw * c
+        ux, uy = u[0].tolist()
         if not ((abs(rx - ux) <= 1e-12 or rx == ux) and (abs(ry - uy) <= 1e-12 or ry == uy)):
             return None
     return np.array((v,)), np.array((omega,))

@@ -94,10 +94,27 @@ def lookahead_to_unicycle(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
         Angular velocity (rad/s).
     realized : numpy.ndarray, shape (2,)
         The point's velocity these commands give (m/s): ``u`` unless a limit clipped.
+
+    Notes
+    -----
+    :func:`lookahead_to_unicycle_array` for one robot, bit for bit: its operations in
+    Python floats (its cosine and sine the same numpy calls on the same 1-element
+    argument), the form a single agent's step takes.
     """
-    v, omega, realized = lookahead_to_unicycle_array(np.reshape(u, (1, 2)), np.reshape(theta, 1),
-                                                     lookahead, v_max, omega_max)
-    return float(v[0]), float(omega[0]), realized[0]
+    th = np.asarray(theta, dtype=float).reshape(1)
+    if not lookahead > 0.0:     # the array form's numpy warnings and infinities
+        v, omega, realized = lookahead_to_unicycle_array(np.reshape(u, (1, 2)), th,
+                                                         lookahead, v_max, omega_max)
+        return float(v[0]), float(omega[0]), realized[0]
+    cs = np.empty(2)
+    np.cos(th, out=cs[0:1])
+    np.sin(th, out=cs[1:2])
+    c, s = cs.tolist()
+    ux, uy = np.asarray(u, dtype=float).reshape(2).tolist()
+    v = min(max(ux * c + uy * s, -v_max), v_max)
+    omega = min(max((uy * c - ux * s) / lookahead, -omega_max), omega_max)
+    lw = lookahead * omega
+    return v, omega, np.array((v * c - lw * s, v * s + lw * c))
 
 
 def lookahead_to_unicycle_array(u, theta, lookahead, v_max=GRITSBOT_V_MAX,
