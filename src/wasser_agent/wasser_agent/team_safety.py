@@ -289,11 +289,10 @@ class TeamSafetyFilter:
                                   self._sa1.tolist(), self._sc.tolist(),
                                   self._sslack.tolist(), spd_norm.tolist()))
         self._inner2 = qp2.inner_radius2(self._spd_rows)
-        # The speed polygon as Python floats, for _solve_one.
+        # The speed polygon's rows as given and its normals, as Python floats, for
+        # _solve_one (the rows as the solver scales them are _spd_rows).
         self._spd_one = list(zip(self._spd_A[:, 0].tolist(), self._spd_A[:, 1].tolist(),
                                  self._spd_b.tolist()))
-        self._spd_unit = list(zip(self._sa0.tolist(), self._sa1.tolist(), self._sc.tolist()))
-        self._spd_slack = self._sslack.tolist()
         self._normals_one = list(zip(self._nx.tolist(), self._ny.tolist()))
         # Every u with |u| > _radius fails a speed row by far more than the solver's
         # tolerance (by cos(pi / n) (|u| - v_max) >= 4e-6 v_max): the recovery's
@@ -725,9 +724,9 @@ class TeamSafetyFilter:
                 at_u0 = at_u0 and rk >= -(sk + tu)
             r_spd = []
             if spd:
-                r_spd = [s0 * ux + s1 * uy - sc for s0, s1, sc in self._spd_unit]
-                at_u0 = at_u0 and all(rs >= -(ss + tu)
-                                      for rs, ss in zip(r_spd, self._spd_slack))
+                r_spd = [s0 * ux + s1 * uy - sc for _, s0, s1, sc, _, _ in self._spd_rows]
+                at_u0 = at_u0 and all(rs >= -(row[4] + tu)
+                                      for rs, row in zip(r_spd, self._spd_rows))
             if not at_u0:
                 best = qp2._search(rows, r, ux, uy, tol, False, self._spd_rows, r_spd,
                                    self._inner2)
