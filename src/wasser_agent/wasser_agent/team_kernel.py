@@ -149,16 +149,8 @@ class TeamKernel:
         """The beliefs N(m_i, C_i) to publish ('raw' mode: the last fixes themselves),
         of robots ``rows`` (indices in the batch; default all)."""
         b = self.belief
-        if rows is None:
-            z, R = b.last_z.copy(), b.last_R.copy()
-            # TeamBelief's arrays are already copies.
-            if self.config.belief == 'raw':
-                return Published(z, R, b.heading, b.heading_var, np.zeros(self.n, bool),
-                                 z.copy(), R.copy(), b.meeting.copy())
-            return Published(b.mean, b.cov, b.heading, b.heading_var, b.clamped, z, R,
-                             b.meeting.copy())
         # Only the rows asked for, each array a copy (indexing by an index array).
-        sel = np.asarray(rows, np.intp).reshape(-1)
+        sel = np.arange(self.n) if rows is None else np.asarray(rows, np.intp).reshape(-1)
         z, R = b.last_z[sel], b.last_R[sel]
         mean, cov, heading, heading_var, clamped = b.exposed(sel)
         if self.config.belief == 'raw':
