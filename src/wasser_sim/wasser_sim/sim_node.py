@@ -312,6 +312,11 @@ class SimulatorNode(Node):
         cov = self._cov
         step = self.step
         realtime = self.mode == 'realtime'
+        # Every message packed first, then sent back to back, the detections before the
+        # fixes: a team's fixes of one instant leave within a few publishes of each other
+        # (an agent process holding several robots decides them together once the last
+        # has come), and each robot has its detections when its fix comes.
+        dets, fixes = [], []
         for i in range(self.n):
             fix = self._fix_fields[i]
             fix['header.stamp.sec'], fix['header.stamp.nanosec'] = stamp.sec, stamp.nanosec
@@ -323,16 +328,20 @@ class SimulatorNode(Node):
             cov[6], cov[7] = float(fx.R[i, 1, 0]), float(fx.R[i, 1, 1])
             cov[35] = float(fx.heading_var[i])
             fix['pose.covariance'] = cov
+            fixes.append(_FIX.pack_fields(fix))
             det = self._det_fields[i]
             det['header.stamp.sec'], det['header.stamp.nanosec'] = stamp.sec, stamp.nanosec
             det['step'] = step
             ids, ranges = sens.detected(i)
             det['ids'], det['ranges'] = ids.tolist(), ranges.tolist()
-            self.pub_det[i].publish(_DETECTIONS.pack_fields(det))
-            packed = _FIX.pack_fields(fix)
+            dets.append(_DETECTIONS.pack_fields(det))
+        for pub, packed in zip(self.pub_det, dets):
+            pub.publish(packed)
+        stamp_key = step * self.dt_ns
+        for i, packed in enumerate(fixes):
             if realtime:
                 sent = self._fix_sent[i]
-                sent[self.step * self.dt_ns] = time.monotonic()
+                sent[stamp_key] = time.monotonic()
                 if len(sent) > _FIXES_KEPT:
                     del sent[next(iter(sent))]
             self.pub_fix[i].publish(packed)
