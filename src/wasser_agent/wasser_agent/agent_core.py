@@ -19,7 +19,7 @@ from typing import List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from wasser_agent.inputs import RANGE_MISMATCH, chi2_quantile, check_range
+from wasser_agent.inputs import RANGE_MISMATCH, chi2_quantile, check_range, range_bound_floats
 from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, LawGains
 from wasser_agent.barriers import lookahead_step_error, resolve_buffer, unseen_speed_cap
 from wasser_agent.safety import SafetyParams, SafetyResult
@@ -337,7 +337,7 @@ class AgentCore:
         reason = check_range(own.mean, own.cov, nb.mean, nb.cov, measured_range,
                              self.config.range_noise, self.range_gate_q3, slack)
         if reason is None:
-            self._consistent[nb.robot_id] = np.asarray(nb.mean, float).copy()
+            self._consistent[nb.robot_id] = tuple(np.asarray(nb.mean, float).tolist())
             return nb, None
         return self._stand_in(nb, measured_range, own), reason
 
@@ -346,34 +346,31 @@ class AgentCore:
         """:meth:`screen_neighbor` of several neighbours at once: (nb, reason) of each.
 
         ``measured_ranges[k]`` is None where no range was measured.  The gate is
-        :func:`wasser_agent.inputs.check_range`'s, in numpy: the same test, its
-        decision the same but within a rounding of the bound.
+        :func:`wasser_agent.inputs.check_range`'s in the same Python floats (its
+        decisions exactly), without its conversions per neighbour.
         """
         out = [(nb, None) for nb in nbs]
-        ranged = [k for k, r in enumerate(measured_ranges) if r is not None]
-        if not ranged or not self.kernel.belief.ready[self.row]:
+        if all(r is None for r in measured_ranges) or not self.kernel.belief.ready[self.row]:
             return out
         own = self.belief() if own is None else own
-        mj = np.array([nbs[k].mean for k in ranged], float).reshape(-1, 2)
-        S = own.cov + np.array([nbs[k].cov for k in ranged], float).reshape(-1, 2, 2)
-        a, b, b2, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 0], S[:, 1, 1]
-        lam = (0.5 * a + 0.5 * d) + np.hypot(0.5 * a - 0.5 * d, 0.5 * b + 0.5 * b2)
-        bound = np.sqrt(self.range_gate_q3 * (lam + self.config.range_noise ** 2)) + \
-            np.array([slacks[k] for k in ranged], float)
-        measured = np.array([measured_ranges[k] for k in ranged], float)
-        claimed = np.hypot(mj[:, 0] - own.mean[0], mj[:, 1] - own.mean[1])
-        bad = np.abs(claimed - measured) > bound
-        for k, m, r, fail in zip(ranged, mj, measured.tolist(), bad.tolist()):
-            nb = nbs[k]
-            if fail:
+        ia, ib, ib2, id_ = np.asarray(own.cov, float).ravel().tolist()
+        xi, yi = np.asarray(own.mean, float).tolist()
+        noise, q3 = self.config.range_noise, self.range_gate_q3
+        for k, (nb, r) in enumerate(zip(nbs, measured_ranges)):
+            if r is None:
+                continue
+            a, b, b2, d = np.asarray(nb.cov, float).ravel().tolist()
+            xj, yj = np.asarray(nb.mean, float).tolist()
+            bound = range_bound_floats(ia + a, ib + b, ib2 + b2, id_ + d, noise, q3, slacks[k])
+            if abs(math.hypot(xj - xi, yj - yi) - r) > bound:
                 out[k] = (self._stand_in(nb, r, own), RANGE_MISMATCH)
             else:
-                self._consistent[nb.robot_id] = m
+                self._consistent[nb.robot_id] = (xj, yj)
         return out
 
     def _stand_in(self, nb: 'NeighborBelief', measured_range: float, own: OwnBelief):
         """The obstacle a neighbour whose claim failed the range gate is kept clear of."""
-        toward = self._consistent.get(nb.robot_id, np.asarray(nb.mean, float)) - own.mean
+        toward = np.asarray(self._consistent.get(nb.robot_id, nb.mean), float) - own.mean
         norm = math.hypot(*toward)
         bearing = toward / norm if norm > 0.0 else np.array((1.0, 0.0))
         mean = own.mean + measured_range * bearing

@@ -302,6 +302,7 @@ class AgentNode(Node):
         self.core = (make_core(self.robot_id, self.config) if make_core is not None
                      else AgentCore(self.robot_id, self.config))
         self._own_stamp = (0, 0)     # (sec, nanosec) of the latest fused fix
+        self._own_fused = None       # its OwnBelief, until the step's decision reads it
         #: Set by a team_node: takes this agent's decision inputs and decides several
         #: agents in one kernel call (submit, then settle after each callback).
         self.batch = None
@@ -763,6 +764,7 @@ class AgentNode(Node):
                 f'consecutive innovation rejections ({self.core.estimator_resets} so far)')
         stamp = msg.header.stamp
         self._own_stamp = (int(stamp.sec), int(stamp.nanosec))
+        self._own_fused = own       # core.belief() until this step's decision (_neighbors)
         out = belief_record(*self._own_stamp, self.frame_id, self.robot_id, step, own)
         if publish:
             self._publish_belief(out)
@@ -803,7 +805,10 @@ class AgentNode(Node):
         own_lag = abs(self._own_stamp[0] * 1_000_000_000 + self._own_stamp[1] - t_det)
         fresh, silent, found, unseen = [], [], [], {}
         now = None if self.lockstep else self.get_clock().now().nanoseconds
-        own = self.core.belief() if ids else None    # what every range is checked against
+        # What every range is checked against: this step's belief, as fused.
+        own, self._own_fused = self._own_fused, None
+        if own is None and ids:
+            own = self.core.belief()
         for j in ids:
             last = self._local_belief(j)
             if self.lockstep:

@@ -346,9 +346,15 @@ def range_bound(cov_i, cov_j, range_noise: float, q3: float, slack: float = 0.0)
     chi-square(3) quantile of 1 - alpha, is exceeded with probability <= alpha.
     ``slack`` [m] covers motion between the stamps of the beliefs and the range.
     """
-    # eigenvalues_2x2's larger root of C_i + C_j, in Python floats (the same sums).
     a, b, b2, d = (p + q for p, q in zip(np.asarray(cov_i, float).ravel().tolist(),
                                          np.asarray(cov_j, float).ravel().tolist()))
+    return range_bound_floats(a, b, b2, d, range_noise, q3, slack)
+
+
+def range_bound_floats(a: float, b: float, b2: float, d: float, range_noise: float,
+                       q3: float, slack: float = 0.0) -> float:
+    """:func:`range_bound` from the entries (row-major, Python floats) of C_i + C_j."""
+    # eigenvalues_2x2's larger root, in Python floats (the same sums).
     lam = (0.5 * a + 0.5 * d) + math.hypot(0.5 * a - 0.5 * d, 0.5 * b + 0.5 * b2)
     return math.sqrt(q3 * (lam + range_noise ** 2)) + slack
 
