@@ -97,9 +97,11 @@ def call(x, gains):
 @pytest.fixture
 def branches(monkeypatch):
     """Counts of the robots that went through the contact, roll and obstacle code."""
-    seen = {'contacts': 0, 'roll': 0, 'obstacles': 0, 'cone': 0}
+    seen = {'contacts': 0, 'roll': 0, 'obstacles': 0, 'cone': 0, 'contacts_one': 0,
+            'roll_one': 0}
     for name, key in (('_contacts', 'contacts'), ('_roll_sense', 'roll'),
-                      ('_skirt_obstacles', 'obstacles'), ('_cone_rows', 'cone')):
+                      ('_skirt_obstacles', 'obstacles'), ('_cone_rows', 'cone'),
+                      ('_contacts_one', 'contacts_one'), ('_roll_one', 'roll_one')):
         def spy(*args, _f=getattr(team_laws, name), _k=key):
             seen[_k] += 1
             return _f(*args)
@@ -134,6 +136,40 @@ def test_a_robot_decides_the_same_in_any_batch(controller, task, law, branches):
         assert branches['contacts'] and branches['cone'] and branches['obstacles']
         if task == 'rendezvous':
             assert branches['roll']
+            assert branches['contacts_one']     # a robot alone: _spacing_one (floats)
+
+
+@pytest.mark.parametrize('controller', CONTROLLERS)
+def test_a_robot_alone_in_floats_is_the_robot_in_its_batch(controller, branches, monkeypatch):
+    """team_laws._spacing_one (the 'spacing' rendezvous of a robot alone, in Python
+    floats) gives the batch's numbers bit for bit, through its contact and roll
+    branches too."""
+    rng = np.random.default_rng([7, CONTROLLERS.index(controller)])
+    gains = LawGains(law='spacing', k_target=1.5, v_max=0.3)
+    fast = []
+    real = team_laws._spacing_one
+
+    def spy(*args):
+        out = real(*args)
+        fast.append(out is not None)
+        return out
+    monkeypatch.setattr(team_laws, '_spacing_one', spy)
+    for _ in range(150):
+        x = dict(random_team(rng, controller, 'rendezvous'), obstacles=None,
+                 team_size=int(rng.choice([3, 4, 7, 50])))
+        if x['target'] is None:
+            x['target'] = rng.uniform(-0.5, 0.5, 2)
+        if x['lone_spacing'] is None:
+            x['lone_spacing'] = 0.19      # else a robot without edges is the batch's case
+        team = call(x, gains)
+        for i in range(len(x['p_i'])):
+            one, e = robot_alone(x, i)
+            alone = call(one, gains)
+            assert np.array_equal(alone.u[0], team.u[i]), (i, alone.u, team.u[i])
+            assert np.array_equal(alone.weights, team.weights[e])
+            assert np.array_equal(alone.distances, team.distances[e])
+    assert all(fast)
+    assert branches['contacts_one'] > 20 and branches['roll_one'] > 5, branches
 
 
 def test_nominal_control_is_the_batch_of_one():

@@ -316,10 +316,18 @@ def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(
         raise ValueError(f'owner has {len(owner)} edges, p_j {E}')
     if E and (owner[0] < 0 or owner[-1] >= n or np.count_nonzero(owner[1:] < owner[:-1])):
         raise ValueError(f'owner must be ascending in [0, {n})')
+    wasserstein = controller == 'wasserstein'
+    if n == 1 and gains.law == 'spacing' and task == 'rendezvous' \
+            and team_size is not None and target is not None \
+            and (obstacles is None or not np.size(obstacles)) \
+            and (not wasserstein or (C_i is not None and C_j is not None)):
+        one = _spacing_one(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_spacing,
+                           target, team_size, roll_sign)
+        if one is not None:
+            return one
     # m_i - m_j of each edge, as the rows x, y of D (2, E).
     D = p_i.T.take(owner, 1)
     D -= p_j.T
-    wasserstein = controller == 'wasserstein'
     if wasserstein:
         if C_i is None or C_j is None:
             raise ValueError("controller 'wasserstein' needs C_i and C_j")
@@ -370,6 +378,192 @@ def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(
     n_sat = (np.zeros(n, int) if saturated is None
              else np.bincount(owner[saturated], minlength=n))
     return TeamLaw(u, weights, dist, n_sat)
+
+
+def _spacing_one(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_spacing, target,
+                 team_size, roll_sign):
+    """:func:`team_nominal` of one robot, the 'spacing' rendezvous about the meeting
+    point ``target`` (the disc of ``team_size`` robots), without obstacles: the batch's
+    operations in its order on Python floats (an agent's step), or None for any case
+    this does not cover (the batch's code then decides).
+
+    Every sum is the batch's bincount in edge order from 0.0, ``np.maximum(x, 0)`` is
+    ``max(x, 0.0)`` (the same for NaN and -0.0), the square roots are IEEE's, and every
+    ``hypot`` is numpy's, several per call.
+    """
+    try:
+        return _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing,
+                                   lone_spacing, target, team_size, roll_sign)
+    except (ZeroDivisionError, OverflowError, ValueError):
+        return None             # numpy gives inf or NaN there: the batch's numbers
+
+
+def _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_spacing,
+                        target, team_size, roll_sign):
+    sqrt, hypot = math.sqrt, np.hypot
+    (xi, yi), = p_i.tolist()
+    pj = p_j.tolist()
+    E = len(pj)
+    target = np.asarray(target, float)
+    if target.size != 2 or np.ndim(lone_spacing) or (roll_sign is not None
+                                                     and np.size(roll_sign) != 1):
+        return None
+    tx, ty = target.reshape(2).tolist()
+    spacing = np.asarray(spacing if spacing is not None else math.nan, float)
+    if spacing.ndim == 0:
+        if spacing != spacing:
+            return None         # d_th, which may be per edge: the batch's code
+        rest_len = [float(spacing)] * E
+        pack = float(spacing)
+    elif spacing.shape == (E,):
+        rest_len = spacing.tolist()
+        if E:
+            total = 0.0
+            for v in rest_len:
+                total += v
+            pack = total / E
+        elif lone_spacing is None:
+            return None
+        else:
+            pack = float(lone_spacing)
+    else:
+        return None
+    dx = [xi - x for x, _ in pj]
+    dy = [yi - y for _, y in pj]
+    sq = [x * x + y * y for x, y in zip(dx, dy)]
+    euclid = [sqrt(v) for v in sq]
+    Gx, Gy = tx - xi, ty - yi
+    if wasserstein:
+        # _root_rows of C_i and each C_j, then _bures_rows of each pair.
+        roots = [_root_one(c) for c in np.asarray(C_j, float).reshape(E, 4).tolist()]
+        ai, bi, di = _root_one(np.asarray(C_i, float).reshape(4).tolist())
+        tbi = bi * 2.0
+        ps, qs = [], []
+        for aj, bj, dj in roots:
+            ps.append((ai * aj + tbi * bj) + di * dj)
+            qs.append((bi * aj - ai * bj) + (di * bj - bi * dj))
+        r_all = hypot(ps + [Gx], qs + [Gy]).tolist()
+        gap = r_all.pop()
+        dist = []
+        for (aj, bj, dj), p, q, r, v in zip(roots, ps, qs, r_all, sq):
+            if r == 0.0:
+                r, c = 1.0, 1.0
+            else:
+                c = p / r
+            s_ = q / r
+            e0 = ai - (aj * c - bj * s_)
+            e1 = bi - (bj * c - dj * s_)
+            e2 = bi - (aj * s_ + bj * c)
+            e3 = di - (bj * s_ + dj * c)
+            dist.append(sqrt(v + (((e0 * e0 + e2 * e2) + e1 * e1) + e3 * e3)))
+    else:
+        dist = euclid
+        gap = float(hypot(Gx, Gy))
+    g = _gain_arrays(gains)
+    floor, nks = float(g.distance_floor), float(g.neg_k_spacing)
+    k_target, v_max = float(g.k_target), float(g.v_max)
+    stretch = [d - s_ for d, s_ in zip(dist, rest_len)]
+    weights = [max(st, 0.0) / max(eu, floor) for st, eu in zip(stretch, euclid)]
+    sx = sy = 0.0
+    for x, y, w in zip(dx, dy, weights):
+        sx += x * w
+        sy += y * w
+    ux, uy = nks * sx, nks * sy
+    radius = pack * hex_packing_radius(int(team_size), 1.0)
+    rest = 0.5 * radius
+    if gap > rest:
+        f = k_target * (gap - rest) / gap
+        fx, fy = Gx * f, Gy * f
+    else:
+        fx, fy = 0.0 * ux, 0.0 * uy
+    (ux, uy), (fx, fy) = _cap_pairs(((ux, uy), (fx, fy)), (float(g.cohesion_cap), v_max))
+    ux, uy = ux + fx, uy + fy
+    touching = [e for e, st in enumerate(stretch) if st <= float(g.contact_tolerance)]
+    if touching:
+        sign = float(gains.roll_sign) if roll_sign is None \
+            else float(np.asarray(roll_sign, float).reshape(1)[0])
+        ux, uy = _contacts_one(ux, uy, xi, yi, pj, dx, dy, sq, touching, tx, ty, gap, pack,
+                               radius, rest, g, sign)
+    (ux, uy), = _cap_pairs(((ux, uy),), (v_max,))
+    return TeamLaw(np.array([[ux, uy]]), np.array(weights, float), np.array(dist, float),
+                   np.zeros(1, int))
+
+
+def _root_one(c):
+    """``_root_rows`` of one covariance (row-major floats): (S00, S01, S11)."""
+    a, b, b2, d = c
+    b = 0.5 * (b + b2)
+    s = math.sqrt(max(a * d - b * b, 0.0))
+    t = math.sqrt(max(a + d + 2.0 * s, 0.0))
+    if not t > 0.0:
+        t = 1.0
+    return (a + s) / t, b / t, (d + s) / t
+
+
+def _cap_pairs(vectors, caps):
+    """:func:`_cap` of each (x, y) of ``vectors`` at its cap of ``caps``, one hypot call."""
+    xs, ys = zip(*vectors)
+    out = []
+    for (x, y), speed, cap in zip(vectors, np.hypot(xs, ys).tolist(), caps):
+        if speed > cap:
+            f = cap / speed
+            x, y = x * f, y * f
+        out.append((x, y))
+    return out
+
+
+def _contacts_one(ux, uy, xi, yi, pj, dx, dy, sq, touching, tx, ty, gap, pack, radius, rest,
+                  g, sign):
+    """:func:`_contacts` of one robot, its disc about (tx, ty), in Python floats."""
+    tiny, k_target, v_max = 1e-12, float(g.k_target), float(g.v_max)
+    qs = [pj[e] for e in touching]
+    bx = [x - xi for x, _ in qs]
+    by = [y - yi for _, y in qs]
+    ox = [x - tx for x, _ in qs]
+    oy = [y - ty for _, y in qs]
+    T = len(qs)
+    norms = np.hypot(bx + ox, by + oy).tolist()
+    sx = sy = 0.0
+    for k in range(T):
+        nb = max(norms[k], tiny)
+        bx[k] /= nb
+        by[k] /= nb
+        gap_j = norms[T + k]
+        pull = min(k_target * max(gap_j - rest, 0.0), v_max)
+        m = max(gap_j, tiny)
+        push = max(pull * ((ox[k] / m) * bx[k] + (oy[k] / m) * by[k]), 0.0)
+        sx += bx[k] * push
+        sy += by[k] * push
+    ux, uy = ux - sx, uy - sy
+    rows = np.array([(-x, -y) for x, y in zip(bx, by)], float).reshape(T, 2)
+    F = solve_qp2(rows, np.zeros(T), np.array((ux, uy)), _QP_TOL).u.reshape(2).tolist()
+    reach = float(g.outlier_factor) * radius
+    if radius <= pack:
+        reach = max(reach, radius + 0.25 * pack)
+    if not gap > reach:
+        return F[0], F[1]
+    fu = np.hypot((F[0], ux), (F[1], uy)).tolist()
+    if not fu[0] < 0.5 * fu[1]:
+        return ux, uy
+    sense = _roll_one(ux, uy, dx, dy, sq, pack, sign)
+    return ux + uy * (sense * -1.0), uy + ux * (sense * 1.0)
+
+
+def _roll_one(ux, uy, dx, dy, sq, pack, sign):
+    """:func:`_roll_sense` of one jammed robot, in Python floats."""
+    reach = ROLL_REACH * pack
+    reach *= reach
+    crowd = spread = 0.0
+    seen = False
+    for x, y, v in zip(dx, dy, sq):
+        if v <= reach:
+            lateral = (x * uy - y * ux) / max(v, 1e-12)
+            crowd += lateral
+            spread += abs(lateral)
+            seen = True
+    if not seen or abs(crowd) <= 1e-9 * spread:
+        return sign
+    return -1.0 if crowd > 0.0 else 1.0
 
 
 def _formation(p_i, owner, p_j, weights, slots, target, gains):
