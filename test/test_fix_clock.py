@@ -99,3 +99,78 @@ def test_bytes_that_do_not_read_as_their_message_are_rejected(node):
         'malformed PoseWithCovarianceStamped (RMWError)': 1}, node.rejected_by
     on_fix(good)                                        # and the next good one is used
     assert 5 * S in node._fixes
+
+
+def test_relayed_rows_checked_one_by_one_are_those_checked_in_columns(node, monkeypatch):
+    """A small TeamBeliefs is taken row by row (floats), a large one in columns (numpy):
+    the same beliefs kept, bit for bit, and the same rejections, with a fault of every
+    kind the checks name among the rows."""
+    import math
+
+    import numpy as np
+
+    import wasser_agent.agent_node as agent_node
+    from wasser_agent.agent_node import _READ
+    from wasser_agent.belief_relay_node import _TEAM, team_beliefs_fields
+    from wasser_msgs.msg import TeamBeliefs
+    rng = np.random.default_rng(5)
+    frame = node.frame_id
+    faults = ['frame', 'x', 'heading', 'meeting', 'asymmetric', 'not pd', 'gate', 'lifted',
+              'big id', 'future', 'old', None, None, None]
+    columns = AgentNode(robot_id=0, namespace='/robot_0_columns')
+    try:
+        agents = {'rows': node, 'columns': columns}
+        for agent in agents.values():
+            agent._on_fix(_fix(frame, 100 * S))
+            agent._on_detections(_detections(frame, 100 * S, 1))
+        for step in range(1, 30):
+            beliefs = []
+            for rid in range(len(faults)):
+                fault = faults[rng.integers(len(faults))]
+                b = _belief(frame, rid, 100 * S + step * 1000, step)
+                b.x, b.y, b.fix_x, b.fix_y = (float(v) for v in rng.normal(0.0, 0.5, 4))
+                b.heading = float(rng.uniform(-3, 3))
+                b.meeting_point = [float(v) for v in rng.normal(0.0, 0.5, 2)]
+                a = 10.0 ** rng.uniform(-5.5, -2.5, 2)
+                off = float(rng.uniform(-0.9, 0.9) * math.sqrt(a[0] * a[1]))
+                b.covariance = [float(a[0]), off, off, float(a[1])]
+                if fault == 'frame':
+                    b.header.frame_id = 'odom'
+                elif fault == 'x':
+                    b.x = math.nan
+                elif fault == 'heading':
+                    b.heading = math.inf
+                elif fault == 'meeting':
+                    b.meeting_point = [0.0, math.nan]
+                elif fault == 'asymmetric':
+                    b.covariance = [1e-4, 1e-3, 0.0, 1e-4]
+                elif fault == 'not pd':
+                    b.fix_covariance = [1e-4, 2e-4, 2e-4, 1e-4]
+                elif fault == 'gate':
+                    b.covariance = [1e-12, 0.0, 0.0, 1e-4]
+                elif fault == 'lifted':
+                    b.covariance = [1e-7, 0.0, 0.0, 1e-4]
+                elif fault == 'big id':
+                    b.robot_id = 40
+                elif fault == 'future':
+                    b.header.stamp = time_msg(900 * S)
+                elif fault == 'old':
+                    b.header.stamp = time_msg(50 * S)
+                beliefs.append(b)
+            raw = _TEAM.pack_fields(team_beliefs_fields(step, beliefs))
+            for name, agent in agents.items():
+                monkeypatch.setattr(agent_node, 'ROWS_ONE_BY_ONE', 16 if name == 'rows' else 0)
+                agent._on_team_beliefs(_READ[TeamBeliefs].message(raw))
+        kept, seen = ({j: agent._latest[j] for j in sorted(agent._latest)} for agent in
+                      (node, columns))
+        assert node.rejected_by == columns.rejected_by
+        assert len(node.rejected_by) >= 9, node.rejected_by
+        assert sorted(kept) == sorted(seen) == list(range(1, node.config.n_robots))
+        for j in kept:
+            (stamp, step, a), (stamp2, step2, b) = kept[j], seen[j]
+            assert (stamp, step, a.clamped, a.heading) == (stamp2, step2, b.clamped, b.heading)
+            for x, y in zip(a, b):
+                assert np.array_equal(x, y), j
+        assert any(b.clamped for _, _, b in kept.values())
+    finally:
+        columns.destroy_node()

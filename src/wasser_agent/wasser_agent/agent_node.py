@@ -52,7 +52,8 @@ from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.agent_core import AgentConfig, AgentCore, FixRejected, NeighborBelief
 from wasser_agent.cdr import READ_ERRORS, CdrReader, CdrWriter, message_paths
 from wasser_agent.inputs import (GATE_CAUSES, QUATERNION, CheckedBelief, check_belief,
-                                 check_belief_rows, check_fix, check_quaternion,
+                                 check_belief_rows, check_belief_values, check_fix,
+                                 check_quaternion,
                                  check_stamp, clean_detections, detection_ranges,
                                  inflate_for_age)
 from wasser_agent.process_cpu import ProcessCpu
@@ -116,6 +117,9 @@ PARAMETER_DOCS = {
 }
 #: Each rejection cause is logged at most once per this period [s].
 REJECT_LOG_PERIOD_S = 5.0
+#: A TeamBeliefs of up to this many rows is checked row by row (in floats), a larger
+#: one in columns (numpy): the same reasons and numbers (test_gates).
+ROWS_ONE_BY_ONE = 16
 
 # The agent subscribes and publishes raw (wasser_agent.cdr): its inputs are read into
 # namespaces with their messages' attribute paths, its outputs packed from values.
@@ -512,12 +516,15 @@ class AgentNode(Node):
                 if j != self.robot_id and j not in self.local_ids:
                     self._receive_belief(j, belief)
             return
+        c = self.config
+        if n <= ROWS_ONE_BY_ONE:
+            self._take_rows(msg)
+            return
         ids = np.asarray(msg.robot_id, np.int64)
         keep = np.flatnonzero([int(j) != self.robot_id and int(j) not in self.local_ids
                                for j in ids.tolist()])
         if len(keep) == 0:
             return
-        c = self.config
 
         def col(values, width=1):
             a = np.asarray(values, float)
@@ -549,6 +556,37 @@ class AgentNode(Node):
                 continue
             self._accept_belief(rid, stamp, step, CheckedBelief(m, cv, fx, fc, cl, hd, mp))
         self._try_finish_step()
+
+    def _take_rows(self, msg: TeamBeliefs):
+        """The rows of a small TeamBeliefs one by one, each as :func:`check_belief` checks
+        it (in floats): a few rows cost less so than in columns."""
+        c = self.config
+        own, local, latest = self.robot_id, self.local_ids, self._latest
+        now = self.now_ns()
+        step = int(msg.step)
+        cov, fix_cov, meeting = msg.covariance, msg.fix_covariance, msg.meeting_point
+        taken = False
+        for i, (rid, frame, sec, nsec) in enumerate(zip(
+                msg.robot_id, msg.frame_id, msg.stamp_sec, msg.stamp_nanosec)):
+            rid = int(rid)
+            if rid == own or rid in local:
+                continue
+            taken = True
+            checked, reason = check_belief_values(
+                rid, rid, frame, msg.x[i], msg.y[i], msg.fix_x[i], msg.fix_y[i],
+                msg.heading[i], meeting[2 * i:2 * i + 2], cov[4 * i:4 * i + 4],
+                fix_cov[4 * i:4 * i + 4], own, c.n_robots, self.frame_id, c.c_min, c.c_max,
+                c.covariance_gate_factor)
+            stamp = sec * 1_000_000_000 + nsec
+            if reason is None:
+                last = latest.get(rid)
+                reason = check_stamp(stamp, last[0] if last else None, now)
+            if reason is not None:
+                self._reject(reason)
+                continue
+            self._accept_belief(rid, stamp, step, checked)
+        if taken:
+            self._try_finish_step()
 
     def _receive_belief(self, topic_id: int, msg: Belief, pre=None):
         # pre: (checked, reason, now) of a belief its process checked once for all its

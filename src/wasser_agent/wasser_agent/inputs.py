@@ -46,9 +46,19 @@ class CheckedBelief(NamedTuple):
 def check_covariance(flat: Sequence[float], tol: float = 1e-9) -> Optional[str]:
     """Reason a row-major 2x2 covariance is unusable, or None."""
     c = np.asarray(flat, float)
-    if c.shape != (4,) or not np.all(np.isfinite(c)):
+    if c.shape != (4,):
         return 'non-finite covariance'
-    a, b, b2, d = (float(v) for v in c)
+    return _covariance_reason(c.tolist(), tol)
+
+
+def _covariance_reason(c, tol: float = 1e-9) -> Optional[str]:
+    """:func:`check_covariance` of 4 row-major Python floats (any other count: non-finite)."""
+    if len(c) != 4:
+        return 'non-finite covariance'
+    a, b, b2, d = c
+    isfinite = math.isfinite
+    if not (isfinite(a) and isfinite(b) and isfinite(b2) and isfinite(d)):
+        return 'non-finite covariance'
     if abs(b - b2) > tol * max(1.0, abs(b), abs(b2)):
         return 'asymmetric covariance'
     # The determinant on the matrix scaled to 1: 1e300 entries must not overflow.
@@ -77,37 +87,52 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
     above c_max it is kept (cutting it would shrink the margin d_eff). Beyond
     ``cov_factor`` times those bounds (:func:`covariance_in_gate`) it is rejected.
     """
-    rid = int(msg.robot_id)
+    return check_belief_values(
+        int(msg.robot_id), topic_id, msg.header.frame_id, msg.x, msg.y, msg.fix_x, msg.fix_y,
+        msg.heading, np.asarray(msg.meeting_point, float).tolist(),
+        np.asarray(msg.covariance, float).tolist(),
+        np.asarray(msg.fix_covariance, float).tolist(), own_id, n_robots, frame, c_min,
+        c_max, cov_factor)
+
+
+def check_belief_values(rid: int, topic_id: int, frame_id: str, x: float, y: float,
+                        fix_x: float, fix_y: float, heading: float, meeting, cov, fix_cov,
+                        own_id: int, n_robots: int, frame: str, c_min: float, c_max: float,
+                        cov_factor: float = math.inf
+                        ) -> Tuple[Optional[CheckedBelief], Optional[str]]:
+    """:func:`check_belief` of a belief given by its fields, in Python floats:
+    ``meeting`` its 2 values, ``cov`` and ``fix_cov`` their 4 row-major entries each
+    (a TeamBeliefs row needs no message of its own)."""
     if rid == own_id:
         return None, 'another publisher uses this robot id'
     if rid >= n_robots:
         return None, 'unknown robot id'
     if rid != topic_id:
         return None, 'robot id does not match its topic'
-    if msg.header.frame_id != frame:
+    if frame_id != frame:
         return None, 'wrong frame'
-    values = (msg.x, msg.y, msg.fix_x, msg.fix_y)
-    if not all(math.isfinite(v) for v in values):
+    isfinite = math.isfinite
+    if not (isfinite(x) and isfinite(y) and isfinite(fix_x) and isfinite(fix_y)):
         return None, 'non-finite mean'
-    if not math.isfinite(msg.heading):
+    if not isfinite(heading):
         return None, 'non-finite heading'
-    meeting = np.asarray(msg.meeting_point, float).reshape(2)
-    if not np.all(np.isfinite(meeting)):
+    mx, my = meeting
+    if not (isfinite(mx) and isfinite(my)):
         return None, 'non-finite meeting point'
-    reason = check_covariance(msg.covariance) or check_covariance(msg.fix_covariance)
+    reason = _covariance_reason(cov) or _covariance_reason(fix_cov)
     if reason:
         return None, reason
-    if not (covariance_in_gate(msg.covariance, c_min, c_max, cov_factor)
-            and covariance_in_gate(msg.fix_covariance, c_min, c_max, cov_factor)):
+    lo, hi = _eigenvalues_floats(*cov)
+    flo, fhi = _eigenvalues_floats(*fix_cov)
+    if not (lo >= c_min / cov_factor and hi <= cov_factor * c_max
+            and flo >= c_min / cov_factor and fhi <= cov_factor * c_max):
         return None, BELIEF_COVARIANCE
-    cov = np.asarray(msg.covariance, float).reshape(2, 2)
-    lam = eigenvalues_2x2(cov)
-    clamped = bool(lam[0] < c_min or lam[-1] > c_max)
-    if lam[0] < c_min:
-        cov, _ = clamp_eigenvalues(cov, c_min, math.inf)
-    fix_cov = np.asarray(msg.fix_covariance, float).reshape(2, 2)
-    return CheckedBelief(np.array([msg.x, msg.y]), cov, np.array([msg.fix_x, msg.fix_y]),
-                         fix_cov, clamped, float(msg.heading), meeting), None
+    C = np.array(cov, float).reshape(2, 2)
+    if lo < c_min:
+        C, _ = clamp_eigenvalues(C, c_min, math.inf)
+    return CheckedBelief(np.array((x, y), float), C, np.array((fix_x, fix_y), float),
+                         np.array(fix_cov, float).reshape(2, 2), lo < c_min or hi > c_max,
+                         float(heading), np.array((mx, my), float)), None
 
 
 def _covariance_reasons(c: np.ndarray, tol: float = 1e-9) -> np.ndarray:
@@ -304,7 +329,11 @@ def eigenvalues_2x2(cov) -> Tuple[float, float]:
     ``(a + c)/2 -/+ hypot((a - c)/2, b)`` in Python floats: entries up to 1e308
     give finite eigenvalues and no numpy overflow warning.
     """
-    a, b, b2, c = (float(v) for v in np.asarray(cov, float).reshape(4))
+    return _eigenvalues_floats(*np.asarray(cov, float).reshape(4).tolist())
+
+
+def _eigenvalues_floats(a: float, b: float, b2: float, c: float) -> Tuple[float, float]:
+    """:func:`eigenvalues_2x2` of the row-major entries (Python floats)."""
     half = 0.5 * a + 0.5 * c
     rad = math.hypot(0.5 * a - 0.5 * c, 0.5 * b + 0.5 * b2)
     return half - rad, half + rad
