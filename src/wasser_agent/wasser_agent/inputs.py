@@ -254,11 +254,11 @@ def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[floa
         return 'fix in the wrong frame'
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(heading)):
         return 'non-finite fix'
-    c = np.asarray(cov6, float).reshape(6, 6)
-    reason = check_covariance(c[:2, :2].reshape(4))
+    c = np.asarray(cov6, float).reshape(36).tolist()    # 6x6 row-major
+    reason = _covariance_reason((c[0], c[1], c[6], c[7]))
     if reason:
         return 'fix ' + reason
-    if not (math.isfinite(c[5, 5]) and c[5, 5] > 0.0):
+    if not (math.isfinite(c[35]) and c[35] > 0.0):
         return 'fix heading variance not positive'
     return None
 
