@@ -622,19 +622,25 @@ class AgentNode(Node):
         return self.local_board is not None and self.belief_loss == 0.0 \
             and self.belief_delay == 0.0
 
-    def _local_belief(self, j: int):
-        """(stamp ns, step, CheckedBelief) of teammate j's latest good belief, or None:
-        from the local board for a teammate in this process, else as received."""
-        if j in self.local_ids and self._reads_board():
-            return self.local_board.good.get(j)
-        return self._latest.get(j)
-
-    def _step_belief(self, j: int, step: int):
-        """Teammate j's CheckedBelief of lockstep step ``step``, or None."""
-        if j in self.local_ids and self._reads_board():
-            got = self.local_board.good.get(j)
-            return got[2] if got is not None and got[1] == step else None
-        return self._beliefs.get(j, {}).get(step)
+    def _held_beliefs(self, ids, step=None):
+        """(latest, current) of each teammate of ``ids``: its latest good belief as
+        (stamp ns, step, CheckedBelief) or None, from the local board for a teammate in
+        this process, else as received; and (lockstep, ``step`` given) its
+        CheckedBelief of step ``step``, or None."""
+        board = self.local_board.good if self._reads_board() else None
+        local, latest, steps = self.local_ids, self._latest, self._beliefs
+        out = []
+        for j in ids:
+            if board is not None and j in local:
+                last = board.get(j)
+                current = last[2] if step is not None and last is not None \
+                    and last[1] == step else None
+            else:
+                last = latest.get(j)
+                got = steps.get(j) if step is not None else None
+                current = got.get(step) if got is not None else None
+            out.append((last, current))
+        return out
 
     def take_local(self, rid: int, stamp: int, step: int, pre):
         """Teammate ``rid``'s belief from this process (:class:`team_node.LocalBeliefs`),
@@ -712,8 +718,8 @@ class AgentNode(Node):
         # takes each out as it arrives): a step is ready once the only ones left
         # are silent.
         waiting = set()
-        for j in ids:
-            if self._step_belief(j, step) is not None:
+        for j, (_, current) in zip(ids, self._held_beliefs(ids, step)):
+            if current is not None:
                 if j in self.local_ids:
                     self._silent_ids.discard(j)     # as when its belief is received
             else:
@@ -847,10 +853,9 @@ class AgentNode(Node):
         own, self._own_fused = self._own_fused, None
         if own is None and ids:
             own = self.core.belief()
-        for j in ids:
-            last = self._local_belief(j)
+        held = self._held_beliefs(ids, step if self.lockstep else None)
+        for j, (last, current) in zip(ids, held):
             if self.lockstep:
-                current = self._step_belief(j, step)
                 age = (step - last[1]) * c.dt if last is not None else 0.0
             else:
                 age = (now - last[0]) * 1e-9 if last is not None else 0.0

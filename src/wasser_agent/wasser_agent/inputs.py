@@ -265,7 +265,7 @@ def check_fix(frame_id: str, frame: str, x: float, y: float, cov6: Sequence[floa
 
 def clean_detections(ids: Sequence[int], own_id: int, n_robots: int) -> Tuple[list, int]:
     """Detected ids that exist and are not this robot, sorted and unique; and how many dropped."""
-    kept = sorted({int(i) for i in ids if 0 <= int(i) < n_robots and int(i) != own_id})
+    kept = sorted({i for i in map(int, ids) if 0 <= i < n_robots and i != own_id})
     return kept, len(ids) - len(kept)
 
 

@@ -61,7 +61,7 @@ class LocalBeliefs:
     Each belief is checked once (every check comes out the same for each receiver:
     a teammate's id is never theirs, and its stamps only grow) and kept as its
     robot's latest.  An agent reads those of the robots it detects from here
-    (``AgentNode._local_belief``, ``_step_belief``) and is told when one it waits for is published
+    (``AgentNode._held_beliefs``) and is told when one it waits for is published
     (:meth:`wait`): nothing is handed over per receiver, where N (N - 1) handovers a
     step cost 0.6 ms per agent at N = 50.  An agent with injected belief faults
     (``belief_loss``, ``belief_delay``) takes each belief through them instead
