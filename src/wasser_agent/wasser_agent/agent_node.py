@@ -542,26 +542,20 @@ class AgentNode(Node):
         now = self.now_ns()
         ids, sec, nsec = ids.tolist(), list(msg.stamp_sec), list(msg.stamp_nanosec)
         step = int(msg.step)
-        latest = self._latest
         # _take_checked of each, its rows as Python objects once.
         for i, reason, m, cv, fx, fc, cl, hd, mp in zip(
                 keep.tolist(), reasons, list(mean), list(cov), list(fix), list(fix_cov),
                 clamped.tolist(), heading.tolist(), list(meeting)):
-            rid, stamp = ids[i], sec[i] * 1_000_000_000 + nsec[i]
-            if reason is None:
-                last = latest.get(rid)
-                reason = check_stamp(stamp, last[0] if last else None, now)
-            if reason is not None:
-                self._reject(reason)
-                continue
-            self._accept_belief(rid, stamp, step, CheckedBelief(m, cv, fx, fc, cl, hd, mp))
+            checked = CheckedBelief(m, cv, fx, fc, cl, hd, mp) if reason is None else None
+            self._take_checked(ids[i], sec[i] * 1_000_000_000 + nsec[i], step, checked, reason,
+                               now)
         self._try_finish_step()
 
     def _take_rows(self, msg: TeamBeliefs):
         """The rows of a small TeamBeliefs one by one, each as :func:`check_belief` checks
         it (in floats): a few rows cost less so than in columns."""
         c = self.config
-        own, local, latest = self.robot_id, self.local_ids, self._latest
+        own, local = self.robot_id, self.local_ids
         now = self.now_ns()
         step = int(msg.step)
         cov, fix_cov, meeting = msg.covariance, msg.fix_covariance, msg.meeting_point
@@ -577,14 +571,7 @@ class AgentNode(Node):
                 msg.heading[i], meeting[2 * i:2 * i + 2], cov[4 * i:4 * i + 4],
                 fix_cov[4 * i:4 * i + 4], own, c.n_robots, self.frame_id, c.c_min, c.c_max,
                 c.covariance_gate_factor)
-            stamp = sec * 1_000_000_000 + nsec
-            if reason is None:
-                last = latest.get(rid)
-                reason = check_stamp(stamp, last[0] if last else None, now)
-            if reason is not None:
-                self._reject(reason)
-                continue
-            self._accept_belief(rid, stamp, step, checked)
+            self._take_checked(rid, sec * 1_000_000_000 + nsec, step, checked, reason, now)
         if taken:
             self._try_finish_step()
 
