@@ -7,6 +7,7 @@ test_uncertainty_law.py test, through ``nominal_control``, which is this module
 with one robot.
 """
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -170,6 +171,20 @@ def test_a_robot_alone_in_floats_is_the_robot_in_its_batch(controller, branches,
             assert np.array_equal(alone.distances, team.distances[e])
     assert all(fast)
     assert branches['contacts_one'] > 20 and branches['roll_one'] > 5, branches
+
+
+def test_the_float_maximum_and_minimum_are_numpys():
+    """_npmax and _npmin (the float path's np.maximum and np.minimum) give numpy's value
+    and sign on every pair of special values (Python's max and min do not on -0.0
+    and on a NaN second argument)."""
+    values = [-0.0, 0.0, math.nan, math.inf, -math.inf, 1.0, -1.0, 1e-300]
+    for x in values:
+        for y in values:
+            for ours, theirs in ((team_laws._npmax, np.maximum), (team_laws._npmin, np.minimum)):
+                got, want = ours(x, y), float(theirs(x, y))
+                assert (math.isnan(got) and math.isnan(want)) or (
+                    got == want and math.copysign(1.0, got) == math.copysign(1.0, want)), \
+                    (ours.__name__, x, y, got, want)
 
 
 def test_nominal_control_is_the_batch_of_one():

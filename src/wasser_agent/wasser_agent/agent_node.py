@@ -118,7 +118,7 @@ PARAMETER_DOCS = {
 #: Each rejection cause is logged at most once per this period [s].
 REJECT_LOG_PERIOD_S = 5.0
 #: A TeamBeliefs of up to this many rows is checked row by row (in floats), a larger
-#: one in columns (numpy): the same reasons and numbers (test_gates).
+#: one in columns (numpy): the same reasons and numbers (test_fix_clock).
 ROWS_ONE_BY_ONE = 16
 
 # The agent subscribes and publishes raw (wasser_agent.cdr): its inputs are read into
@@ -823,6 +823,8 @@ class AgentNode(Node):
         belief at all (never heard from) is known by its range only: returned third,
         its range caps this robot's speed (:meth:`AgentCore.unseen_cap`).
         """
+        # What every range is checked against: this step's belief, as fused.
+        own, self._own_fused = self._own_fused, None
         if det is None:
             return [], [], ()
         c = self.config
@@ -836,8 +838,6 @@ class AgentNode(Node):
         own_lag = abs(self._own_stamp[0] * 1_000_000_000 + self._own_stamp[1] - t_det)
         fresh, silent, found, unseen = [], [], [], {}
         now = None if self.lockstep else self.get_clock().now().nanoseconds
-        # What every range is checked against: this step's belief, as fused.
-        own, self._own_fused = self._own_fused, None
         if own is None and ids:
             own = self.core.belief()
         held = self._held_beliefs(ids, step if self.lockstep else None)

@@ -51,9 +51,25 @@ def check_covariance(flat: Sequence[float], tol: float = 1e-9) -> Optional[str]:
     return _covariance_reason(c.tolist(), tol)
 
 
+def _floats_of(values, n: int) -> bool:
+    """Whether ``values`` is a tuple of ``n`` values, taken as Python floats as they are
+    (how CdrReader reads a message's float arrays)."""
+    return type(values) is tuple and len(values) == n
+
+
+def _entries4(c):
+    """A covariance's 4 row-major entries as Python floats, or None where it is not 4
+    values (what :func:`check_covariance` calls non-finite)."""
+    if _floats_of(c, 4):
+        return c
+    c = np.asarray(c, float)
+    return c.tolist() if c.shape == (4,) else None
+
+
 def _covariance_reason(c, tol: float = 1e-9) -> Optional[str]:
-    """:func:`check_covariance` of 4 row-major Python floats (any other count: non-finite)."""
-    if len(c) != 4:
+    """:func:`check_covariance` of 4 row-major Python floats (None or any other count:
+    non-finite)."""
+    if c is None or len(c) != 4:
         return 'non-finite covariance'
     a, b, b2, d = c
     isfinite = math.isfinite
@@ -89,10 +105,8 @@ def check_belief(msg, topic_id: int, own_id: int, n_robots: int, frame: str,
     """
     return check_belief_values(
         int(msg.robot_id), topic_id, msg.header.frame_id, msg.x, msg.y, msg.fix_x, msg.fix_y,
-        msg.heading, np.asarray(msg.meeting_point, float).tolist(),
-        np.asarray(msg.covariance, float).tolist(),
-        np.asarray(msg.fix_covariance, float).tolist(), own_id, n_robots, frame, c_min,
-        c_max, cov_factor)
+        msg.heading, msg.meeting_point, msg.covariance, msg.fix_covariance, own_id,
+        n_robots, frame, c_min, c_max, cov_factor)
 
 
 def check_belief_values(rid: int, topic_id: int, frame_id: str, x: float, y: float,
@@ -102,7 +116,8 @@ def check_belief_values(rid: int, topic_id: int, frame_id: str, x: float, y: flo
                         ) -> Tuple[Optional[CheckedBelief], Optional[str]]:
     """:func:`check_belief` of a belief given by its fields, in Python floats:
     ``meeting`` its 2 values, ``cov`` and ``fix_cov`` their 4 row-major entries each
-    (a TeamBeliefs row needs no message of its own)."""
+    (a TeamBeliefs row needs no message of its own; any array-like is taken as
+    check_belief took the message's)."""
     if rid == own_id:
         return None, 'another publisher uses this robot id'
     if rid >= n_robots:
@@ -116,9 +131,11 @@ def check_belief_values(rid: int, topic_id: int, frame_id: str, x: float, y: flo
         return None, 'non-finite mean'
     if not isfinite(heading):
         return None, 'non-finite heading'
-    mx, my = meeting
+    mx, my = meeting if _floats_of(meeting, 2) else \
+        np.asarray(meeting, float).reshape(2).tolist()
     if not (isfinite(mx) and isfinite(my)):
         return None, 'non-finite meeting point'
+    cov, fix_cov = _entries4(cov), _entries4(fix_cov)
     reason = _covariance_reason(cov) or _covariance_reason(fix_cov)
     if reason:
         return None, reason
@@ -131,7 +148,7 @@ def check_belief_values(rid: int, topic_id: int, frame_id: str, x: float, y: flo
     if lo < c_min:
         C, _ = clamp_eigenvalues(C, c_min, math.inf)
     return CheckedBelief(np.array((x, y), float), C, np.array((fix_x, fix_y), float),
-                         np.array(fix_cov, float).reshape(2, 2), lo < c_min or hi > c_max,
+                         np.array(fix_cov, float).reshape(2, 2), bool(lo < c_min or hi > c_max),
                          float(heading), np.array((mx, my), float)), None
 
 

@@ -320,7 +320,8 @@ def team_nominal(controller, task, p_i, C_i, owner, p_j, C_j, *, gains=LawGains(
     if n == 1 and gains.law == 'spacing' and task == 'rendezvous' \
             and team_size is not None and target is not None \
             and (obstacles is None or not np.size(obstacles)) \
-            and (not wasserstein or (C_i is not None and C_j is not None)):
+            and (not wasserstein or (C_i is not None and C_j is not None)) \
+            and (j_rows is None or np.size(j_rows) == len(p_j)):
         one = _spacing_one(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_spacing,
                            target, team_size, roll_sign)
         if one is not None:
@@ -387,9 +388,10 @@ def _spacing_one(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_spacing, 
     operations in its order on Python floats (an agent's step), or None for any case
     this does not cover (the batch's code then decides).
 
-    Every sum is the batch's bincount in edge order from 0.0, ``np.maximum(x, 0)`` is
-    ``max(x, 0.0)`` (the same for NaN and -0.0), the square roots are IEEE's, and every
-    ``hypot`` is numpy's, several per call.
+    Every sum is the batch's bincount in edge order from 0.0, ``np.maximum`` and
+    ``np.minimum`` are :func:`_npmax` and :func:`_npmin` (their NaN and signed-zero
+    rules), the square roots are IEEE's, and every ``hypot`` is numpy's, several per
+    call.
     """
     try:
         return _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing,
@@ -405,8 +407,8 @@ def _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_sp
     pj = p_j.tolist()
     E = len(pj)
     target = np.asarray(target, float)
-    if target.size != 2 or np.ndim(lone_spacing) or (roll_sign is not None
-                                                     and np.size(roll_sign) != 1):
+    if target.shape not in ((2,), (1, 2)) or np.ndim(lone_spacing) \
+            or (roll_sign is not None and np.size(roll_sign) != 1):
         return None
     tx, ty = target.reshape(2).tolist()
     spacing = np.asarray(spacing if spacing is not None else math.nan, float)
@@ -463,7 +465,7 @@ def _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_sp
     floor, nks = float(g.distance_floor), float(g.neg_k_spacing)
     k_target, v_max = float(g.k_target), float(g.v_max)
     stretch = [d - s_ for d, s_ in zip(dist, rest_len)]
-    weights = [max(st, 0.0) / max(eu, floor) for st, eu in zip(stretch, euclid)]
+    weights = [_npmax(st, 0.0) / _npmax(eu, floor) for st, eu in zip(stretch, euclid)]
     sx = sy = 0.0
     for x, y, w in zip(dx, dy, weights):
         sx += x * w
@@ -489,12 +491,23 @@ def _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_sp
                    np.zeros(1, int))
 
 
+def _npmax(x: float, y: float) -> float:
+    """``np.maximum(x, y)`` of two floats: ``x`` where ``x > y`` or ``x`` is NaN, else ``y``
+    (so +0.0 of -0.0 and 0.0, and ``y`` where ``y`` is NaN; Python's ``max`` differs in both)."""
+    return x if x > y or x != x else y
+
+
+def _npmin(x: float, y: float) -> float:
+    """``np.minimum(x, y)`` of two floats (:func:`_npmax`'s rules, mirrored)."""
+    return x if x < y or x != x else y
+
+
 def _root_one(c):
     """``_root_rows`` of one covariance (row-major floats): (S00, S01, S11)."""
     a, b, b2, d = c
     b = 0.5 * (b + b2)
-    s = math.sqrt(max(a * d - b * b, 0.0))
-    t = math.sqrt(max(a + d + 2.0 * s, 0.0))
+    s = math.sqrt(_npmax(a * d - b * b, 0.0))
+    t = math.sqrt(_npmax(a + d + 2.0 * s, 0.0))
     if not t > 0.0:
         t = 1.0
     return (a + s) / t, b / t, (d + s) / t
@@ -525,13 +538,13 @@ def _contacts_one(ux, uy, xi, yi, pj, dx, dy, sq, touching, tx, ty, gap, pack, r
     norms = np.hypot(bx + ox, by + oy).tolist()
     sx = sy = 0.0
     for k in range(T):
-        nb = max(norms[k], tiny)
+        nb = _npmax(norms[k], tiny)
         bx[k] /= nb
         by[k] /= nb
         gap_j = norms[T + k]
-        pull = min(k_target * max(gap_j - rest, 0.0), v_max)
-        m = max(gap_j, tiny)
-        push = max(pull * ((ox[k] / m) * bx[k] + (oy[k] / m) * by[k]), 0.0)
+        pull = _npmin(k_target * _npmax(gap_j - rest, 0.0), v_max)
+        m = _npmax(gap_j, tiny)
+        push = _npmax(pull * ((ox[k] / m) * bx[k] + (oy[k] / m) * by[k]), 0.0)
         sx += bx[k] * push
         sy += by[k] * push
     ux, uy = ux - sx, uy - sy
@@ -539,7 +552,7 @@ def _contacts_one(ux, uy, xi, yi, pj, dx, dy, sq, touching, tx, ty, gap, pack, r
     F = solve_qp2(rows, np.zeros(T), np.array((ux, uy)), _QP_TOL).u.reshape(2).tolist()
     reach = float(g.outlier_factor) * radius
     if radius <= pack:
-        reach = max(reach, radius + 0.25 * pack)
+        reach = _npmax(reach, radius + 0.25 * pack)
     if not gap > reach:
         return F[0], F[1]
     fu = np.hypot((F[0], ux), (F[1], uy)).tolist()
@@ -557,7 +570,7 @@ def _roll_one(ux, uy, dx, dy, sq, pack, sign):
     seen = False
     for x, y, v in zip(dx, dy, sq):
         if v <= reach:
-            lateral = (x * uy - y * ux) / max(v, 1e-12)
+            lateral = (x * uy - y * ux) / _npmax(v, 1e-12)
             crowd += lateral
             spread += abs(lateral)
             seen = True
