@@ -10,6 +10,7 @@ Each runs on its own ROS domain, loopback only, and every process is ended by PI
 import math
 import os
 import pathlib
+import re
 import signal
 import sys
 import time
@@ -498,7 +499,9 @@ def test_watchdog_stops_the_robot_of_a_killed_agent(tmp_path):
         time.sleep(3.0)
         bridge_log = group.log_tail(procs['bridge'], lines=100_000)
         stop_recorder(group, procs)
-    assert 'robot 1: no command from its agent' in bridge_log, bridge_log
+    trip = re.search(r'\[(\d+)\.(\d+)\] \[[^]]*\]: robot 1: no command from its agent',
+                     bridge_log)
+    assert trip, bridge_log
     bag = read_bag(run.bag)
     agent = [m.log_time_ns for m in bag.topic_messages('/robot_1/cmd_vel')]
     # The recorder's clock: a command in flight at the kill may reach it just after.
@@ -508,12 +511,14 @@ def test_watchdog_stops_the_robot_of_a_killed_agent(tmp_path):
     assert any(abs(v) > 0.01 for t, v, _ in cmds if t <= t_last), 'robot 1 never moved'
     after = [(t, v, w) for t, v, w in cmds if t > t_last]
     assert after, 'no command reached robot 1 after its agent died'
-    # The first zero reaches the base within the watchdog timeout (plus a period and slack),
-    # and from then on it only gets zeros, every period.
+    # The bridge commands zero within the watchdog timeout of the agent's death (plus a
+    # period and slack), by its own log's clock: the recorder's receipt times lag on a
+    # loaded machine (zeros sent 20 times a second once came in one burst 1.08 s late).
+    t_trip = int(trip.group(1)) * 1_000_000_000 + int(trip.group(2))
+    assert (t_trip - t_kill) * 1e-9 <= WATCHDOG + 1 / RATE + SLACK, (t_trip - t_kill) * 1e-9
+    # The base got zeros from then on, every period.
     zeros = [t for t, v, w in after if v == 0.0 and w == 0.0]
-    assert zeros and (zeros[0] - t_last) * 1e-9 <= WATCHDOG + 1 / RATE + SLACK, \
-        (zeros[0] - t_last) * 1e-9
-    assert all(v == 0.0 and w == 0.0 for t, v, w in after if t >= zeros[0])
+    assert zeros and all(v == 0.0 and w == 0.0 for t, v, w in after if t >= zeros[0])
     assert len(zeros) >= RATE
     # The base obeyed: robot 1 stood still; the others kept being commanded.
     still = [(x, y) for t, x, y in true_positions(bag, 1) if t > zeros[0] + 0.2e9]
