@@ -411,10 +411,10 @@ def _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_sp
             or (roll_sign is not None and np.size(roll_sign) != 1):
         return None
     tx, ty = target.reshape(2).tolist()
-    spacing = np.asarray(spacing if spacing is not None else math.nan, float)
+    if spacing is None:
+        return None             # d_th, which may be per edge: the batch's code
+    spacing = np.asarray(spacing, float)
     if spacing.ndim == 0:
-        if spacing != spacing:
-            return None         # d_th, which may be per edge: the batch's code
         rest_len = [float(spacing)] * E
         pack = float(spacing)
     elif spacing.shape == (E,):
@@ -480,7 +480,8 @@ def _spacing_one_floats(p_i, p_j, C_i, C_j, wasserstein, gains, spacing, lone_sp
         fx, fy = 0.0 * ux, 0.0 * uy
     (ux, uy), (fx, fy) = _cap_pairs(((ux, uy), (fx, fy)), (float(g.cohesion_cap), v_max))
     ux, uy = ux + fx, uy + fy
-    touching = [e for e, st in enumerate(stretch) if st <= float(g.contact_tolerance)]
+    tolerance = float(g.contact_tolerance)
+    touching = [e for e, st in enumerate(stretch) if st <= tolerance]
     if touching:
         sign = float(gains.roll_sign) if roll_sign is None \
             else float(np.asarray(roll_sign, float).reshape(1)[0])

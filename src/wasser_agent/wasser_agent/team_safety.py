@@ -658,9 +658,9 @@ class TeamSafetyFilter:
         with np.errstate(invalid='ignore', divide='ignore', over='ignore'):
             A, b, kind, min_barrier, n_dropped, flat = self._rows(q_i, C_i, owner, q_j, C_j,
                                                                   keep, obstacles, valid)
+            self._A, self._b, self._kind = A, b, kind
             one = self._solve_one(A, b, kind, u_nom, flat) if n == 1 and valid[0] else None
             if one is not None:
-                self._A, self._b, self._kind = A, b, kind
                 u, code, solve_time, active = one
                 return TeamSafetyResult(u, u_nom, _STATUS[code], _FALLBACK[code], active,
                                         min_barrier, solve_time, n_dropped, _full(1, 1.0))
@@ -681,7 +681,6 @@ class TeamSafetyFilter:
             code[~valid] = _INVALID
             min_barrier[~valid] = math.nan
             n_dropped[~valid] = 0
-        self._A, self._b, self._kind = A, b, kind
         return TeamSafetyResult(u, u_nom, _STATUS[code], _FALLBACK[code], self._count_active(u),
                                 min_barrier, solve_time, n_dropped, rate)
 
