@@ -171,6 +171,10 @@ def test_relayed_rows_checked_one_by_one_are_those_checked_in_columns(node, monk
             assert (stamp, step, a.clamped, a.heading) == (stamp2, step2, b.clamped, b.heading)
             for x, y in zip(a, b):
                 assert np.array_equal(x, y), j
+            # The floats the range gate and the edge arrays read are the arrays' own.
+            values = np.concatenate([a.mean, a.cov.ravel(), a.fix, a.fix_cov.ravel(),
+                                     [a.heading], a.meeting]).tolist()
+            assert list(a.flat) == values and {type(v) for v in a.flat} == {float}, j
         assert any(b.clamped for _, _, b in kept.values())
     finally:
         columns.destroy_node()

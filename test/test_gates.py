@@ -399,6 +399,68 @@ def test_screening_neighbours_at_once_is_screening_each():
     assert {r for _, r in together} == {None, RANGE_MISMATCH}
 
 
+def test_edges_from_a_beliefs_floats_are_the_edges_from_its_arrays():
+    """A batch's edge arrays read from the neighbours' FLAT floats (a received belief's,
+    converted once) are those read from their arrays, bit for bit, with and without
+    meeting points, neighbours with and without the floats side by side; and a
+    neighbour's floats decide its range gate as its arrays do."""
+    from wasser_agent.agent_core import _group_edges
+    from wasser_agent.inputs import check_belief_values
+    rng = np.random.default_rng(12)
+    core = _stepped_core()
+    own = core.belief()
+    outcomes = set()
+    for _ in range(30):
+        inputs, nbs = [], []
+        for b in range(int(rng.integers(1, 5))):
+            fresh, clear = [], []
+            for j in range(int(rng.integers(0, 6))):
+                x, y, fx, fy, h, mx, my = (float(v) for v in rng.normal(0.0, 1.0, 7))
+                a = 10.0 ** rng.uniform(-7.0, -2.0, 2)       # some below c_min: lifted
+                off = float(rng.uniform(-0.9, 0.9) * math.sqrt(a[0] * a[1]))
+                cov = (float(a[0]), off, off, float(a[1]))
+                checked, reason = check_belief_values(
+                    j + 1, j + 1, 'map', x, y, fx, fy, h, (mx, my), cov, cov[::-1], 0, 10,
+                    'map', 1e-6, 0.25)
+                assert reason is None
+                nb = NeighborBelief(j + 1, checked.mean, checked.cov, checked.fix,
+                                    checked.fix_cov, checked.heading, checked.meeting,
+                                    checked.flat if rng.random() < 0.7 else None)
+                if rng.random() < 0.3:      # a stale one: no meeting point, no floats
+                    nb = NeighborBelief(nb.robot_id, nb.mean, 2.0 * nb.cov, nb.fix,
+                                        nb.fix_cov, nb.heading)
+                (clear if rng.random() < 0.3 else fresh).append(nb)
+            inputs.append((fresh, clear))
+            nbs += fresh + clear
+        got = _group_edges(inputs)
+        if not nbs:
+            assert len(got.owner) == 0
+            continue
+        e = len(nbs)
+        want = [np.array([nb.mean for nb in nbs]).reshape(e, 2),
+                np.array([nb.cov for nb in nbs]).reshape(e, 2, 2),
+                np.array([nb.fix for nb in nbs]).reshape(e, 2),
+                np.array([nb.fix_cov for nb in nbs]).reshape(e, 2, 2),
+                np.array([nb.heading for nb in nbs], float),
+                np.array([nb.meeting if nb.meeting is not None else (np.nan, np.nan)
+                          for nb in nbs]).reshape(e, 2)]
+        for w, g in zip(want, (got.mean, got.cov, got.fix, got.fix_cov, got.heading,
+                               got.meeting)):
+            assert g.shape == w.shape and g.flags.c_contiguous
+            assert np.array_equal(g, w, equal_nan=True)
+        assert got.has_meeting.tolist() == [nb.meeting is not None for nb in nbs]
+        assert got.robot_id.tolist() == [nb.robot_id for nb in nbs]
+        # Each range within two gate widths of its claim: both outcomes come.
+        ranges = [float(np.linalg.norm(nb.mean - own.mean)) + float(rng.uniform(-2.0, 2.0))
+                  * math.sqrt(core.range_gate_q3 * np.linalg.eigvalsh(nb.cov + own.cov)[-1])
+                  for nb in nbs]
+        plain = [nb._replace(flat=None) for nb in nbs]
+        gated = [r for _, r in core.screen_neighbors(nbs, ranges, [0.0] * e)]
+        assert gated == [r for _, r in core.screen_neighbors(plain, ranges, [0.0] * e)]
+        outcomes.update(gated)
+    assert outcomes == {None, RANGE_MISMATCH}
+
+
 # -- scenario settings and normal runs ----------------------------------------------------
 
 @pytest.mark.parametrize('overrides, field', [

@@ -13,13 +13,15 @@ in this order:
    (sorted by id): nominal law, CBF-QP, Remark 2 mapping, then the EKF predict
    with the command it returns.
 """
+import itertools
 import math
 from dataclasses import dataclass, field, fields
 from typing import List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from wasser_agent.inputs import RANGE_MISMATCH, chi2_quantile, check_range, range_bound_floats
+from wasser_agent.inputs import (FLAT, RANGE_MISMATCH, chi2_quantile, check_range,
+                                 range_bound_floats)
 from wasser_agent.laws import CONTROLLERS, LAWS, TASKS, LawGains
 from wasser_agent.barriers import lookahead_step_error, resolve_buffer, unseen_speed_cap
 from wasser_agent.safety import SafetyParams, SafetyResult
@@ -181,6 +183,9 @@ class NeighborBelief(NamedTuple):
     fix_cov: np.ndarray       # (2, 2) [m^2]
     heading: float = 0.0      # [rad]: places the neighbour's look-ahead point
     meeting: Optional[np.ndarray] = None   # (2,) its meeting-point estimate, eq. (S5) [m]
+    #: The values above as :data:`wasser_agent.inputs.FLAT` Python floats, when the
+    #: caller has them (a received belief's ``CheckedBelief.flat``); None: read the arrays.
+    flat: Optional[tuple] = None
 
 
 class Decision(NamedTuple):
@@ -359,8 +364,7 @@ class AgentCore:
         for k, (nb, r) in enumerate(zip(nbs, measured_ranges)):
             if r is None:
                 continue
-            a, b, b2, d = np.asarray(nb.cov, float).ravel().tolist()
-            xj, yj = np.asarray(nb.mean, float).tolist()
+            xj, yj, a, b, b2, d = nb.flat[:6] if nb.flat is not None else _mean_cov_floats(nb)
             bound = range_bound_floats(ia + a, ib + b, ib2 + b2, id_ + d, noise, q3, slacks[k])
             if abs(math.hypot(xj - xi, yj - yi) - r) > bound:
                 out[k] = (self._stand_in(nb, r, own), RANGE_MISMATCH)
@@ -480,6 +484,23 @@ def neighbor_edges(neighbors: Sequence[NeighborBelief],
     return _group_edges([(neighbors, keep_clear)])
 
 
+def _mean_cov_floats(nb: NeighborBelief) -> list:
+    """A neighbour's mean and covariance entries, row-major, as Python floats
+    (:data:`wasser_agent.inputs.FLAT`'s first six)."""
+    return np.asarray(nb.mean, float).reshape(2).tolist() + \
+        np.asarray(nb.cov, float).reshape(4).tolist()
+
+
+def _flat(nb: NeighborBelief) -> tuple:
+    """``nb``'s :data:`wasser_agent.inputs.FLAT` floats, read from its arrays."""
+    if nb.flat is not None:
+        return nb.flat
+    meeting = (np.nan, np.nan) if nb.meeting is None else nb.meeting
+    return (*_mean_cov_floats(nb), *np.asarray(nb.fix, float).reshape(2).tolist(),
+            *np.asarray(nb.fix_cov, float).reshape(4).tolist(), float(nb.heading),
+            *np.asarray(meeting, float).reshape(2).tolist())
+
+
 def _group_edges(inputs) -> Neighbors:
     """The :func:`neighbor_edges` of several robots (``inputs[b]`` = (neighbours,
     keep_clear, ...) of robot ``b`` of the call) one after the other, as one edge list."""
@@ -492,14 +513,12 @@ def _group_edges(inputs) -> Neighbors:
     if not every:
         return Neighbors.empty()
     e = len(every)
-    has = np.array([nb.meeting is not None for nb in every], bool)
-    meeting = np.array([nb.meeting if nb.meeting is not None else (np.nan, np.nan)
-                        for nb in every], float).reshape(e, 2)
+    # Every edge's values in one array (each neighbour's floats are converted once, when
+    # its belief is checked), then each field a contiguous copy of its columns.
+    a = np.fromiter(itertools.chain.from_iterable(_flat(nb) for nb in every), float,
+                    FLAT * e).reshape(e, FLAT)
     return Neighbors(
         np.array(owner, np.intp), np.array([nb.robot_id for nb in every], np.intp),
-        np.array([nb.mean for nb in every], float).reshape(e, 2),
-        np.array([nb.cov for nb in every], float).reshape(e, 2, 2),
-        np.array([nb.fix for nb in every], float).reshape(e, 2),
-        np.array([nb.fix_cov for nb in every], float).reshape(e, 2, 2),
-        np.array([nb.heading for nb in every], float), meeting, has,
-        np.array(clear, bool))
+        a[:, 0:2].copy(), a[:, 2:6].reshape(e, 2, 2).copy(), a[:, 6:8].copy(),
+        a[:, 8:12].reshape(e, 2, 2).copy(), a[:, 12].copy(), a[:, 13:15].copy(),
+        np.array([nb.meeting is not None for nb in every], bool), np.array(clear, bool))

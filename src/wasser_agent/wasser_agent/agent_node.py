@@ -542,11 +542,13 @@ class AgentNode(Node):
         now = self.now_ns()
         ids, sec, nsec = ids.tolist(), list(msg.stamp_sec), list(msg.stamp_nanosec)
         step = int(msg.step)
+        flats = np.column_stack([mean, cov.reshape(-1, 4), fix, fix4, heading, meeting]).tolist()
         # _take_checked of each, its rows as Python objects once.
-        for i, reason, m, cv, fx, fc, cl, hd, mp in zip(
+        for i, reason, m, cv, fx, fc, cl, hd, mp, flat in zip(
                 keep.tolist(), reasons, list(mean), list(cov), list(fix), list(fix_cov),
-                clamped.tolist(), heading.tolist(), list(meeting)):
-            checked = CheckedBelief(m, cv, fx, fc, cl, hd, mp) if reason is None else None
+                clamped.tolist(), heading.tolist(), list(meeting), flats):
+            checked = CheckedBelief(m, cv, fx, fc, cl, hd, mp, tuple(flat)) \
+                if reason is None else None
             self._take_checked(ids[i], sec[i] * 1_000_000_000 + nsec[i], step, checked, reason,
                                now)
         self._try_finish_step()
@@ -836,26 +838,29 @@ class AgentNode(Node):
         ranges = detection_ranges(det.ids, det.ranges, self.robot_id, c.n_robots)
         t_det = stamp_ns(det.header.stamp)
         own_lag = abs(self._own_stamp[0] * 1_000_000_000 + self._own_stamp[1] - t_det)
-        fresh, silent, found, unseen = [], [], [], {}
-        now = None if self.lockstep else self.get_clock().now().nanoseconds
+        fresh, silent, unseen = [], [], {}
+        nbs, measured, slacks, current_of = [], [], [], []
+        lockstep, v_max = self.lockstep, c.v_max
+        now = None if lockstep else self.get_clock().now().nanoseconds
         if own is None and ids:
             own = self.core.belief()
-        held = self._held_beliefs(ids, step if self.lockstep else None)
+        held = self._held_beliefs(ids, step if lockstep else None)
         for j, (last, current) in zip(ids, held):
-            if self.lockstep:
+            if lockstep:
                 age = (step - last[1]) * c.dt if last is not None else 0.0
             else:
                 age = (now - last[0]) * 1e-9 if last is not None else 0.0
                 current = last[2] if last is not None and age <= self.stale_timeout else None
             if current is not None:
-                nb = NeighborBelief(j, current.mean, current.cov, current.fix,
-                                    current.fix_cov, current.heading, current.meeting)
-                lag = 0 if self.lockstep else abs(last[0] - t_det)
+                nbs.append(NeighborBelief(j, current.mean, current.cov, current.fix,
+                                          current.fix_cov, current.heading, current.meeting,
+                                          current.flat))
+                lag = 0 if lockstep else abs(last[0] - t_det)
             elif last is not None:
                 b = last[2]
-                nb = NeighborBelief(
+                nbs.append(NeighborBelief(
                     j, b.mean, inflate_for_age(b.cov, age, c.v_max, c.c_max), b.fix, b.fix_cov,
-                    b.heading)
+                    b.heading))
                 lag = abs(last[0] - t_det)
             else:
                 # Detected, never heard from: only its range is known (core.unseen_cap).
@@ -863,11 +868,11 @@ class AgentNode(Node):
                 continue
             # Both robots may have moved at v_max between the stamps of the beliefs
             # and of the range.
-            found.append((nb, ranges.get(j), c.v_max * (lag + own_lag) * 1e-9,
-                          current is not None))
-        screened = self.core.screen_neighbors([f[0] for f in found], [f[1] for f in found],
-                                              [f[2] for f in found], own)
-        for (nb, reason), (_, _, _, is_current) in zip(screened, found):
+            measured.append(ranges.get(j))
+            slacks.append(v_max * (lag + own_lag) * 1e-9)
+            current_of.append(current is not None)
+        screened = self.core.screen_neighbors(nbs, measured, slacks, own)
+        for (nb, reason), is_current in zip(screened, current_of):
             if reason is not None:
                 self._reject(reason)
                 silent.append(nb)

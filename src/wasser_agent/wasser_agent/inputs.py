@@ -41,6 +41,15 @@ class CheckedBelief(NamedTuple):
     clamped: bool
     heading: float         # [rad]
     meeting: np.ndarray    # (2,) the sender's meeting-point estimate, eq. (S5) [m]
+    #: The values above as ``FLAT`` Python floats (None: not given): what the range gate
+    #: and the kernel's edge arrays read, converted once per belief, not per receiver.
+    flat: Optional[tuple] = None
+
+
+#: A belief's values in one tuple of Python floats (CheckedBelief.flat,
+#: NeighborBelief.flat): mean (2), covariance (4, row-major), fix (2), fix covariance
+#: (4), heading, meeting point (2; NaN for none).
+FLAT = 15
 
 
 def check_covariance(flat: Sequence[float], tol: float = 1e-9) -> Optional[str]:
@@ -147,9 +156,13 @@ def check_belief_values(rid: int, topic_id: int, frame_id: str, x: float, y: flo
     C = np.array(cov, float).reshape(2, 2)
     if lo < c_min:
         C, _ = clamp_eigenvalues(C, c_min, math.inf)
-    return CheckedBelief(np.array((x, y), float), C, np.array((fix_x, fix_y), float),
-                         np.array(fix_cov, float).reshape(2, 2), bool(lo < c_min or hi > c_max),
-                         float(heading), np.array((mx, my), float)), None
+    F = np.array(fix_cov, float).reshape(2, 2)
+    x, y, fix_x, fix_y, heading = float(x), float(y), float(fix_x), float(fix_y), float(heading)
+    mx, my = float(mx), float(my)
+    return CheckedBelief(np.array((x, y)), C, np.array((fix_x, fix_y)), F,
+                         bool(lo < c_min or hi > c_max), heading, np.array((mx, my)),
+                         (x, y, *C.ravel().tolist(), fix_x, fix_y, *F.ravel().tolist(), heading,
+                          mx, my)), None
 
 
 def _covariance_reasons(c: np.ndarray, tol: float = 1e-9) -> np.ndarray:
