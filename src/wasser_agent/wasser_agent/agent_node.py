@@ -369,6 +369,9 @@ class AgentNode(Node):
         self._latest = {}         # robot id -> (stamp ns, step, CheckedBelief)
         self._pending = None      # (step, Detections, ids still to send their belief)
         self._fusing = False      # lockstep, in a team_node: its fix waits for the batch
+        #: In a team_node: a decision handed to the batch and not yet made. The next
+        #: step waits for it (its fuse must follow this step's predict).
+        self._deciding = False
         self._step_rt = 0
         self._latest_detections = None
         self._wall_start = 0.0
@@ -678,7 +681,7 @@ class AgentNode(Node):
     # -- lockstep ---------------------------------------------------------------
 
     def _try_start_step(self):
-        if self._pending is not None or self._fusing:
+        if self._pending is not None or self._fusing or self._deciding:
             return
         common = sorted(set(self._fixes) & set(self._detections))
         if not common:
@@ -886,6 +889,7 @@ class AgentNode(Node):
     def _decide(self, step, det):
         inputs = self._neighbors(step, det)
         if self.batch is not None:
+            self._deciding = True
             self.batch.submit(self, step, inputs)
         else:
             self.act(step, self.core.decide(*inputs))

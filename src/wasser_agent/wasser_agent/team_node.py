@@ -222,6 +222,11 @@ class BatchDecider:
                 made.append((node, step, d, node.act(step, d, report=False)))
         for node, step, d, cmd in made:
             node.report(step, d, cmd)
+        for node, _, _, _ in made:
+            node._deciding = False
+        for node, _, _, _ in made:
+            if node.lockstep:
+                node._try_start_step()      # its next step's inputs may have come
 
     def fuse_now(self):
         """Real time: fuse the queued fixes in one call, decide in one call, then publish
@@ -292,6 +297,42 @@ def _by_kernel(items):
     return list(groups.values())
 
 
+def build_team(ids, local: bool = True, batch: bool = True):
+    """(agents, BatchDecider or None): the agents of robots ``ids`` for one process,
+    wired to each other as :func:`main` spins them (``local``: the in-process board,
+    ``batch``: one kernel and its decider). rclpy must be initialised."""
+    make_core = SharedKernel(ids) if batch else None
+    nodes = []
+    try:
+        for i in ids:
+            nodes.append(AgentNode(robot_id=i, namespace=f'/robot_{i}',
+                                   local_ids=ids if local else (), make_core=make_core))
+    except BaseException:
+        for node in nodes:
+            node.destroy_node()
+        raise
+    decider = None
+    if batch:
+        hold = {n.robot_id for n in nodes} == set(range(nodes[0].config.n_robots))
+        decider = BatchDecider(nodes)
+        for node in nodes:
+            node.batch = decider
+            if hold:
+                # No agent elsewhere waits for them: the team's own beliefs go out
+                # after its commands, not before.
+                node.outbox = decider.outbox
+        # A fuse request left waiting for an agent whose fix never comes (on an agent:
+        # the holder is not spun).
+        nodes[0].create_timer(0.005, decider.settle,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+    if local:
+        board = LocalBeliefs(nodes)
+        for node in nodes:
+            node.share_belief = board.publish
+            node.local_board = board
+    return nodes, decider
+
+
 def main(args=None):
     """Spin the agents named by ``robot_ids`` until shutdown."""
     rclpy.init(args=args)
@@ -308,27 +349,7 @@ def main(args=None):
         batch = holder.declare_parameter('batch', True, ParameterDescriptor(
             description="step the process' agents as rows of one kernel, deciding together "
                         'those whose inputs are in', read_only=True)).value
-        make_core = SharedKernel(ids) if batch else None
-        nodes = [AgentNode(robot_id=i, namespace=f'/robot_{i}',
-                           local_ids=ids if local else (), make_core=make_core) for i in ids]
-        if batch:
-            hold = {n.robot_id for n in nodes} == set(range(nodes[0].config.n_robots))
-            decider = BatchDecider(nodes)
-            for node in nodes:
-                node.batch = decider
-                if hold:
-                    # No agent elsewhere waits for them: the team's own beliefs go out
-                    # after its commands, not before.
-                    node.outbox = decider.outbox
-            # A fuse request left waiting for an agent whose fix never comes (on an agent:
-            # the holder is not spun).
-            nodes[0].create_timer(0.005, decider.settle,
-                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
-        if local:
-            board = LocalBeliefs(nodes)
-            for node in nodes:
-                node.share_belief = board.publish
-                node.local_board = board
+        nodes, decider = build_team(ids, local, batch)
         log_state_on_sigusr1(nodes)
         executor = make_executor(nodes[0])
         for node in nodes[1:]:
