@@ -425,6 +425,45 @@ def test_the_compiled_reader_reads_damaged_bytes_as_the_walk(type_name):
     assert errors > 10          # the damage did reach the error paths
 
 
+def test_a_pose_array_packed_and_read_is_rclpys():
+    """pose_array_bytes is serialize_message's PoseArray (what rclpy reads back, its
+    length; frame ids of every length mod 4, 0-60 poses), read_pose_array reads rclpy's
+    bytes back, and bytes cut short are refused as READ_ERRORS."""
+    import random
+    from geometry_msgs.msg import Pose, PoseArray
+    from rclpy.serialization import deserialize_message, serialize_message
+    from wasser_agent.cdr import READ_ERRORS, pose_array_bytes, read_pose_array
+    rng = random.Random(3)
+    for k in range(40):
+        msg = PoseArray()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = rng.randrange(2 ** 31), \
+            rng.randrange(10 ** 9)
+        msg.header.frame_id = 'm' * (k % 7)
+        values = []
+        for _ in range(rng.choice([0, 1, 2, 7, 60])):
+            v = [rng.uniform(-5, 5) for _ in range(7)]
+            pose = Pose()
+            (pose.position.x, pose.position.y, pose.position.z, pose.orientation.x,
+             pose.orientation.y, pose.orientation.z, pose.orientation.w) = v
+            msg.poses.append(pose)
+            values.append(v)
+        theirs = bytes(serialize_message(msg))
+        raw = pose_array_bytes(msg.header.stamp.sec, msg.header.stamp.nanosec,
+                               msg.header.frame_id, values)
+        # (rclpy leaves its padding bytes as they were in memory: not compared)
+        assert deserialize_message(raw, PoseArray) == msg and len(raw) == len(theirs)
+        assert raw[:4] == theirs[:4]
+        sec, nsec, frame, poses = read_pose_array(theirs)
+        assert (sec, nsec, frame) == (msg.header.stamp.sec, msg.header.stamp.nanosec,
+                                      msg.header.frame_id)
+        assert poses.shape == (len(values), 7) and poses.tolist() == values
+        if values:
+            with pytest.raises(READ_ERRORS):
+                read_pose_array(theirs[:-8])
+    with pytest.raises(READ_ERRORS):
+        read_pose_array(b'\x00\x01\x00\x00' + bytes(3))
+
+
 def test_cdr_reader_refuses_what_it_cannot_walk():
     from sensor_msgs.msg import PointCloud2
     from wasser_agent.cdr import CdrReader, CdrWriter

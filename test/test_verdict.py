@@ -258,5 +258,13 @@ def test_a_run_without_a_bag_that_collides_exits_4_and_scores_as_the_reference(t
     # The simulator waited for the monitor on the topics the monitor takes.
     from wasser_eval.monitor_node import watched_topics
     from wasser_sim.launch import monitor_topics
-    assert all(monitor_topics(f, c) == watched_topics(f, c)
-               for f in (False, True) for c in (False, True))
+    assert all(monitor_topics(f, c, t) == watched_topics(f, c, t)
+               for f in (False, True) for c in (False, True) for t in (False, True))
+    # It took the team's ground truth in one message a step, not each robot's, and the
+    # simulator waited for it there.
+    import yaml
+    sim = yaml.safe_load((out / 'simulator.params.yaml').read_text())
+    sim = sim['simulator']['ros__parameters']
+    monitor = yaml.safe_load((out / 'monitor.params.yaml').read_text())
+    assert monitor['monitor']['ros__parameters']['team_truth_topic'] == '/wasser/ground_truth'
+    assert sim['record_team_truth'] is True and 'ground_truth' not in sim['record_topics']

@@ -23,6 +23,7 @@ import struct
 from types import SimpleNamespace
 from typing import Iterator, List, Sequence, Tuple
 
+import numpy as np
 from rosidl_parser import definition as idl
 
 #: Size [bytes] and struct code of each primitive (``BasicType.typename``).
@@ -459,3 +460,49 @@ class StampReader:
     def __call__(self, raw: bytes) -> int:
         sec, nanosec = self._reader.values(raw)
         return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+#: geometry_msgs/Pose in CDR: position (x, y, z), orientation (x, y, z, w), float64 each.
+_POSE = struct.Struct('<7d')
+
+
+def pose_array_bytes(sec: int, nanosec: int, frame_id: str, poses) -> bytes:
+    """A serialized geometry_msgs/PoseArray (as ``serialize_message`` makes it) of
+    ``poses``, each (x, y, z, qx, qy, qz, qw) [m, quaternion]: a team's poses in one
+    message, without a Pose object each (a sequence of messages, which
+    :class:`CdrWriter` does not write)."""
+    out = bytearray(b'\x00\x01\x00\x00')
+    out += struct.pack('<iI', sec, nanosec)
+    pos = _put_string(out, 8, frame_id)
+    pad = -pos % 4
+    out += b'\x00' * pad + struct.pack('<I', len(poses))
+    pos += pad + 4
+    if len(poses):
+        out += b'\x00' * (-pos % 8)
+        for pose in poses:
+            out += _POSE.pack(*pose)
+    return bytes(out)
+
+
+def read_pose_array(raw: bytes):
+    """(sec, nanosec, frame_id, poses) of a serialized geometry_msgs/PoseArray, poses
+    an (n, 7) array of (x, y, z, qx, qy, qz, qw).
+
+    Raises one of READ_ERRORS when ``raw`` does not read as one."""
+    if len(raw) < 4 or bytes(raw[:2]) != b'\x00\x01':
+        raise ValueError('not a little-endian CDR encapsulation')
+    body = memoryview(raw)[4:]
+    sec, nanosec, length = struct.unpack_from('<iII', body, 0)
+    if length < 1 or 12 + length > len(body) or body[12 + length - 1] != 0:
+        raise ValueError('bad frame_id string')
+    frame_id = bytes(body[12:12 + length - 1]).decode()
+    pos = 12 + length
+    pos += -pos % 4
+    (n,) = struct.unpack_from('<I', body, pos)
+    pos += 4
+    if n:
+        pos += -pos % 8
+    if pos + 56 * n > len(body):
+        raise ValueError(f'{n} poses in {len(body) - pos} bytes')
+    poses = np.frombuffer(body, '<f8', 7 * n, pos).reshape(n, 7)
+    return sec, nanosec, frame_id, poses

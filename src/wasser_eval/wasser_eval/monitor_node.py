@@ -12,7 +12,9 @@ truth is in and again on SIGINT/SIGTERM, once what was still queued is taken in.
 =============================  ========================================  ===
 ``/clock``                     rosgraph_msgs/Clock                       in
 ``/wasser/events``             std_msgs/String                           in
-``/robot_<i>/ground_truth``    nav_msgs/Odometry                         in
+``/robot_<i>/ground_truth``    nav_msgs/Odometry                         in (not with
+                                                                         ``team_truth_topic``)
+``<team_truth_topic>``         geometry_msgs/PoseArray: pose i robot i's in (when given)
 ``/robot_<i>/belief``          wasser_msgs/Belief                        in
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in
 ``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   in (counted; not with
@@ -21,7 +23,10 @@ truth is in and again on SIGINT/SIGTERM, once what was still queued is taken in.
 =============================  ========================================  ===
 
 It does not take ``cmd_vel`` (the status carries the command) nor, unless it serves
-Foxglove, the detections: every reader costs each publisher a delivery a step.  The
+Foxglove, the detections: every reader costs each publisher a delivery a step. Given
+``team_truth_topic`` (the simulator's ``/wasser/ground_truth``) it takes the team's
+poses from there, one message a step instead of N (not when serving Foxglove, whose
+view shows each robot's Odometry).  The
 simulator waits for it on :func:`watched_topics` only (its ``record_topics``).
 
 With ``foxglove_port`` >= 0 it also serves the run to Foxglove from these messages
@@ -35,7 +40,7 @@ import time
 import numpy as np
 import rclpy
 import yaml
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -50,7 +55,7 @@ from std_msgs.msg import String
 
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
-from wasser_agent.cdr import CdrReader
+from wasser_agent.cdr import READ_ERRORS, CdrReader, read_pose_array
 from wasser_eval.foxglove_node import RAW_DECODERS, declare_live_view
 from wasser_eval.run_data import RunData
 from wasser_eval.run_summary import FIX_GATES, fix_rejections, summarize, write_summary
@@ -73,10 +78,10 @@ DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 2.0
 
 
-def watched_topics(foxglove: bool, fixes: bool = True) -> list:
+def watched_topics(foxglove: bool, fixes: bool = True, team_truth: bool = False) -> list:
     """The robots' topics (relative to their namespace) the monitor takes."""
-    return (['fix'] if fixes else []) + ['ground_truth', 'belief', 'safety_status'] + (
-        ['detections'] if foxglove else [])
+    return (['fix'] if fixes else []) + ([] if team_truth else ['ground_truth']) + [
+        'belief', 'safety_status'] + (['detections'] if foxglove else [])
 
 
 class Monitor(Node):
@@ -93,6 +98,11 @@ class Monitor(Node):
         self.count_fixes = self.declare_parameter('count_fixes', True, ParameterDescriptor(
             description="take every robot's fix topic to count the fixes it was sent; "
                         'false: the simulator sends one with each ground truth, count those',
+            read_only=True)).value
+        team_truth = self.declare_parameter('team_truth_topic', '', ParameterDescriptor(
+            description="take the team's ground truth from this geometry_msgs/PoseArray "
+                        "topic (pose i robot i's) instead of each robot's ground_truth; "
+                        'empty: each robot\'s (always so when serving Foxglove)',
             read_only=True)).value
         self.scenario = yaml.safe_load(scenario_yaml)
         n, steps = int(self.scenario['n_robots']), int(self.scenario['steps'])
@@ -126,13 +136,20 @@ class Monitor(Node):
                              history=HistoryPolicy.KEEP_LAST,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(String, '/wasser/events', self._on_event, qos)
-        self._from_agents = []   # subscriptions to what the agents publish
+        self._from_agents = []   # subscriptions to what the agents (and the team truth) publish
+        self.team_truth = team_truth if self.view is None else ''
+        self._bad_team_truth = 0
+        if self.team_truth:
+            self._from_agents.append(self.create_subscription(
+                PoseArray, self.team_truth, self._on_team_truth, qos, raw=True))
         for i in range(n):
             ns = f'/robot_{i}'
             sub = self.create_subscription
             read = self._read
-            sub(Odometry, f'{ns}/ground_truth',
-                lambda r, i=i: self._on_truth(i, read['truth'].message(r), r), qos, raw=True)
+            if not self.team_truth:
+                sub(Odometry, f'{ns}/ground_truth',
+                    lambda r, i=i: self._on_truth(i, read['truth'].message(r), r), qos,
+                    raw=True)
             self._from_agents += [
                 sub(Belief, f'{ns}/belief',
                     lambda r, i=i: self._on_belief(i, read['belief'].message(r), r), latched,
@@ -166,16 +183,44 @@ class Monitor(Node):
         self.last_message = time.monotonic()
         k = int(round(stamp_ns(msg.header.stamp) / self.dt_ns))
         if 0 <= k <= self.steps:
-            if not self.count_fixes and k < self.steps and np.isnan(self.poses[k, i, 0]):
-                self.fix_count[i] += 1      # the simulator's fix of step k went with it
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            self.poses[k, i] = p.x, p.y, 2.0 * np.arctan2(q.z, q.w)
+            self._truth(k, i, p.x, p.y, q.z, q.w)
             if self.view is not None:
                 self.view.truth(i, raw)
-            if k == self.steps and not self.written_final and \
-                    np.isfinite(self.poses[k]).all():
-                self.written_final = True
-                self.write()
+            self._final(k)
+
+    def _on_team_truth(self, raw: bytes):
+        """The team's ground truth of a step: pose i robot i's (the simulator's
+        ``/wasser/ground_truth``)."""
+        self.last_message = time.monotonic()
+        try:
+            sec, nsec, _, poses = read_pose_array(raw)
+        except READ_ERRORS:
+            poses = None
+        if poses is None or len(poses) != len(self.fix_count):
+            self._bad_team_truth += 1
+            if self._bad_team_truth == 1:
+                self.get_logger().warning(
+                    f'{self.team_truth}: a message that is not {len(self.fix_count)} poses '
+                    '(dropped; so are any more)')
+            return
+        k = int(round((sec * 1_000_000_000 + nsec) / self.dt_ns))
+        if 0 <= k <= self.steps:
+            for i, (x, y, _, _, _, qz, qw) in enumerate(poses.tolist()):
+                self._truth(k, i, x, y, qz, qw)
+            self._final(k)
+
+    def _truth(self, k: int, i: int, x: float, y: float, qz: float, qw: float):
+        """Robot ``i``'s true pose at step ``k``, from its planar quaternion."""
+        if not self.count_fixes and k < self.steps and np.isnan(self.poses[k, i, 0]):
+            self.fix_count[i] += 1      # the simulator's fix of step k went with it
+        self.poses[k, i] = x, y, 2.0 * np.arctan2(qz, qw)
+
+    def _final(self, k: int):
+        """Write the summary once the last step's every true pose is in."""
+        if k == self.steps and not self.written_final and np.isfinite(self.poses[k]).all():
+            self.written_final = True
+            self.write()
 
     def _on_belief(self, i: int, b, raw: bytes):
         self.last_message = time.monotonic()

@@ -27,6 +27,9 @@ MAX_DOMAIN_ID = 232
 #: The robots' topics (relative to their namespaces) a recorder takes; the simulator and
 #: the bridge wait for the run's listeners on them before step 0.
 RECORD_TOPICS = ('fix', 'detections', 'ground_truth', 'belief', 'safety_status', 'cmd_vel')
+#: The simulator's team ground truth: every robot's pose of a step in one
+#: geometry_msgs/PoseArray (robot i's is pose i), for a listener that takes them all.
+TEAM_TRUTH_TOPIC = '/wasser/ground_truth'
 _LOCK_DIR = os.path.join(tempfile.gettempdir(), 'wasser-domains')
 
 
@@ -502,8 +505,9 @@ def agent_parameters_yaml(config_values: dict) -> str:
     return yaml.safe_dump({'/**': {'ros__parameters': params}}, sort_keys=True)
 
 
-def monitor_topics(foxglove: bool, fixes: bool = True) -> List[str]:
+def monitor_topics(foxglove: bool, fixes: bool = True, team_truth: bool = False) -> List[str]:
     """The robots' topics the monitor takes (``wasser_eval.monitor_node.watched_topics``,
-    not imported here: it needs rclpy): ``fix`` only when it counts fixes."""
-    return (['fix'] if fixes else []) + ['ground_truth', 'belief', 'safety_status'] + (
-        ['detections'] if foxglove else [])
+    not imported here: it needs rclpy): ``fix`` only when it counts fixes,
+    ``ground_truth`` unless it takes the team's (``TEAM_TRUTH_TOPIC``)."""
+    return (['fix'] if fixes else []) + ([] if team_truth else ['ground_truth']) + [
+        'belief', 'safety_status'] + (['detections'] if foxglove else [])

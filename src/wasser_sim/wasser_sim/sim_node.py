@@ -6,7 +6,8 @@ Topics (``robot_<i>`` namespaces are absolute here, one per robot):
 ``/clock``                     rosgraph_msgs/Clock                       out
 ``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   out
 ``/robot_<i>/detections``      wasser_msgs/Detections                    out
-``/robot_<i>/ground_truth``    nav_msgs/Odometry                         out
+``/robot_<i>/ground_truth``    nav_msgs/Odometry                         out (to its readers)
+``/wasser/ground_truth``       geometry_msgs/PoseArray: pose i robot i's out
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in (lockstep)
 ``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (real time)
 ``<estop_topic>``              std_msgs/Bool: true = stop until false    in
@@ -34,7 +35,7 @@ from array import array
 
 import rclpy
 import yaml
-from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
+from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, Twist
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -46,12 +47,12 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, String
 
 from wasser_agent.belief_relay_node import TEAM_BELIEFS_TOPIC
-from wasser_agent.cdr import READ_ERRORS, CdrReader, CdrWriter, fields_of
+from wasser_agent.cdr import READ_ERRORS, CdrReader, CdrWriter, fields_of, pose_array_bytes
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
 from wasser_sim.latency import latency_line
-from wasser_sim.launch import RECORD_TOPICS
+from wasser_sim.launch import RECORD_TOPICS, TEAM_TRUTH_TOPIC
 from wasser_sim.scenario import load_scenario, scenario_from_dict
 from wasser_sim.world import World
 
@@ -94,6 +95,10 @@ class SimulatorNode(Node):
         self.record_team_beliefs = p('record_team_beliefs', True, ParameterDescriptor(
             description="with a belief relay, the record node must listen to its topic too "
                         '(a recorder does; a monitor does not take it)',
+            read_only=True)).value
+        self.record_team_truth = p('record_team_truth', False, ParameterDescriptor(
+            description=f'the record node must listen to {TEAM_TRUTH_TOPIC} too (a monitor '
+                        "taking the team's ground truth in one message)",
             read_only=True)).value
         if not self.record_topics <= set(RECORD_TOPICS):
             raise ValueError(f"parameter 'record_topics': {sorted(self.record_topics)} "
@@ -145,6 +150,7 @@ class SimulatorNode(Node):
         self.pub_events = self.create_publisher(String, '/wasser/events', reliable)
         self.pub_scenario = self.create_publisher(String, '/wasser/scenario', latched)
         self.pub_scenario.publish(String(data=yaml.safe_dump(s.to_dict(), sort_keys=True)))
+        self.pub_team_gt = self.create_publisher(PoseArray, TEAM_TRUTH_TOPIC, reliable)
         self.pub_fix, self.pub_det, self.pub_gt = [], [], []
         for i in range(self.n):
             ns = f'/robot_{i}'
@@ -233,6 +239,9 @@ class SimulatorNode(Node):
             return (wanted <= self._endpoints(topic)
                     and publisher.get_subscription_count() >= len(wanted))
         if rec and not reached(self.pub_clock, '/clock', rec):
+            return False
+        if rec and self.record_team_truth and not reached(self.pub_team_gt, TEAM_TRUTH_TOPIC,
+                                                          rec):
             return False
         if self._off_relay_topic():
             return False
@@ -347,9 +356,19 @@ class SimulatorNode(Node):
             self.pub_fix[i].publish(packed)
         # The ground truths last: the agents (the step's critical path) need only the
         # fixes and detections, and can start on them while these go out.
-        for i in range(self.n):
-            self.pub_gt[i].publish(self._odometry(i, stamp))
+        self._publish_truth(stamp)
         self.t_step = time.monotonic()
+
+    def _publish_truth(self, stamp):
+        """The ground truths at ``stamp``: the team's in one PoseArray, and each robot's
+        Odometry where it has readers (a recorder, a viewer): a run whose monitor takes
+        the team's spends no N publishes a step on topics nobody reads."""
+        frame = self.frame_id
+        self.pub_team_gt.publish(pose_array_bytes(stamp.sec, stamp.nanosec, frame, [
+            (x, y, 0.0, 0.0, 0.0, *yaw_quaternion(th)) for x, y, th in self.world.poses.tolist()]))
+        for i, pub in enumerate(self.pub_gt):
+            if pub.get_subscription_count():
+                pub.publish(self._odometry(i, stamp))
 
     def _odometry(self, i, stamp) -> bytes:
         """Robot ``i``'s ground truth at ``stamp``: a serialized nav_msgs/Odometry."""
@@ -466,8 +485,7 @@ class SimulatorNode(Node):
         if self.step >= self.scenario.steps:
             stamp = time_msg(self.step * self.dt_ns)
             self.pub_clock.publish(Clock(clock=stamp))
-            for i in range(self.n):
-                self.pub_gt[i].publish(self._odometry(i, stamp))
+            self._publish_truth(stamp)
             elapsed = time.monotonic() - self.t_run
             self.get_logger().info(f'done: {self.step} steps in {elapsed:.1f} s '
                                    f'({self.step / max(elapsed, 1e-9):.1f} steps/s), '

@@ -16,8 +16,8 @@ import yaml
 
 from wasser_agent.agent_core import AgentConfig
 from wasser_agent.process_cpu import read_cpu_lines
-from wasser_sim.launch import (DomainReservation, ProcessGroup, agent_parameters_yaml,
-                               discovery_port, monitor_topics, ros_env,
+from wasser_sim.launch import (TEAM_TRUTH_TOPIC, DomainReservation, ProcessGroup,
+                               agent_parameters_yaml, discovery_port, monitor_topics, ros_env,
                                with_discovery_server, write_discovery_profiles)
 from wasser_sim.latency import read_latency
 from wasser_sim.run_registry import RunRecord
@@ -299,15 +299,22 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 group.python('foxglove', 'wasser_eval.foxglove_node', '-p',
                              f'port:={int(foxglove_port)}', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
+            # The monitor takes the team's ground truth in one message a step, unless it
+            # serves Foxglove (its view shows each robot's).
+            monitor_fox = {} if record else fox
+            team_truth = not monitor_fox
             if monitor_file:
                 # The simulator sends a robot's fix with its ground truth: the monitor
                 # counts those instead of taking N fix topics more.
                 start_monitor(group, out_dir, scenario_yaml, monitor_file, count_fixes=False,
-                              **({} if record else fox))
+                              **monitor_fox,
+                              **({'team_truth_topic': TEAM_TRUTH_TOPIC} if team_truth else {}))
             # Step 0 waits for the recorder, else for the monitor, on every topic it takes.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
             if waits_for == 'monitor':
-                sim_extra['record_topics'] = monitor_topics(bool(fox), fixes=False)
+                sim_extra['record_topics'] = monitor_topics(bool(fox), fixes=False,
+                                                            team_truth=team_truth)
+                sim_extra['record_team_truth'] = team_truth
                 sim_extra['record_team_beliefs'] = False
             if belief_relay:
                 group.python('belief_relay', 'wasser_agent.belief_relay_node', '-p',
