@@ -228,13 +228,18 @@ def test_a_short_run_ends_with_a_passing_verdict(tmp_path):
         'recorder', 'robot_0', 'robot_1', 'robot_2', 'simulator'}   # markers: after the run
 
 
-def test_a_run_without_a_bag_that_collides_exits_4_and_scores_as_the_reference(tmp_path):
+@pytest.mark.parametrize('packing', [(), ('--agents-per-process', '3'), ('--belief-relay',)],
+                         ids=['one-per-process', 'one-team-node', 'relay'])
+def test_a_run_without_a_bag_that_collides_exits_4_and_scores_as_the_reference(
+        tmp_path, packing):
+    """The monitor's summary (every robot's beliefs from its own topic, from the
+    team_node's TeamBeliefs, or from the relay's) scores as the reference runner."""
     scenario_file = tmp_path / 'close.yaml'
     # Only the scorer reads collision_distance: any pair under 1 m now counts.
     scenario_file.write_text('collision_distance: 1.0\n')
     out = tmp_path / 'run'
     rc, stdout, stderr = _wasser_run(str(scenario_file), '--robots', '3', '--steps', '60',
-                                     '--no-record', '--out', str(out))
+                                     '--no-record', '--out', str(out), *packing)
     assert rc == 4, stdout + stderr
     assert not (out / 'bag').exists()
     last = stdout.splitlines()[-1]
@@ -266,5 +271,11 @@ def test_a_run_without_a_bag_that_collides_exits_4_and_scores_as_the_reference(t
     sim = yaml.safe_load((out / 'simulator.params.yaml').read_text())
     sim = sim['simulator']['ros__parameters']
     monitor = yaml.safe_load((out / 'monitor.params.yaml').read_text())
-    assert monitor['monitor']['ros__parameters']['team_truth_topic'] == '/wasser/ground_truth'
+    monitor = monitor['monitor']['ros__parameters']
+    assert monitor['team_truth_topic'] == '/wasser/ground_truth'
     assert sim['record_team_truth'] is True and 'ground_truth' not in sim['record_topics']
+    # ... and the team's beliefs in one message where one holds them.
+    assert monitor.get('team_beliefs_topic') == (
+        '/wasser/team_beliefs' if packing else None)
+    assert ('belief' in sim['record_topics']) == (not packing)
+    assert sim['record_team_beliefs'] == (packing == ('--belief-relay',))

@@ -117,8 +117,12 @@ class BeliefRelay(Node):
         got = self._steps.pop(step)
         self._first.pop(step, None)
         self._sent = max(self._sent, step)
-        self.pub.publish(_TEAM.pack_fields(team_beliefs_fields(
-            step, [got[j] for j in sorted(got)])))
+        self.pub.publish(team_beliefs_bytes(step, [got[j] for j in sorted(got)]))
+
+
+def team_beliefs_bytes(step: int, beliefs) -> bytes:
+    """The serialized TeamBeliefs of ``beliefs`` at ``step`` (:func:`team_beliefs_fields`)."""
+    return _TEAM.pack_fields(team_beliefs_fields(step, beliefs))
 
 
 def team_beliefs_fields(step: int, beliefs) -> dict:
@@ -148,8 +152,7 @@ def team_beliefs_fields(step: int, beliefs) -> dict:
 def pack_team_beliefs(step: int, beliefs) -> TeamBeliefs:
     """:func:`team_beliefs_fields` as a wasser_msgs/TeamBeliefs message: the bytes the
     relay publishes, read back."""
-    return deserialize_message(_TEAM.pack_fields(team_beliefs_fields(step, beliefs)),
-                               TeamBeliefs)
+    return deserialize_message(team_beliefs_bytes(step, beliefs), TeamBeliefs)
 
 
 def unpack_team_beliefs(msg: TeamBeliefs) -> list:

@@ -30,10 +30,12 @@ from rclpy.executors import ExternalShutdownException
 
 from wasser_agent.agent_core import AgentCore, decide_together, fuse_together
 from wasser_agent.agent_node import PROCESS_CPU, AgentNode, log_state_on_sigusr1
+from wasser_agent.belief_relay_node import team_beliefs_bytes, team_beliefs_qos
 from wasser_agent.inputs import QUATERNION, check_stamp
 from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import stamp_ns
 from wasser_agent.team_kernel import TeamKernel
+from wasser_msgs.msg import TeamBeliefs
 
 
 class SharedKernel:
@@ -166,6 +168,9 @@ class BatchDecider:
         self.now_since = 0.0    # steady time of the first of them [s]
         self.now_expected = ()  # the agents whose fixes the first expects
         self._last_stamp = {}   # node -> stamp [ns] of its previous real-time fix
+        #: Publisher of the process's beliefs of each step in one TeamBeliefs (the whole
+        #: team here: build_team's ``team_beliefs_topic``), or None.
+        self.team_pub = None
 
     def request_now(self, node, fix):
         """Real time: fuse and decide ``fix`` with those expected with it."""
@@ -248,6 +253,7 @@ class BatchDecider:
         for node, belief in fused:
             node._publish_belief(belief)
             node._step_rt += 1
+        self._publish_team([belief for _, belief in fused])
 
     def fuse(self):
         """Fuse the requested fixes, a kernel call per kernel; then each agent publishes
@@ -255,13 +261,32 @@ class BatchDecider:
         queue, self.fuse_queue = self.fuse_queue, []
         done = self._fuse_all(queue)
         # Every belief out (and on the board) before any agent begins its step.
-        begun = []
+        begun, beliefs = [], []
         for node, fix, det in queue:
             node._fusing = False
-            if node._fuse(fix, int(det.step), done=done[id(node)]) is not None:
+            belief = node._fuse(fix, int(det.step), done=done[id(node)])
+            if belief is not None:
                 begun.append((node, det))
+                beliefs.append(belief)
+        self._publish_team(beliefs)
         for node, det in begun:
             node.begin_step(int(det.step), det)
+
+    def _publish_team(self, beliefs):
+        """The ``team_pub`` TeamBeliefs of ``beliefs`` (belief records), one a step,
+        ascending robot id; held back with the agents' own beliefs (``outbox``)."""
+        if self.team_pub is None or not beliefs:
+            return
+        by_step = {}
+        for b in beliefs:
+            by_step.setdefault(int(b.step), []).append(b)
+        for step in sorted(by_step):
+            team = sorted(by_step[step], key=lambda b: int(b.robot_id))
+            msg = team_beliefs_bytes(step, team)
+            if self.nodes[0].outbox is self.outbox:
+                self.outbox.append((self.team_pub, msg))
+            else:
+                self.team_pub.publish(msg)
 
     def _fuse_all(self, queue):
         """Fuse the fixes of ``queue`` ((node, fix, ...) items), a kernel call per
@@ -297,10 +322,12 @@ def _by_kernel(items):
     return list(groups.values())
 
 
-def build_team(ids, local: bool = True, batch: bool = True):
+def build_team(ids, local: bool = True, batch: bool = True, team_beliefs_topic: str = ''):
     """(agents, BatchDecider or None): the agents of robots ``ids`` for one process,
     wired to each other as :func:`main` spins them (``local``: the in-process board,
-    ``batch``: one kernel and its decider). rclpy must be initialised."""
+    ``batch``: one kernel and its decider; ``team_beliefs_topic``: with the whole team
+    in this process and ``batch``, each step's beliefs also go out there in one
+    TeamBeliefs). rclpy must be initialised."""
     make_core = SharedKernel(ids) if batch else None
     nodes = []
     try:
@@ -325,6 +352,9 @@ def build_team(ids, local: bool = True, batch: bool = True):
         # the holder is not spun).
         nodes[0].create_timer(0.005, decider.settle,
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if hold and team_beliefs_topic:
+            decider.team_pub = nodes[0].create_publisher(TeamBeliefs, team_beliefs_topic,
+                                                         team_beliefs_qos())
     if local:
         board = LocalBeliefs(nodes)
         for node in nodes:
@@ -349,7 +379,11 @@ def main(args=None):
         batch = holder.declare_parameter('batch', True, ParameterDescriptor(
             description="step the process' agents as rows of one kernel, deciding together "
                         'those whose inputs are in', read_only=True)).value
-        nodes, decider = build_team(ids, local, batch)
+        team_topic = holder.declare_parameter('publish_team_beliefs', '', ParameterDescriptor(
+            description="with the whole team in this process: publish each step's beliefs "
+                        'in one wasser_msgs/TeamBeliefs on this topic too (a monitor takes '
+                        "them so); empty: none", read_only=True)).value
+        nodes, decider = build_team(ids, local, batch, team_topic)
         log_state_on_sigusr1(nodes)
         executor = make_executor(nodes[0])
         for node in nodes[1:]:

@@ -15,7 +15,9 @@ truth is in and again on SIGINT/SIGTERM, once what was still queued is taken in.
 ``/robot_<i>/ground_truth``    nav_msgs/Odometry                         in (not with
                                                                          ``team_truth_topic``)
 ``<team_truth_topic>``         geometry_msgs/PoseArray: pose i robot i's in (when given)
-``/robot_<i>/belief``          wasser_msgs/Belief                        in
+``/robot_<i>/belief``          wasser_msgs/Belief                        in (not with
+                                                                         ``team_beliefs_topic``)
+``<team_beliefs_topic>``       wasser_msgs/TeamBeliefs                   in (when given)
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in
 ``/robot_<i>/fix``             geometry_msgs/PoseWithCovarianceStamped   in (counted; not with
                                                                          ``count_fixes`` false)
@@ -26,7 +28,8 @@ It does not take ``cmd_vel`` (the status carries the command) nor, unless it ser
 Foxglove, the detections: every reader costs each publisher a delivery a step. Given
 ``team_truth_topic`` (the simulator's ``/wasser/ground_truth``) it takes the team's
 poses from there, one message a step instead of N (not when serving Foxglove, whose
-view shows each robot's Odometry).  The
+view shows each robot's Odometry); given ``team_beliefs_topic`` (a belief relay's, or a
+team_node's holding the whole team), the team's beliefs likewise.  The
 simulator waits for it on :func:`watched_topics` only (its ``record_topics``).
 
 With ``foxglove_port`` >= 0 it also serves the run to Foxglove from these messages
@@ -59,7 +62,7 @@ from wasser_agent.cdr import READ_ERRORS, CdrReader, read_pose_array
 from wasser_eval.foxglove_node import RAW_DECODERS, declare_live_view
 from wasser_eval.run_data import RunData
 from wasser_eval.run_summary import FIX_GATES, fix_rejections, summarize, write_summary
-from wasser_msgs.msg import Belief, Detections, SafetyStatus
+from wasser_msgs.msg import Belief, Detections, SafetyStatus, TeamBeliefs
 
 #: What the monitor reads of each message kind it keeps (the fields from_bag reads).
 _FIELDS = {
@@ -67,6 +70,8 @@ _FIELDS = {
                          'pose.pose.position.y', 'pose.pose.orientation.z',
                          'pose.pose.orientation.w')),
     'belief': (Belief, ('step', 'x', 'y', 'covariance', 'fix_x', 'fix_y', 'fix_covariance')),
+    'team': (TeamBeliefs, ('step', 'robot_id', 'x', 'y', 'covariance', 'fix_x', 'fix_y',
+                           'fix_covariance')),
     'status': (SafetyStatus, ('step', 'rejected_messages', *FIX_GATES, 'u_nominal',
                               'u_applied', 'fallback', 'min_barrier')),
 }
@@ -78,10 +83,12 @@ DRAIN_QUIET_S = 0.3
 DRAIN_MAX_S = 2.0
 
 
-def watched_topics(foxglove: bool, fixes: bool = True, team_truth: bool = False) -> list:
+def watched_topics(foxglove: bool, fixes: bool = True, team_truth: bool = False,
+                   team_beliefs: bool = False) -> list:
     """The robots' topics (relative to their namespace) the monitor takes."""
-    return (['fix'] if fixes else []) + ([] if team_truth else ['ground_truth']) + [
-        'belief', 'safety_status'] + (['detections'] if foxglove else [])
+    return (['fix'] if fixes else []) + ([] if team_truth else ['ground_truth']) + (
+        [] if team_beliefs else ['belief']) + ['safety_status'] + (
+        ['detections'] if foxglove else [])
 
 
 class Monitor(Node):
@@ -104,6 +111,10 @@ class Monitor(Node):
                         "topic (pose i robot i's) instead of each robot's ground_truth; "
                         'empty: each robot\'s (always so when serving Foxglove)',
             read_only=True)).value
+        team_beliefs = self.declare_parameter('team_beliefs_topic', '', ParameterDescriptor(
+            description="take the team's beliefs from this wasser_msgs/TeamBeliefs topic "
+                        "instead of each robot's belief; empty: each robot's (always so "
+                        'when serving Foxglove)', read_only=True)).value
         self.scenario = yaml.safe_load(scenario_yaml)
         n, steps = int(self.scenario['n_robots']), int(self.scenario['steps'])
         self.n, self.steps = n, steps
@@ -142,6 +153,12 @@ class Monitor(Node):
         if self.team_truth:
             self._from_agents.append(self.create_subscription(
                 PoseArray, self.team_truth, self._on_team_truth, qos, raw=True))
+        self.team_beliefs = team_beliefs if self.view is None else ''
+        if self.team_beliefs:
+            self._from_agents.append(self.create_subscription(
+                TeamBeliefs, self.team_beliefs,
+                lambda r: self._on_team_beliefs(self._read['team'].message(r)), latched,
+                raw=True))
         for i in range(n):
             ns = f'/robot_{i}'
             sub = self.create_subscription
@@ -150,10 +167,12 @@ class Monitor(Node):
                 sub(Odometry, f'{ns}/ground_truth',
                     lambda r, i=i: self._on_truth(i, read['truth'].message(r), r), qos,
                     raw=True)
-            self._from_agents += [
-                sub(Belief, f'{ns}/belief',
+            if not self.team_beliefs:
+                self._from_agents.append(sub(
+                    Belief, f'{ns}/belief',
                     lambda r, i=i: self._on_belief(i, read['belief'].message(r), r), latched,
-                    raw=True),
+                    raw=True))
+            self._from_agents += [
                 sub(SafetyStatus, f'{ns}/safety_status',
                     lambda r, i=i: self._on_status(i, read['status'].message(r), r), latched,
                     raw=True)]
@@ -232,6 +251,24 @@ class Monitor(Node):
             self.fix_covs[k, i] = np.asarray(b.fix_covariance, float).reshape(2, 2)
         if self.view is not None:
             self.view.put(i, 'belief', raw)
+
+    def _on_team_beliefs(self, t):
+        """A step's beliefs of the team in one TeamBeliefs (entry e robot_id[e]'s); an
+        entry of an unknown robot, or arrays of other lengths, are dropped."""
+        self.last_message = time.monotonic()
+        k, ids, n = int(t.step), list(t.robot_id), len(self.fix_count)
+        e = len(ids)
+        if not 0 <= k < self.steps or not (
+                len(t.x) == len(t.y) == len(t.fix_x) == len(t.fix_y) == e
+                and len(t.covariance) == len(t.fix_covariance) == 4 * e):
+            return
+        rows = [r for r, i in enumerate(ids) if 0 <= i < n]
+        idx = [ids[r] for r in rows]
+        self.means[k, idx] = np.column_stack([np.asarray(t.x)[rows], np.asarray(t.y)[rows]])
+        self.covs[k, idx] = np.asarray(t.covariance, float).reshape(e, 2, 2)[rows]
+        self.fixes[k, idx] = np.column_stack([np.asarray(t.fix_x)[rows],
+                                              np.asarray(t.fix_y)[rows]])
+        self.fix_covs[k, idx] = np.asarray(t.fix_covariance, float).reshape(e, 2, 2)[rows]
 
     def _on_status(self, i: int, st, raw: bytes):
         self.last_message = time.monotonic()

@@ -505,9 +505,12 @@ def agent_parameters_yaml(config_values: dict) -> str:
     return yaml.safe_dump({'/**': {'ros__parameters': params}}, sort_keys=True)
 
 
-def monitor_topics(foxglove: bool, fixes: bool = True, team_truth: bool = False) -> List[str]:
+def monitor_topics(foxglove: bool, fixes: bool = True, team_truth: bool = False,
+                   team_beliefs: bool = False) -> List[str]:
     """The robots' topics the monitor takes (``wasser_eval.monitor_node.watched_topics``,
     not imported here: it needs rclpy): ``fix`` only when it counts fixes,
-    ``ground_truth`` unless it takes the team's (``TEAM_TRUTH_TOPIC``)."""
-    return (['fix'] if fixes else []) + ([] if team_truth else ['ground_truth']) + [
-        'belief', 'safety_status'] + (['detections'] if foxglove else [])
+    ``ground_truth`` unless it takes the team's (``TEAM_TRUTH_TOPIC``), ``belief``
+    unless it takes a TeamBeliefs topic."""
+    return (['fix'] if fixes else []) + ([] if team_truth else ['ground_truth']) + (
+        [] if team_beliefs else ['belief']) + ['safety_status'] + (
+        ['detections'] if foxglove else [])

@@ -299,23 +299,32 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 group.python('foxglove', 'wasser_eval.foxglove_node', '-p',
                              f'port:={int(foxglove_port)}', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
-            # The monitor takes the team's ground truth in one message a step, unless it
-            # serves Foxglove (its view shows each robot's).
+            # The monitor takes the team's ground truth in one message a step, and its
+            # beliefs where one message holds them (the relay's, or the team_node's that
+            # holds the whole team), unless it serves Foxglove (its view shows each
+            # robot's).
             monitor_fox = {} if record else fox
             team_truth = not monitor_fox
+            whole_team = n_agent_procs == 1 and scenario.n_robots > 1
+            team_beliefs = team_truth and (belief_relay or whole_team)
             if monitor_file:
                 # The simulator sends a robot's fix with its ground truth: the monitor
                 # counts those instead of taking N fix topics more.
                 start_monitor(group, out_dir, scenario_yaml, monitor_file, count_fixes=False,
                               **monitor_fox,
-                              **({'team_truth_topic': TEAM_TRUTH_TOPIC} if team_truth else {}))
+                              **({'team_truth_topic': TEAM_TRUTH_TOPIC} if team_truth else {}),
+                              **({'team_beliefs_topic': TEAM_BELIEFS_TOPIC} if team_beliefs
+                                 else {}))
             # Step 0 waits for the recorder, else for the monitor, on every topic it takes.
             waits_for = 'recorder' if record else ('monitor' if monitor_file else '')
             if waits_for == 'monitor':
                 sim_extra['record_topics'] = monitor_topics(bool(fox), fixes=False,
-                                                            team_truth=team_truth)
+                                                            team_truth=team_truth,
+                                                            team_beliefs=team_beliefs)
                 sim_extra['record_team_truth'] = team_truth
-                sim_extra['record_team_beliefs'] = False
+                sim_extra['record_team_beliefs'] = team_beliefs and belief_relay
+            team_extra = ['-p', f'publish_team_beliefs:={TEAM_BELIEFS_TOPIC}'] \
+                if monitor_file and team_beliefs and whole_team and not belief_relay else []
             if belief_relay:
                 group.python('belief_relay', 'wasser_agent.belief_relay_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
@@ -335,7 +344,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                                    expected_exit=True)
             agents = start_agents(group, scenario.n_robots, params_file, mode == 'lockstep',
                                   agents_per_process, env=agent_env, announce=True,
-                                  lean=sim_first)
+                                  lean=sim_first, team_extra=team_extra)
             if not sim_first:
                 sim = group.python('simulator', 'wasser_sim.sim_node', *sim_argv,
                                    expected_exit=True)
@@ -448,7 +457,7 @@ def prepare_run_dir(scenario: Scenario, out_dir: str, record: bool,
 
 def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep: bool,
                  agents_per_process: int = 1, env: Optional[Dict[str, str]] = None,
-                 announce: bool = False, lean: bool = False) -> dict:
+                 announce: bool = False, lean: bool = False, team_extra=()) -> dict:
     """Start the agents of robots 0..n-1 (``agents_per_process`` per process); by name.
 
     ``env`` replaces the group's environment for the agents (a plain discovery client).
@@ -457,6 +466,7 @@ def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep:
     ``lean``: without the parameter and type-description services (14 of an agent's
     ~23 discovery endpoints, which a run never calls), for many agent processes on one
     host, where every endpoint is announced to every other participant.
+    ``team_extra``: more arguments of each team_node process (several agents each).
     """
     # In lockstep an agent's clock is its fixes' stamps (AgentNode.now_ns): no /clock,
     # one message a step fewer for every agent.
@@ -479,7 +489,8 @@ def start_agents(group: ProcessGroup, n_robots: int, agents_file: str, lockstep:
         else:
             name = f'robots_{ids[0]}-{ids[-1]}'
             started[name] = group.python(name, 'wasser_agent.team_node',
-                                         '-p', f'robot_ids:={ids}', *common, env=env)
+                                         '-p', f'robot_ids:={ids}', *common, *team_extra,
+                                         env=env)
     return started
 
 
