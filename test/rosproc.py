@@ -18,6 +18,21 @@ def ros_processes(tmp_path, grace_s: float = 3.0):
         reservation.release()
 
 
+@contextlib.contextmanager
+def rclpy_in_process(monkeypatch):
+    """rclpy initialised in this process on a private, loopback-only domain (its id
+    yielded); shut down and the domain released after."""
+    import rclpy
+    reservation = DomainReservation()
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    rclpy.init(domain_id=reservation.domain_id)
+    try:
+        yield reservation.domain_id
+    finally:
+        rclpy.shutdown()
+        reservation.release()
+
+
 def live_processes():
     """(pid, argv) of every live, non-zombie process but this one, from /proc."""
     for entry in os.listdir('/proc'):

@@ -2,13 +2,12 @@
 its steps' stamps, needing no /clock (wasser run starts it with use_sim_time:=false);
 bytes that do not read as their message are rejected, not a crash."""
 import pytest
-import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
 
 from wasser_agent.agent_node import AgentNode
 from wasser_agent.stamps import time_msg
 from wasser_msgs.msg import Belief, Detections
-from wasser_sim.launch import DomainReservation
+from rosproc import rclpy_in_process
 
 S = 1_000_000_000
 
@@ -45,18 +44,12 @@ def _detections(frame, stamp, step):
 def node(monkeypatch):
     """A lockstep agent (robot 0, default parameters) in this process, never spun, on a
     private loopback domain."""
-    reservation = DomainReservation()
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    rclpy.init(domain_id=reservation.domain_id)
-    agent = None
-    try:
+    with rclpy_in_process(monkeypatch):
         agent = AgentNode(robot_id=0, namespace='/robot_0')
-        yield agent
-    finally:
-        if agent is not None:
+        try:
+            yield agent
+        finally:
             agent.destroy_node()
-        rclpy.shutdown()
-        reservation.release()
 
 
 def test_a_lockstep_agent_checks_belief_stamps_against_the_steps_it_began(node):

@@ -2,13 +2,12 @@
 team_node spins them and driven in process: an agent whose decision waits in the
 process's batch does not begin its next step before that decision is made."""
 import pytest
-import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
 
 from wasser_agent import team_node
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections
-from wasser_sim.launch import DomainReservation
+from rosproc import rclpy_in_process
 
 S = 1_000_000_000
 IDS = [0, 1, 2]      # in this process; robot 3 of the team of 10 elsewhere, and silent
@@ -38,14 +37,8 @@ def _detections(frame, robot, step, sees):
 
 @pytest.fixture
 def rclpy_domain(monkeypatch):
-    reservation = DomainReservation()
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    rclpy.init(domain_id=reservation.domain_id)
-    try:
+    with rclpy_in_process(monkeypatch):
         yield
-    finally:
-        rclpy.shutdown()
-        reservation.release()
 
 
 def _run(monkeypatch, late: bool):
