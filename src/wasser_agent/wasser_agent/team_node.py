@@ -274,7 +274,8 @@ class BatchDecider:
 
     def _publish_team(self, beliefs):
         """The ``team_pub`` TeamBeliefs of ``beliefs`` (belief records), one a step,
-        ascending robot id; held back with the agents' own beliefs (``outbox``)."""
+        ascending robot id; held back with the agents' own beliefs in the ``outbox``
+        (the team_pub is there only with the whole team here, which the outbox serves)."""
         if self.team_pub is None or not beliefs:
             return
         by_step = {}
@@ -282,11 +283,7 @@ class BatchDecider:
             by_step.setdefault(int(b.step), []).append(b)
         for step in sorted(by_step):
             team = sorted(by_step[step], key=lambda b: int(b.robot_id))
-            msg = team_beliefs_bytes(step, team)
-            if self.nodes[0].outbox is self.outbox:
-                self.outbox.append((self.team_pub, msg))
-            else:
-                self.team_pub.publish(msg)
+            self.outbox.append((self.team_pub, team_beliefs_bytes(step, team)))
 
     def _fuse_all(self, queue):
         """Fuse the fixes of ``queue`` ((node, fix, ...) items), a kernel call per

@@ -216,11 +216,11 @@ class Monitor(Node):
             sec, nsec, _, poses = read_pose_array(raw)
         except READ_ERRORS:
             poses = None
-        if poses is None or len(poses) != len(self.fix_count):
+        if poses is None or len(poses) != self.n:
             self._bad_team_truth += 1
             if self._bad_team_truth == 1:
                 self.get_logger().warning(
-                    f'{self.team_truth}: a message that is not {len(self.fix_count)} poses '
+                    f'{self.team_truth}: a message that is not {self.n} poses '
                     '(dropped; so are any more)')
             return
         k = int(round((sec * 1_000_000_000 + nsec) / self.dt_ns))
@@ -256,7 +256,7 @@ class Monitor(Node):
         """A step's beliefs of the team in one TeamBeliefs (entry e robot_id[e]'s); an
         entry of an unknown robot, or arrays of other lengths, are dropped."""
         self.last_message = time.monotonic()
-        k, ids, n = int(t.step), list(t.robot_id), len(self.fix_count)
+        k, ids, n = int(t.step), list(t.robot_id), self.n
         e = len(ids)
         if not 0 <= k < self.steps or not (
                 len(t.x) == len(t.y) == len(t.fix_x) == len(t.fix_y) == e

@@ -304,7 +304,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
             # holds the whole team), unless it serves Foxglove (its view shows each
             # robot's).
             monitor_fox = {} if record else fox
-            team_truth = not monitor_fox
+            team_truth = bool(monitor_file) and not monitor_fox
             whole_team = n_agent_procs == 1 and scenario.n_robots > 1
             team_beliefs = team_truth and (belief_relay or whole_team)
             if monitor_file:
@@ -324,7 +324,7 @@ def run_team(scenario: Scenario, out_dir: str, *, mode: str = 'lockstep',
                 sim_extra['record_team_truth'] = team_truth
                 sim_extra['record_team_beliefs'] = team_beliefs and belief_relay
             team_extra = ['-p', f'publish_team_beliefs:={TEAM_BELIEFS_TOPIC}'] \
-                if monitor_file and team_beliefs and whole_team and not belief_relay else []
+                if team_beliefs and not belief_relay else []
             if belief_relay:
                 group.python('belief_relay', 'wasser_agent.belief_relay_node', '-p',
                              f'n_robots:={scenario.n_robots}', '-p', 'use_sim_time:=true')
