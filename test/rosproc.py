@@ -19,13 +19,14 @@ def ros_processes(tmp_path, grace_s: float = 3.0):
 
 
 @contextlib.contextmanager
-def rclpy_in_process(monkeypatch):
+def rclpy_in_process(monkeypatch, args=None):
     """rclpy initialised in this process on a private, loopback-only domain (its id
-    yielded); shut down and the domain released after."""
+    yielded), with command-line ``args`` (``['--ros-args', '-p', ...]``); shut down and
+    the domain released after."""
     import rclpy
     reservation = DomainReservation()
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    rclpy.init(domain_id=reservation.domain_id)
+    rclpy.init(args=args, domain_id=reservation.domain_id)
     try:
         yield reservation.domain_id
     finally:

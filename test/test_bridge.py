@@ -21,6 +21,7 @@ import yaml
 from rosproc import live_processes, ros_processes
 from scipy.spatial.transform import Rotation
 
+from wasser_agent.stamps import stamp_ns
 from wasser_eval.bag import read_bag
 from wasser_eval.score import score_bag
 from wasser_sim.bridge import (BridgeConfigError, CommandGate, Watchdog, bridge_config_from_dict,
@@ -309,12 +310,13 @@ SLACK = 0.5
 
 
 def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
-                ground_truth=True, detections_for=()):
+                ground_truth=True, detections_for=(), localization_every=None):
     """A robots file for the fake fleet and the fleet's command line.
 
     With ``ground_truth`` the bridge records the fleet's true poses as ground truth
     (else the localization); robots in ``detections_for`` use the fleet's on-board
-    range sensor instead of the bridge's computed detections.
+    range sensor instead of the bridge's computed detections; robot i's localization
+    comes every ``localization_every[i]`` of the fleet's ticks (default every one).
     """
     n = len(poses)
     loc_types = loc_types or ['odometry'] * n
@@ -341,6 +343,7 @@ def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
         'localization_types': loc_types, 'command_types': cmd_types,
         'noise': 0.02, 'rate': 40.0, 'frame': 'map', 'seed': 1,
         'estop_file': str(estop_file), 'detections_for': list(detections_for) or [-1],
+        'localization_every': list(localization_every or [1] * n),
         'sensing_range': 1.2}}}))
     argv = [sys.executable, str(FLEET), '--ros-args', '--params-file', str(params)]
     return robots_file, [('fleet', argv)]
@@ -435,10 +438,12 @@ def test_a_robot_that_never_reports_fails_the_run_saying_what_is_missing(tmp_pat
 @pytest.mark.timeout(240)
 def test_four_robots_rendezvous_through_the_bridge(tmp_path):
     poses = [[-0.5, -0.35, 0.3], [0.5, -0.35, 2.0], [0.5, 0.35, -2.5], [-0.5, 0.35, -0.8]]
+    # Robot 1's localization comes at 4 Hz (every 10th of the fleet's 40 Hz ticks), as
+    # from AMCL: slower than the bridge's 20 Hz.
     robots_file, extra = fleet_files(tmp_path, poses,
                                      loc_types=['odometry'] * 3 + ['pose_with_covariance'],
                                      cmd_types=['twist'] * 3 + ['twist_stamped'],
-                                     detections_for=(2,))
+                                     detections_for=(2,), localization_every=[1, 10, 1, 1])
     scenario = load_scenario(n_robots=4, seed=1)
     t0 = time.monotonic()
     result = run_bridge_team(scenario, str(robots_file), str(tmp_path / 'run'),
@@ -461,6 +466,20 @@ def test_four_robots_rendezvous_through_the_bridge(tmp_path):
         assert [d.msg.step for d in dets] == list(range(300))
         assert all(list(d.msg.ids) == sorted(d.msg.ids) and i not in d.msg.ids for d in dets)
     assert any(len(d.msg.ids) >= 2 for d in bag.topic_messages('/robot_2/detections'))
+    # Each of robot 1's localizations went out as several fixes of one stamp (the step
+    # it first went out in); its agent fused each once and held the copies (predicted
+    # through them), where the others' came fresh every step.
+    for i in range(4):
+        stamps = [stamp_ns(m.msg.header.stamp) for m in bag.topic_messages(f'/robot_{i}/fix')]
+        assert stamps == sorted(stamps) and len(stamps) > 200, i
+        copies = len(stamps) - len(set(stamps))
+        if i == 1:
+            assert copies > 0.6 * len(stamps), copies
+            log = (pathlib.Path(result.out_dir) / 'logs' / 'robot_1.log').read_text()
+            held = re.findall(r'(\d+) re-sent fixes held', log)
+            assert held and abs(int(held[-1]) - copies) <= 3, (held, copies, log[-2000:])
+        else:       # (a stalled fleet tick re-sends one now and then)
+            assert copies < 0.3 * len(stamps), (i, copies)
     # frame: map (the README's) reached every node: no fix was refused for its frame.
     # (Under load robot 2's range gate refused 2 honest beliefs once: the bridge stamps
     # its sensor's latest ranges and the latest localizations with one step's time,

@@ -78,8 +78,13 @@ class FakeFleet(Node):
             read_only=True)).value
         self.sensing_range = p('sensing_range', 1.2, ParameterDescriptor(
             description='reach of the on-board range sensors [m]', read_only=True)).value
-        if len(loc_types) != n or len(cmd_types) != n:
-            raise ValueError('localization_types and command_types need one entry per robot')
+        every = p('localization_every', [1] * n, ParameterDescriptor(
+            description='per robot: publish its localization every this many ticks (a source '
+                        'slower than the bridge, such as AMCL)', read_only=True)).value
+        if len(loc_types) != n or len(cmd_types) != n or len(every) != n or min(every) < 1:
+            raise ValueError('localization_types, command_types and localization_every need '
+                             'one entry per robot (every >= 1)')
+        self.every, self.ticks = list(every), 0
         self.rng = np.random.default_rng(seed)
         # A fixed, anisotropic noise covariance per robot (what its "localization" reports).
         self.cov = []
@@ -130,6 +135,7 @@ class FakeFleet(Node):
         dt = min(now - self.t_last, 0.1)
         self.t_last = now
         stamp = self.get_clock().now().to_msg()
+        self.ticks += 1
         for i, (v, w) in enumerate(self.cmd):
             v *= 1.0 + self.slip * self.rng.standard_normal()
             x, y, th = self.poses[i]
@@ -172,7 +178,8 @@ class FakeFleet(Node):
         cov[14] = cov[21] = cov[28] = 1e3
         cov[35] = self.heading_noise ** 2
         msg.pose.covariance = cov
-        self.pub_loc[i].publish(msg)
+        if self.ticks % self.every[i] == 0:
+            self.pub_loc[i].publish(msg)
 
     def _poll_estop(self):
         try:

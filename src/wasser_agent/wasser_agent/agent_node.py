@@ -19,7 +19,8 @@ It acts only on what arrives on these topics, never on ground truth. In
 lockstep mode it computes step k's command once its own fix and detections of
 step k and the step-k beliefs of every robot it detects have arrived (or after
 ``neighbor_timeout``); in real-time mode it acts on each fix with the latest
-beliefs it has. The decision itself is :class:`wasser_agent.agent_core.AgentCore`.
+beliefs it has (a fix re-sent with the stamp of the one it last took is no new
+measurement: it predicts through that step, :meth:`AgentNode.repeats`). The decision itself is :class:`wasser_agent.agent_core.AgentCore`.
 
 Its clock for the stamp checks (:meth:`AgentNode.now_ns`) is the node's (``/clock``
 with ``use_sim_time``) in real time; in lockstep it is the stamp of the latest step it
@@ -306,6 +307,10 @@ class AgentNode(Node):
         self.core = (make_core(self.robot_id, self.config) if make_core is not None
                      else AgentCore(self.robot_id, self.config))
         self._own_stamp = (0, 0)     # (sec, nanosec) of the latest fused fix
+        #: Real time: stamp [ns] of the latest fix taken to the estimator (used or
+        #: refused); a fix of that stamp again is a re-sent one (:meth:`repeats`).
+        self._last_fix_stamp = None
+        self.repeated_fixes = 0      # real time: fixes re-sent, held (_hold)
         self._own_fused = None       # its OwnBelief, until the step's decision reads it
         #: Set by a team_node: takes this agent's decision inputs and decides several
         #: agents in one kernel call (submit, then settle after each callback).
@@ -764,6 +769,20 @@ class AgentNode(Node):
         return ((p.position.x, p.position.y), _cov2(cov), planar_yaw(q), float(cov[35])), \
             check_quaternion(q.x, q.y, q.z, q.w) is None
 
+    def repeats(self, msg: PoseWithCovarianceStamped) -> bool:
+        """Real time: ``msg`` has the stamp of the fix this agent last took (used or
+        refused), with a belief to keep: the same localization sent again.
+
+        A bridge re-sends a robot's latest localization every period while it is fresh,
+        with the stamp of the period it first went out in, when the robot's source
+        (AMCL, a slow motion-capture rate) is slower than the bridge: fusing each copy
+        as a new measurement would shrink the covariance as if N independent fixes had
+        come, and the chance constraints would trust a belief N times too narrow.
+        """
+        return (not self.lockstep and self._last_fix_stamp is not None
+                and stamp_ns(msg.header.stamp) == self._last_fix_stamp
+                and self.core.kernel.belief.ready[self.core.row])
+
     def _fuse(self, msg: PoseWithCovarianceStamped, step: int, publish: bool = True,
               done=None):
         """Fuse ``msg``; the Belief to publish (published unless ``publish`` is false),
@@ -771,7 +790,12 @@ class AgentNode(Node):
 
         ``done`` = (estimator resets before, outcome) when the process fused it with
         others (:meth:`BatchDecider.fuse`): what ``core.on_fix`` returned or raised.
+        A re-sent fix (:meth:`repeats`) is not fused again: :meth:`_hold`.
         """
+        if self.repeats(msg):
+            return self._hold(step, publish)
+        if not self.lockstep:
+            self._last_fix_stamp = stamp_ns(msg.header.stamp)
         if done is None:
             inputs, unit = self.fix_inputs(msg)
             resets = self.core.estimator_resets
@@ -799,9 +823,25 @@ class AgentNode(Node):
                 f'estimator re-initialised from the fix after {self.config.gate_reset_after} '
                 f'consecutive innovation rejections ({self.core.estimator_resets} so far)')
         stamp = msg.header.stamp
-        self._own_stamp = (int(stamp.sec), int(stamp.nanosec))
+        return self._own_step((int(stamp.sec), int(stamp.nanosec)), step, own, publish)
+
+    def _hold(self, step: int, publish: bool):
+        """A re-sent fix's step (:meth:`repeats`): no new measurement, so the belief is
+        the EKF prediction (as after a refused fix, but nothing was refused), stamped
+        with this agent's clock (the time it is predicted to): the localization is still
+        current as its source's own rate goes, and the fix watchdog is fed."""
+        self.repeated_fixes += 1
+        self._last_fix_wall = _wall()
+        self._stopped_for_silence = False
+        now = max(self.get_clock().now().nanoseconds, self._last_fix_stamp)
+        return self._own_step(divmod(now, 1_000_000_000), step, self.core.belief(), publish)
+
+    def _own_step(self, stamp, step: int, own, publish: bool):
+        """This step's own belief ``own``, stamped ``stamp`` = (sec, nanosec): kept for
+        the decision, and its Belief record (published unless ``publish`` is false)."""
+        self._own_stamp = stamp
         self._own_fused = own       # core.belief() until this step's decision (_neighbors)
-        out = belief_record(*self._own_stamp, self.frame_id, self.robot_id, step, own)
+        out = belief_record(*stamp, self.frame_id, self.robot_id, step, own)
         if publish:
             self._publish_belief(out)
         return out
@@ -965,12 +1005,13 @@ class AgentNode(Node):
     def summary(self):
         """One line on what this agent dropped, rejected and reset; None when nothing."""
         if not (self.dropped or self.rejected or self.core.estimator_resets
-                or self.unseen_steps):
+                or self.unseen_steps or self.repeated_fixes):
             return None
         return (f'agent {self.robot_id}: {self.dropped} beliefs dropped by fault injection, '
                 f'{self.rejected} inputs rejected {self.rejected_by}, '
                 f'{self.core.estimator_resets} estimator resets, {self.unseen_steps} steps '
-                'near robots never heard from (speed capped by range)')
+                'near robots never heard from (speed capped by range), '
+                f'{self.repeated_fixes} re-sent fixes held (predicted, not fused again)')
 
 
 def log_state_on_sigusr1(nodes) -> None:

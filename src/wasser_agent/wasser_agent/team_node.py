@@ -292,7 +292,9 @@ class BatchDecider:
         for items in _by_kernel(queue):
             resets = [node.core.estimator_resets for node, *_ in items]
             inputs = [node.fix_inputs(fix) for node, fix, *_ in items]
-            unit = [k for k, (_, ok) in enumerate(inputs) if ok]
+            # A re-sent fix is not fused (AgentNode._fuse holds its step).
+            held = [node.repeats(fix) for node, fix, *_ in items]
+            unit = [k for k, (_, ok) in enumerate(inputs) if ok and not held[k]]
             outcomes = [None] * len(items)
             if unit:
                 fused = fuse_together([items[k][0].core for k in unit],
@@ -302,7 +304,8 @@ class BatchDecider:
                 for k, outcome in zip(unit, fused):
                     outcomes[k] = outcome
             for k, (node, *_) in enumerate(items):
-                if outcomes[k] is None:       # not a unit quaternion: the prediction only
+                if outcomes[k] is None and not held[k]:
+                    # Not a unit quaternion: the prediction only.
                     try:
                         outcomes[k] = node.core.refuse_fix(QUATERNION)
                     except ValueError as exc:

@@ -25,10 +25,12 @@ Topics (``N`` robots; ``<loc>``, ``<cmd>`` ... are the robots file's names):
 Once every robot is localized, every base subscribes to its command topic and
 every agent is connected, step 0 goes out; then, at ``rate``, step k: the
 clock at k * dt, each robot's latest localization as its fix (only while it is
-fresher than ``localization_timeout``), its detections (computed within R_s
-from the localized positions, or the latest from its detections topic) and its
-ground truth (the ground-truth topic when one is given, else the
-localization), all stamped k * dt.  An agent's command is forwarded as it
+fresher than ``localization_timeout``; stamped with the step it first went out
+in, so that a localization re-sent because its source is slower than ``rate``
+reads as no new measurement), its detections (computed within R_s from the
+localized positions, or the latest from its detections topic) and its ground
+truth (the ground-truth topic when one is given, else the localization),
+stamped k * dt.  An agent's command is forwarded as it
 arrives, within the velocity limits; a robot is commanded zero each period
 while its agent is silent for ``watchdog_timeout``, while the e-stop is
 engaged, before the start, after the last step and on shutdown (SIGINT,
@@ -151,6 +153,9 @@ class BridgeNode(Node):
             self.create_subscription(Bool, c.estop_topic, self._on_estop, QoSProfile(
                 depth=10, reliability=QoSReliabilityPolicy.RELIABLE))
         self.localization = [None] * self.n   # (PlanarFix, monotonic receipt time)
+        #: Per robot (its latest localization, the stamp of the step it first went out
+        #: in as a fix): a localization re-sent keeps that stamp (_fix_stamp).
+        self._first_sent = [(None, None)] * self.n
         self.truth = [None] * self.n          # (x, y, heading)
         self.external = [None] * self.n       # (ids, ranges) from a detections topic
         self.sent = [(0.0, 0.0)] * self.n     # last command sent to each base
@@ -287,11 +292,22 @@ class BridgeNode(Node):
             det.ids, det.ranges = ids, ranges
             self.pub_det[i].publish(det)
             if fresh[i]:
-                self.pub_fix[i].publish(self._fix(self.localization[i][0], stamp))
+                self.pub_fix[i].publish(self._fix(self.localization[i][0],
+                                                  self._fix_stamp(i, stamp)))
             elif self.step % max(1, int(c.rate)) == 0:
                 self.get_logger().warning(
                     f'robot {i}: no localization on {spec.localization_topic} for more than '
                     f'{c.localization_timeout} s; no fix sent', throttle_duration_sec=5.0)
+
+    def _fix_stamp(self, i: int, stamp):
+        """Robot ``i``'s fix stamp at this step (``stamp``): that of the step its latest
+        localization first went out in. A robot whose source is slower than ``rate``
+        gets it re-sent with that stamp, which the agent reads as no new measurement
+        (it predicts instead of fusing one localization many times)."""
+        loc = self.localization[i]
+        if self._first_sent[i][0] is not loc:
+            self._first_sent[i] = (loc, stamp)
+        return self._first_sent[i][1]
 
     def _fix(self, fix, stamp) -> PoseWithCovarianceStamped:
         msg = PoseWithCovarianceStamped()

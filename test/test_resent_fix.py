@@ -1,0 +1,77 @@
+"""A real-time agent in process, given a fix re-sent with the stamp of one it already
+took (a bridge re-sends a robot's latest localization every period while it is fresh,
+when its source is slower than the bridge): it predicts through that step instead of
+fusing the one localization again, alone and in a team_node's batch."""
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseWithCovarianceStamped
+
+from wasser_agent import team_node
+from wasser_agent.stamps import time_msg, yaw_quaternion
+from rosproc import rclpy_in_process
+
+S = 1_000_000_000
+DT = S // 30
+
+
+def _fix(frame, stamp, x):
+    fix = PoseWithCovarianceStamped()
+    fix.header.stamp, fix.header.frame_id = time_msg(stamp), frame
+    fix.pose.pose.position.x = x
+    fix.pose.pose.orientation.z, fix.pose.pose.orientation.w = yaw_quaternion(0.3)
+    cov = [0.0] * 36
+    cov[0] = cov[7] = 4e-4
+    cov[35] = 1e-3
+    fix.pose.covariance = cov
+    return fix
+
+
+@pytest.fixture
+def realtime(monkeypatch):
+    with rclpy_in_process(monkeypatch, ['--ros-args', '-p', 'lockstep:=false']):
+        yield
+
+
+def _trace(batch: bool, stamps):
+    """Robot 0's published belief covariance after each of its fixes at ``stamps``
+    (robot 1, in the same process, gets a new fix each time), and the agents."""
+    nodes, decider = team_node.build_team([0, 1], batch=batch)
+    out = []
+    try:
+        agent = nodes[0]
+        assert not agent.lockstep
+        published = []
+        agent.share_belief = lambda rid, b: published.append(b)
+        for k, stamp in enumerate(stamps):
+            for node in nodes:
+                own = stamp if node is agent else stamps[0] + k * DT   # 1: always new
+                node._on_fix(_fix(agent.frame_id, own, 0.001 * k + node.robot_id))
+                if decider is not None:
+                    decider.settle()
+            if decider is not None:
+                decider.fuse_now()
+            assert len(published) == k + 1, 'no decision on this fix'
+            out.append(np.reshape(published[-1].covariance, (2, 2)))
+        return out, nodes
+    finally:
+        for node in nodes:
+            node.destroy_node()
+
+
+@pytest.mark.parametrize('batch', [False, True], ids=['alone', 'batch'])
+def test_a_resent_fix_is_predicted_through_not_fused_again(realtime, batch):
+    t0 = 100 * S
+    resent, nodes = _trace(batch, [t0, t0 + DT, t0 + DT, t0 + DT, t0 + 4 * DT])
+    fresh, _ = _trace(batch, [t0, t0 + DT, t0 + 2 * DT, t0 + 3 * DT, t0 + 4 * DT])
+    agent = nodes[0]
+    assert agent.repeated_fixes == 2 and agent.rejected == 0
+    # The steps it held predicted: the covariance grows by the process noise there,
+    # where fusing the copies would have narrowed it as new fixes did.
+    for k in (2, 3):
+        assert np.all(np.linalg.eigvalsh(resent[k] - resent[k - 1]) > 0.0), k
+        assert np.linalg.eigvalsh(fresh[k - 1] - fresh[k]).max() > 0.0, k
+    # A new stamp is fused again.
+    assert np.trace(resent[4]) < np.trace(resent[3])
+    # Up to the first copy both runs are the same; robot 1 was never held.
+    assert all(np.array_equal(a, b) for a, b in zip(resent[:2], fresh[:2]))
+    assert nodes[1].repeated_fixes == 0
