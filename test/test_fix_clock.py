@@ -1,12 +1,15 @@
 """An agent in process: a lockstep agent checks the stamps of what it receives against
 its steps' stamps, needing no /clock (wasser run starts it with use_sim_time:=false);
-bytes that do not read as their message are rejected, not a crash."""
+bytes that do not read as their message are rejected, not a crash (the simulator
+counts the statuses it drops so)."""
 import pytest
 from geometry_msgs.msg import PoseWithCovarianceStamped
 
 from wasser_agent.agent_node import AgentNode
 from wasser_agent.stamps import time_msg
-from wasser_msgs.msg import Belief, Detections
+from rclpy.serialization import serialize_message
+from wasser_msgs.msg import Belief, Detections, SafetyStatus
+from wasser_sim import sim_node
 from rosproc import rclpy_in_process
 
 S = 1_000_000_000
@@ -171,3 +174,20 @@ def test_relayed_rows_checked_one_by_one_are_those_checked_in_columns(node, monk
         assert any(b.clamped for _, _, b in kept.values())
     finally:
         columns.destroy_node()
+
+
+def test_the_simulator_drops_statuses_that_do_not_read_and_counts_them(monkeypatch):
+    msg = SafetyStatus()
+    msg.step, msg.linear_velocity = 7, 0.1
+    good = serialize_message(msg)
+    with rclpy_in_process(monkeypatch):
+        sim = sim_node.SimulatorNode()
+        try:
+            taken = []
+            for raw in (b'', b'\x00\x01\x00\x00', good[:10]):
+                sim._read(sim_node._STATUS, raw, 1, lambda *a: taken.append(a))
+            assert sim.malformed == 3 and not taken
+            sim._read(sim_node._STATUS, good, 1, lambda *a: taken.append(a))
+            assert sim.malformed == 3 and [t[:3] for t in taken] == [(1, 7, 0.1)]
+        finally:
+            sim.destroy_node()

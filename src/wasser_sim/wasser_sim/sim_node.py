@@ -490,7 +490,9 @@ class SimulatorNode(Node):
             self.get_logger().info(f'done: {self.step} steps in {elapsed:.1f} s '
                                    f'({self.step / max(elapsed, 1e-9):.1f} steps/s), '
                                    f'{self.timeouts} command timeouts, '
-                                   f'{self.estop_steps} steps held by the e-stop')
+                                   f'{self.estop_steps} steps held by the e-stop, '
+                                   f'{self.malformed} malformed statuses and commands '
+                                   'dropped')
             if self.mode == 'realtime':
                 self.get_logger().info(latency_line(self.latencies, self.step * self.n))
             self.done.set_result(0)
