@@ -305,18 +305,23 @@ RATE = 20.0
 #: The fake fleet's true poses, recorded to judge whether the robots stood still.
 FLEET_TRUTH = [f'/tb3_{i}/ground_truth' for i in range(4)]
 WATCHDOG = 0.5
+#: In the rendezvous, robot 2's on-board sensor falls silent this long after the first
+#: moving command [s].
+SENSOR_FOR_S = 6.0
 #: Slack for DDS, the recorder and a loaded machine on top of a period [s].
 SLACK = 0.5
 
 
 def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
-                ground_truth=True, detections_for=(), localization_every=None):
+                ground_truth=True, detections_for=(), localization_every=None,
+                detections_for_s=math.inf):
     """A robots file for the fake fleet and the fleet's command line.
 
     With ``ground_truth`` the bridge records the fleet's true poses as ground truth
     (else the localization); robots in ``detections_for`` use the fleet's on-board
-    range sensor instead of the bridge's computed detections; robot i's localization
-    comes every ``localization_every[i]`` of the fleet's ticks (default every one).
+    range sensor instead of the bridge's computed detections (for ``detections_for_s``
+    after the first moving command); robot i's localization comes every
+    ``localization_every[i]`` of the fleet's ticks (default every one).
     """
     n = len(poses)
     loc_types = loc_types or ['odometry'] * n
@@ -344,6 +349,7 @@ def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
         'noise': 0.02, 'rate': 40.0, 'frame': 'map', 'seed': 1,
         'estop_file': str(estop_file), 'detections_for': list(detections_for) or [-1],
         'localization_every': list(localization_every or [1] * n),
+        'detections_for_s': float(detections_for_s),
         'sensing_range': 1.2}}}))
     argv = [sys.executable, str(FLEET), '--ros-args', '--params-file', str(params)]
     return robots_file, [('fleet', argv)]
@@ -443,7 +449,8 @@ def test_four_robots_rendezvous_through_the_bridge(tmp_path):
     robots_file, extra = fleet_files(tmp_path, poses,
                                      loc_types=['odometry'] * 3 + ['pose_with_covariance'],
                                      cmd_types=['twist'] * 3 + ['twist_stamped'],
-                                     detections_for=(2,), localization_every=[1, 10, 1, 1])
+                                     detections_for=(2,), localization_every=[1, 10, 1, 1],
+                                     detections_for_s=SENSOR_FOR_S)
     scenario = load_scenario(n_robots=4, seed=1)
     t0 = time.monotonic()
     result = run_bridge_team(scenario, str(robots_file), str(tmp_path / 'run'),
@@ -466,6 +473,13 @@ def test_four_robots_rendezvous_through_the_bridge(tmp_path):
         assert [d.msg.step for d in dets] == list(range(300))
         assert all(list(d.msg.ids) == sorted(d.msg.ids) and i not in d.msg.ids for d in dets)
     assert any(len(d.msg.ids) >= 2 for d in bag.topic_messages('/robot_2/detections'))
+    # Its sensor fell silent SENSOR_FOR_S into the run: from localization_timeout on the
+    # bridge sent the detections it computes (the robots still within R_s, no ranges).
+    dets = [d.msg for d in bag.topic_messages('/robot_2/detections')]
+    assert all(len(d.ranges) == len(d.ids) for d in dets[:int(0.5 * SENSOR_FOR_S * RATE)])
+    assert all(len(d.ids) and not len(d.ranges) for d in dets[-int(3 * RATE):])
+    assert 'no detections on /tb3_2/detections' in \
+        (pathlib.Path(result.out_dir) / 'logs' / 'bridge.log').read_text()
     # Each of robot 1's localizations went out as several fixes of one stamp (the step
     # it first went out in); its agent fused each once and held the copies (predicted
     # through them), where the others' came fresh every step.

@@ -76,6 +76,10 @@ class FakeFleet(Node):
         detect = p('detections_for', [-1], ParameterDescriptor(
             description='robots with an on-board range sensor ([-1]: none)',
             read_only=True)).value
+        self.detections_for_s = p('detections_for_s', float('inf'), ParameterDescriptor(
+            description='the on-board range sensors fall silent this long after the first '
+                        'moving command [s]',
+            read_only=True)).value
         self.sensing_range = p('sensing_range', 1.2, ParameterDescriptor(
             description='reach of the on-board range sensors [m]', read_only=True)).value
         every = p('localization_every', [1] * n, ParameterDescriptor(
@@ -121,6 +125,7 @@ class FakeFleet(Node):
         self._estop_state = None
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.t_last = time.monotonic()
+        self.t_moving = None      # when the first moving command came
         self.create_timer(1.0 / rate, self._tick, clock=steady)
         if self.estop_file:
             self.create_timer(0.05, self._poll_estop, clock=steady)
@@ -128,6 +133,8 @@ class FakeFleet(Node):
 
     def _on_cmd(self, i: int, twist: Twist):
         self.cmd[i] = (float(twist.linear.x), float(twist.angular.z))
+        if self.t_moving is None and self.cmd[i] != (0.0, 0.0):
+            self.t_moving = time.monotonic()
         self.received[i] += 1
 
     def _tick(self):
@@ -143,7 +150,8 @@ class FakeFleet(Node):
             self.poses[i] = (x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt,
                              math.atan2(math.sin(th + w * dt), math.cos(th + w * dt)))
             self._publish(i, stamp)
-        for i, pub in self.pub_det.items():
+        sensing = self.t_moving is None or now - self.t_moving < self.detections_for_s
+        for i, pub in (self.pub_det.items() if sensing else ()):
             d = np.linalg.norm(self.poses[:, :2] - self.poses[i, :2], axis=1)
             ids = [j for j in range(len(d) - 1, -1, -1) if j != i and d[j] <= self.sensing_range]
             det = Detections()

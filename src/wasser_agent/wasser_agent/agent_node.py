@@ -20,7 +20,8 @@ lockstep mode it computes step k's command once its own fix and detections of
 step k and the step-k beliefs of every robot it detects have arrived (or after
 ``neighbor_timeout``); in real-time mode it acts on each fix with the latest
 beliefs it has (a fix re-sent with the stamp of the one it last took is no new
-measurement: it predicts through that step, :meth:`AgentNode.repeats`). The decision itself is :class:`wasser_agent.agent_core.AgentCore`.
+measurement: it predicts through that step, :meth:`AgentNode.repeats`). The decision
+itself is :class:`wasser_agent.agent_core.AgentCore`.
 
 Its clock for the stamp checks (:meth:`AgentNode.now_ns`) is the node's (``/clock``
 with ``use_sim_time``) in real time; in lockstep it is the stamp of the latest step it

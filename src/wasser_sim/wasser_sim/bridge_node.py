@@ -28,14 +28,14 @@ clock at k * dt, each robot's latest localization as its fix (only while it is
 fresher than ``localization_timeout``; stamped with the step it first went out
 in, so that a localization re-sent because its source is slower than ``rate``
 reads as no new measurement), its detections (computed within R_s from the
-localized positions, or the latest from its detections topic) and its ground
-truth (the ground-truth topic when one is given, else the localization),
-stamped k * dt.  An agent's command is forwarded as it
-arrives, within the velocity limits; a robot is commanded zero each period
-while its agent is silent for ``watchdog_timeout``, while the e-stop is
-engaged, before the start, after the last step and on shutdown (SIGINT,
-SIGTERM).  Nothing can command zero after a SIGKILL: bases need a command
-timeout of their own (docs/hardware.md).
+localized positions, or the latest from its detections topic while fresher than
+``localization_timeout``, else computed) and its ground truth (the ground-truth
+topic when one is given, else the localization), stamped k * dt.  An agent's
+command is forwarded as it arrives, within the velocity limits; a robot is
+commanded zero each period while its agent is silent for ``watchdog_timeout``,
+while the e-stop is engaged, before the start, after the last step and on
+shutdown (SIGINT, SIGTERM).  Nothing can command zero after a SIGKILL: bases
+need a command timeout of their own (README, "Before the first run").
 """
 import signal
 import time
@@ -157,7 +157,8 @@ class BridgeNode(Node):
         #: in as a fix): a localization re-sent keeps that stamp (_fix_stamp).
         self._first_sent = [(None, None)] * self.n
         self.truth = [None] * self.n          # (x, y, heading)
-        self.external = [None] * self.n       # (ids, ranges) from a detections topic
+        #: (ids, ranges, monotonic receipt time) from a robot's detections topic
+        self.external = [None] * self.n
         self.sent = [(0.0, 0.0)] * self.n     # last command sent to each base
         self.rejected = [0] * self.n
         self.step = 0
@@ -213,7 +214,8 @@ class BridgeNode(Node):
 
     def _on_detections(self, i: int, msg: Detections):
         try:
-            self.external[i] = sorted_detections(i, msg.ids, msg.ranges, self.n)
+            self.external[i] = (*sorted_detections(i, msg.ids, msg.ranges, self.n),
+                                time.monotonic())
         except ValueError as exc:
             self.rejected[i] += 1
             self.get_logger().warning(f'{self.config.robots[i].detections_topic}: rejected: '
@@ -288,7 +290,16 @@ class BridgeNode(Node):
             # ~3 600 honest beliefs refused in a 4-robot run). Only a sensor's count.
             ids, ranges = computed[i][0], []
             if spec.detections_topic:
-                ids, ranges = self.external[i] if self.external[i] is not None else ([], [])
+                ext = self.external[i]
+                if ext is not None and now - ext[2] <= c.localization_timeout:
+                    ids, ranges = ext[0], ext[1]
+                elif self.step % max(1, int(c.rate)) == 0:
+                    # A silent sensor must not leave the robot blind to its neighbours
+                    # (no collision rows for them) or keep steering it by old ranges.
+                    self.get_logger().warning(
+                        f'robot {i}: no detections on {spec.detections_topic} for more '
+                        f'than {c.localization_timeout} s; sending those computed from the '
+                        'localizations (no ranges)', throttle_duration_sec=5.0)
             det.ids, det.ranges = ids, ranges
             self.pub_det[i].publish(det)
             if fresh[i]:
