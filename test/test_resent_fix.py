@@ -1,12 +1,13 @@
 """A real-time agent in process, given a fix re-sent with the stamp of one it already
 took (a bridge re-sends a robot's latest localization every period while it is fresh,
 when its source is slower than the bridge): it predicts through that step instead of
-fusing the one localization again, alone and in a team_node's batch."""
+fusing the one localization again, alone and in a team_node's batch; copies of a fix
+the estimator refused do not keep its fix watchdog from stopping it."""
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseWithCovarianceStamped
 
-from wasser_agent import team_node
+from wasser_agent import agent_node, team_node
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from rosproc import rclpy_in_process
 
@@ -75,3 +76,29 @@ def test_a_resent_fix_is_predicted_through_not_fused_again(realtime, batch):
     # Up to the first copy both runs are the same; robot 1 was never held.
     assert all(np.array_equal(a, b) for a, b in zip(resent[:2], fresh[:2]))
     assert nodes[1].repeated_fixes == 0
+
+
+@pytest.mark.parametrize('refused', [False, True], ids=['used', 'refused'])
+def test_copies_of_a_refused_fix_do_not_feed_the_fix_watchdog(realtime, monkeypatch, refused):
+    clock = [1000.0]
+    monkeypatch.setattr(agent_node, '_wall', lambda: clock[0])
+    nodes, _ = team_node.build_team([0], batch=False)
+    agent = nodes[0]
+    try:
+        frame, t0 = agent.frame_id, 100 * S
+        agent._on_fix(_fix(frame, t0, 0.0))
+        bad = _fix(frame, t0 + DT, 0.01)
+        if refused:     # a covariance far beyond the gate, as from a lost localization
+            bad.pose.covariance = [1e3 if k in (0, 7) else c
+                                   for k, c in enumerate(bad.pose.covariance)]
+        # Its copies keep coming (the bridge re-sends it while fresh) past fix_timeout.
+        for _ in range(int(3 * agent.fix_timeout * 30)):
+            clock[0] += 1 / 30
+            agent._on_fix(bad)
+            agent._check_timeout()
+        assert agent.rejected == (1 if refused else 0)
+        assert agent.repeated_fixes == int(3 * agent.fix_timeout * 30) - 1
+        # Stopped by the watchdog only when no fix was used for fix_timeout.
+        assert agent._stopped_for_silence == refused
+    finally:
+        agent.destroy_node()

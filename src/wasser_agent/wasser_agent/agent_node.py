@@ -311,6 +311,7 @@ class AgentNode(Node):
         #: Real time: stamp [ns] of the latest fix taken to the estimator (used or
         #: refused); a fix of that stamp again is a re-sent one (:meth:`repeats`).
         self._last_fix_stamp = None
+        self._last_fix_used = False  # ... and whether the estimator used it
         self.repeated_fixes = 0      # real time: fixes re-sent, held (_hold)
         self._own_fused = None       # its OwnBelief, until the step's decision reads it
         #: Set by a team_node: takes this agent's decision inputs and decides several
@@ -797,6 +798,7 @@ class AgentNode(Node):
             return self._hold(step, publish)
         if not self.lockstep:
             self._last_fix_stamp = stamp_ns(msg.header.stamp)
+            self._last_fix_used = False
         if done is None:
             inputs, unit = self.fix_inputs(msg)
             resets = self.core.estimator_resets
@@ -819,6 +821,7 @@ class AgentNode(Node):
             # Only a fix the estimator used counts as localization for the watchdog.
             self._last_fix_wall = _wall()
             self._stopped_for_silence = False
+            self._last_fix_used = True
         if self.core.estimator_resets > resets:
             self.get_logger().warning(
                 f'estimator re-initialised from the fix after {self.config.gate_reset_after} '
@@ -829,11 +832,14 @@ class AgentNode(Node):
     def _hold(self, step: int, publish: bool):
         """A re-sent fix's step (:meth:`repeats`): no new measurement, so the belief is
         the EKF prediction (as after a refused fix, but nothing was refused), stamped
-        with this agent's clock (the time it is predicted to): the localization is still
-        current as its source's own rate goes, and the fix watchdog is fed."""
+        with this agent's clock (the time it is predicted to). A copy of a fix the
+        estimator used feeds the fix watchdog (the localization is still current as its
+        source's own rate goes); a copy of a refused one does not, or a robot whose
+        every new fix is refused would drive on predictions for good."""
         self.repeated_fixes += 1
-        self._last_fix_wall = _wall()
-        self._stopped_for_silence = False
+        if self._last_fix_used:
+            self._last_fix_wall = _wall()
+            self._stopped_for_silence = False
         now = max(self.get_clock().now().nanoseconds, self._last_fix_stamp)
         return self._own_step(divmod(now, 1_000_000_000), step, self.core.belief(), publish)
 
