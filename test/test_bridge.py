@@ -314,14 +314,15 @@ SLACK = 0.5
 
 def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
                 ground_truth=True, detections_for=(), localization_every=None,
-                detections_for_s=math.inf):
+                detections_for_s=math.inf, localization_for_s=None):
     """A robots file for the fake fleet and the fleet's command line.
 
     With ``ground_truth`` the bridge records the fleet's true poses as ground truth
     (else the localization); robots in ``detections_for`` use the fleet's on-board
     range sensor instead of the bridge's computed detections (for ``detections_for_s``
     after the first moving command); robot i's localization comes every
-    ``localization_every[i]`` of the fleet's ticks (default every one).
+    ``localization_every[i]`` of the fleet's ticks (default every one), and stops
+    ``localization_for_s[i]`` after the first moving command (default never).
     """
     n = len(poses)
     loc_types = loc_types or ['odometry'] * n
@@ -350,6 +351,7 @@ def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
         'estop_file': str(estop_file), 'detections_for': list(detections_for) or [-1],
         'localization_every': list(localization_every or [1] * n),
         'detections_for_s': float(detections_for_s),
+        'localization_for_s': [float(t) for t in localization_for_s or [math.inf] * n],
         'sensing_range': 1.2}}}))
     argv = [sys.executable, str(FLEET), '--ros-args', '--params-file', str(params)]
     return robots_file, [('fleet', argv)]
@@ -518,6 +520,28 @@ def _disagreement(bag_path, first):
     from wasser_eval.run_data import from_bag
     P = from_bag(bag_path).positions
     return float(disagreement_all_pairs(P[0 if first else -1]))
+
+
+@pytest.mark.timeout(240)
+def test_a_robot_whose_localization_stops_is_still_detected_where_it_was(tmp_path):
+    lost_after = 2.0
+    with ros_processes(tmp_path) as group:
+        run, procs = start_team(group, tmp_path, TRIANGLE, duration_s=60.0,
+                                localization_for_s=[math.inf, lost_after, math.inf])
+        # Its localization stops, goes stale after localization_timeout (1 s); its agent
+        # gets no fix and falls silent; then a few seconds of the others going on.
+        wait_for_log(group, procs['bridge'], 'robot 1: no localization', 30)
+        time.sleep(3.0)
+        stop_recorder(group, procs)
+    bag = read_bag(run.bag)
+    fixes = bag.topic_messages('/robot_1/fix')
+    dets = {i: bag.topic_messages(f'/robot_{i}/detections') for i in (0, 2)}
+    late = [d for i in (0, 2) for d in dets[i] if d.log_time_ns > fixes[-1].log_time_ns + 2e9]
+    assert len(late) >= 2 * RATE, 'the run did not go on after robot 1 was lost'
+    # Detected where it was last localized (the TRIANGLE stays within R_s), so the
+    # others keep it clear of as a silent neighbour, not as if it were gone.
+    assert all(1 in d.msg.ids for d in late)
+    assert score_bag(run.bag)['collisions'] == 0
 
 
 @pytest.mark.timeout(240)

@@ -85,10 +85,14 @@ class FakeFleet(Node):
         every = p('localization_every', [1] * n, ParameterDescriptor(
             description='per robot: publish its localization every this many ticks (a source '
                         'slower than the bridge, such as AMCL)', read_only=True)).value
-        if len(loc_types) != n or len(cmd_types) != n or len(every) != n or min(every) < 1:
-            raise ValueError('localization_types, command_types and localization_every need '
-                             'one entry per robot (every >= 1)')
-        self.every, self.ticks = list(every), 0
+        until = p('localization_for_s', [math.inf] * n, ParameterDescriptor(
+            description='per robot: its localization stops this long after the first moving '
+                        'command [s]', read_only=True)).value
+        if len(loc_types) != n or len(cmd_types) != n or len(every) != n or min(every) < 1 \
+                or len(until) != n:
+            raise ValueError('localization_types, command_types, localization_every and '
+                             'localization_for_s need one entry per robot (every >= 1)')
+        self.every, self.until, self.ticks = list(every), list(until), 0
         self.rng = np.random.default_rng(seed)
         # A fixed, anisotropic noise covariance per robot (what its "localization" reports).
         self.cov = []
@@ -186,7 +190,9 @@ class FakeFleet(Node):
         cov[14] = cov[21] = cov[28] = 1e3
         cov[35] = self.heading_noise ** 2
         msg.pose.covariance = cov
-        if self.ticks % self.every[i] == 0:
+        stopped = self.t_moving is not None and \
+            time.monotonic() - self.t_moving >= self.until[i]
+        if self.ticks % self.every[i] == 0 and not stopped:
             self.pub_loc[i].publish(msg)
 
     def _poll_estop(self):

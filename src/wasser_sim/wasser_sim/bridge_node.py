@@ -28,9 +28,10 @@ clock at k * dt, each robot's latest localization as its fix (only while it is
 fresher than ``localization_timeout``; stamped with the step it first went out
 in, so that a localization re-sent because its source is slower than ``rate``
 reads as no new measurement), its detections (computed within R_s from the
-localized positions, or the latest from its detections topic while fresher than
-``localization_timeout``, else computed) and its ground truth (the ground-truth
-topic when one is given, else the localization), stamped k * dt.  An agent's
+latest localized positions, stale ones included, or the latest from its
+detections topic while fresher than ``localization_timeout``, else computed)
+and its ground truth (the ground-truth topic when one is given, else the
+localization), stamped k * dt.  An agent's
 command is forwarded as it arrives, within the velocity limits; a robot is
 commanded zero each period while its agent is silent for ``watchdog_timeout``,
 while the e-stop is engaged, before the start, after the last step and on
@@ -274,9 +275,11 @@ class BridgeNode(Node):
         c = self.config
         fresh = [loc is not None and now - loc[1] <= c.localization_timeout
                  for loc in self.localization]
+        # Every robot where it was last localized, stale or not: one whose localization
+        # stopped (its agent then stops it) is still detected there and kept clear of.
         positions = np.full((self.n, 2), np.nan)
         for i, loc in enumerate(self.localization):
-            if fresh[i]:
+            if loc is not None:
                 positions[i] = loc[0].x, loc[0].y
         computed = detections_from_positions(positions, c.sensing_range)
         for i, spec in enumerate(c.robots):
