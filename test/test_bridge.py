@@ -314,13 +314,14 @@ SLACK = 0.5
 
 def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
                 ground_truth=True, detections_for=(), localization_every=None,
-                detections_for_s=math.inf, localization_for_s=None):
+                detections_for_s=math.inf, localization_for_s=None, detections_every=1):
     """A robots file for the fake fleet and the fleet's command line.
 
     With ``ground_truth`` the bridge records the fleet's true poses as ground truth
     (else the localization); robots in ``detections_for`` use the fleet's on-board
-    range sensor instead of the bridge's computed detections (for ``detections_for_s``
-    after the first moving command); robot i's localization comes every
+    range sensor (every ``detections_every`` of the fleet's ticks) instead of the
+    bridge's computed detections, for ``detections_for_s`` after the first moving
+    command; robot i's localization comes every
     ``localization_every[i]`` of the fleet's ticks (default every one), and stops
     ``localization_for_s[i]`` after the first moving command (default never).
     """
@@ -350,7 +351,7 @@ def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
         'noise': 0.02, 'rate': 40.0, 'frame': 'map', 'seed': 1,
         'estop_file': str(estop_file), 'detections_for': list(detections_for) or [-1],
         'localization_every': list(localization_every or [1] * n),
-        'detections_for_s': float(detections_for_s),
+        'detections_for_s': float(detections_for_s), 'detections_every': detections_every,
         'localization_for_s': [float(t) for t in localization_for_s or [math.inf] * n],
         'sensing_range': 1.2}}}))
     argv = [sys.executable, str(FLEET), '--ros-args', '--params-file', str(params)]
@@ -452,7 +453,7 @@ def test_four_robots_rendezvous_through_the_bridge(tmp_path):
                                      loc_types=['odometry'] * 3 + ['pose_with_covariance'],
                                      cmd_types=['twist'] * 3 + ['twist_stamped'],
                                      detections_for=(2,), localization_every=[1, 10, 1, 1],
-                                     detections_for_s=SENSOR_FOR_S)
+                                     detections_for_s=SENSOR_FOR_S, detections_every=4)
     scenario = load_scenario(n_robots=4, seed=1)
     t0 = time.monotonic()
     result = run_bridge_team(scenario, str(robots_file), str(tmp_path / 'run'),
@@ -469,17 +470,25 @@ def test_four_robots_rendezvous_through_the_bridge(tmp_path):
     bag = read_bag(result.bag)
     assert bag.scenario['n_robots'] == 4 and bag.scenario['steps'] == 300
     # Robot 2's detections came from its on-board sensor, re-sorted; all are ascending.
-    assert len(bag.topic_messages('/tb3_2/detections')) > 100
+    assert len(bag.topic_messages('/tb3_2/detections')) > 40
     for i in range(4):
         dets = bag.topic_messages(f'/robot_{i}/detections')
         assert [d.msg.step for d in dets] == list(range(300))
         assert all(list(d.msg.ids) == sorted(d.msg.ids) and i not in d.msg.ids for d in dets)
     assert any(len(d.msg.ids) >= 2 for d in bag.topic_messages('/robot_2/detections'))
-    # Its sensor fell silent SENSOR_FOR_S into the run: from localization_timeout on the
-    # bridge sent the detections it computes (the robots still within R_s, no ranges).
+    # Its sensor (10 Hz, the bridge 20 Hz) fell silent SENSOR_FOR_S into the run: from
+    # detections_timeout on the bridge sent the detections it computes (the robots still
+    # within R_s, no ranges), stamped with their step; the sensor's went out stamped
+    # with the step they first went out in, each twice or so.
     dets = [d.msg for d in bag.topic_messages('/robot_2/detections')]
-    assert all(len(d.ranges) == len(d.ids) for d in dets[:int(0.5 * SENSOR_FOR_S * RATE)])
-    assert all(len(d.ids) and not len(d.ranges) for d in dets[-int(3 * RATE):])
+    sensed = dets[:int(0.5 * SENSOR_FOR_S * RATE)]
+    assert all(len(d.ranges) == len(d.ids) for d in sensed)
+    ages = [d.step * round(1e9 / RATE) - stamp_ns(d.header.stamp) for d in sensed]
+    assert min(ages) == 0 and max(ages) > 0 and len({stamp_ns(d.header.stamp)
+                                                     for d in sensed}) < 0.8 * len(sensed)
+    assert all(len(d.ids) and not len(d.ranges) and
+               stamp_ns(d.header.stamp) == d.step * round(1e9 / RATE)
+               for d in dets[-int(3 * RATE):])
     assert 'no detections on /tb3_2/detections' in \
         (pathlib.Path(result.out_dir) / 'logs' / 'bridge.log').read_text()
     # Each of robot 1's localizations went out as several fixes of one stamp (the step

@@ -85,6 +85,9 @@ class FakeFleet(Node):
         every = p('localization_every', [1] * n, ParameterDescriptor(
             description='per robot: publish its localization every this many ticks (a source '
                         'slower than the bridge, such as AMCL)', read_only=True)).value
+        self.det_every = p('detections_every', 1, ParameterDescriptor(
+            description='the on-board range sensors publish every this many ticks',
+            read_only=True)).value
         until = p('localization_for_s', [math.inf] * n, ParameterDescriptor(
             description='per robot: its localization stops this long after the first moving '
                         'command [s]', read_only=True)).value
@@ -154,7 +157,8 @@ class FakeFleet(Node):
             self.poses[i] = (x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt,
                              math.atan2(math.sin(th + w * dt), math.cos(th + w * dt)))
             self._publish(i, stamp)
-        sensing = self.t_moving is None or now - self.t_moving < self.detections_for_s
+        sensing = (self.t_moving is None or now - self.t_moving < self.detections_for_s) \
+            and self.ticks % self.det_every == 0
         for i, pub in (self.pub_det.items() if sensing else ()):
             d = np.linalg.norm(self.poses[:, :2] - self.poses[i, :2], axis=1)
             ids = [j for j in range(len(d) - 1, -1, -1) if j != i and d[j] <= self.sensing_range]

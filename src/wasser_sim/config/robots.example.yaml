@@ -13,6 +13,7 @@ rate: 30.0                # fixes, detections and /clock per second [Hz]; dt = 1
 frame: map                # the common world frame of every localization ('' accepts any)
 # optional (defaults shown)
 localization_timeout: 1.0   # an older localization is not sent to the agent [s]
+detections_timeout: 0.5     # older on-board detections give way to computed ones [s]
 estop_topic: /wasser/estop  # std_msgs/Bool: true = stop every robot until false
 min_position_std: 0.005     # floor of the reported position std [m] (odometry often says 0)
 min_heading_std: 0.01       # floor of the reported heading std [rad]

@@ -41,6 +41,7 @@ _AGENT_TOPICS = ('fix', 'detections', 'ground_truth', 'belief', 'cmd_vel', 'safe
 _GLOBAL_REQUIRED = ('sensing_range', 'v_max', 'omega_max', 'watchdog_timeout', 'rate', 'frame')
 _GLOBAL_OPTIONAL = {
     'localization_timeout': 1.0,
+    'detections_timeout': 0.5,
     'estop_topic': '/wasser/estop',
     'min_position_std': 0.005,
     'min_heading_std': 0.01,
@@ -97,6 +98,7 @@ class BridgeConfig:
     rate: float                       # fixes, detections and /clock per second [Hz]
     frame: str                        # common world frame of every localization ('' any)
     localization_timeout: float = 1.0     # an older localization is not sent as a fix [s]
+    detections_timeout: float = 0.5       # older on-board detections give way to computed [s]
     estop_topic: str = '/wasser/estop'    # std_msgs/Bool, true = stop until false
     min_position_std: float = 0.005       # floor of the reported position std [m]
     min_heading_std: float = 0.01         # floor of the reported heading std [rad]

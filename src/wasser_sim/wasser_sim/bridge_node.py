@@ -24,14 +24,14 @@ Topics (``N`` robots; ``<loc>``, ``<cmd>`` ... are the robots file's names):
 
 Once every robot is localized, every base subscribes to its command topic and
 every agent is connected, step 0 goes out; then, at ``rate``, step k: the
-clock at k * dt, each robot's latest localization as its fix (only while it is
+clock at k * dt; each robot's latest localization as its fix (only while it is
 fresher than ``localization_timeout``; stamped with the step it first went out
 in, so that a localization re-sent because its source is slower than ``rate``
-reads as no new measurement), its detections (computed within R_s from the
-latest localized positions, stale ones included, or the latest from its
-detections topic while fresher than ``localization_timeout``, else computed)
-and its ground truth (the ground-truth topic when one is given, else the
-localization), stamped k * dt.  An agent's
+reads as no new measurement); its detections: the latest from its detections
+topic while fresher than ``detections_timeout`` (stamped with the step they
+first went out in), else computed within R_s from every robot's latest
+localized position, stale ones included; its ground truth (the ground-truth
+topic when one is given, else the localization), stamped k * dt.  An agent's
 command is forwarded as it arrives, within the velocity limits; a robot is
 commanded zero each period while its agent is silent for ``watchdog_timeout``,
 while the e-stop is engaged, before the start, after the last step and on
@@ -160,6 +160,9 @@ class BridgeNode(Node):
         self.truth = [None] * self.n          # (x, y, heading)
         #: (ids, ranges, monotonic receipt time) from a robot's detections topic
         self.external = [None] * self.n
+        #: Per robot (its latest on-board detections, the stamp of the step they first
+        #: went out in): detections re-sent keep that stamp (_stamp_of).
+        self._first_det = [(None, None)] * self.n
         self.sent = [(0.0, 0.0)] * self.n     # last command sent to each base
         self.rejected = [0] * self.n
         self.step = 0
@@ -294,14 +297,17 @@ class BridgeNode(Node):
             ids, ranges = computed[i][0], []
             if spec.detections_topic:
                 ext = self.external[i]
-                if ext is not None and now - ext[2] <= c.localization_timeout:
+                if ext is not None and now - ext[2] <= c.detections_timeout:
+                    # Stamped with the step they first went out in: the agents' range
+                    # gate allows for the motion since (v_max times the stamps' gap).
                     ids, ranges = ext[0], ext[1]
+                    det.header.stamp = _stamp_of(self._first_det, i, ext, stamp)
                 elif self.step % max(1, int(c.rate)) == 0:
                     # A silent sensor must not leave the robot blind to its neighbours
                     # (no collision rows for them) or keep steering it by old ranges.
                     self.get_logger().warning(
                         f'robot {i}: no detections on {spec.detections_topic} for more '
-                        f'than {c.localization_timeout} s; sending those computed from the '
+                        f'than {c.detections_timeout} s; sending those computed from the '
                         'localizations (no ranges)', throttle_duration_sec=5.0)
             det.ids, det.ranges = ids, ranges
             self.pub_det[i].publish(det)
@@ -318,10 +324,7 @@ class BridgeNode(Node):
         localization first went out in. A robot whose source is slower than ``rate``
         gets it re-sent with that stamp, which the agent reads as no new measurement
         (it predicts instead of fusing one localization many times)."""
-        loc = self.localization[i]
-        if self._first_sent[i][0] is not loc:
-            self._first_sent[i] = (loc, stamp)
-        return self._first_sent[i][1]
+        return _stamp_of(self._first_sent, i, self.localization[i], stamp)
 
     def _fix(self, fix, stamp) -> PoseWithCovarianceStamped:
         msg = PoseWithCovarianceStamped()
@@ -439,6 +442,15 @@ class BridgeNode(Node):
             self.done.set_result(0)
         else:
             self._publish_step()
+
+
+def _stamp_of(first, i: int, received, stamp):
+    """The stamp of the step in which ``received`` (robot ``i``'s latest message of a
+    kind, held as it came) first went out; ``stamp`` (this step's) when this is that
+    step.  ``first[i]`` keeps (that message, its stamp)."""
+    if first[i][0] is not received:
+        first[i] = (received, stamp)
+    return first[i][1]
 
 
 def main(args=None):
