@@ -314,7 +314,8 @@ SLACK = 0.5
 
 def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
                 ground_truth=True, detections_for=(), localization_every=None,
-                detections_for_s=math.inf, localization_for_s=None, detections_every=1):
+                detections_for_s=math.inf, localization_for_s=None, detections_every=1,
+                latched=()):
     """A robots file for the fake fleet and the fleet's command line.
 
     With ``ground_truth`` the bridge records the fleet's true poses as ground truth
@@ -323,7 +324,9 @@ def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
     bridge's computed detections, for ``detections_for_s`` after the first moving
     command; robot i's localization comes every
     ``localization_every[i]`` of the fleet's ticks (default every one), and stops
-    ``localization_for_s[i]`` after the first moving command (default never).
+    ``localization_for_s[i]`` after the first moving command (default never). Robots in
+    ``latched`` are localized as by AMCL: a transient-local publisher that publishes
+    at the start, then only after moving.
     """
     n = len(poses)
     loc_types = loc_types or ['odometry'] * n
@@ -352,6 +355,7 @@ def fleet_files(tmp_path, poses, loc_types=None, cmd_types=None, estop_file='',
         'estop_file': str(estop_file), 'detections_for': list(detections_for) or [-1],
         'localization_every': list(localization_every or [1] * n),
         'detections_for_s': float(detections_for_s), 'detections_every': detections_every,
+        'latched': list(latched) or [-1],
         'localization_for_s': [float(t) for t in localization_for_s or [math.inf] * n],
         'sensing_range': 1.2}}}))
     argv = [sys.executable, str(FLEET), '--ros-args', '--params-file', str(params)]
@@ -529,6 +533,24 @@ def _disagreement(bag_path, first):
     from wasser_eval.run_data import from_bag
     P = from_bag(bag_path).positions
     return float(disagreement_all_pairs(P[0 if first else -1]))
+
+
+@pytest.mark.timeout(240)
+def test_a_latched_localization_that_publishes_only_after_motion_starts_the_run(tmp_path):
+    # Robot 0 as AMCL localizes it: its one pose at the start is out before the bridge
+    # subscribes, and it publishes again only once the robot has moved.
+    with ros_processes(tmp_path) as group:
+        run, procs = start_team(group, tmp_path, TRIANGLE, duration_s=60.0, latched=[0],
+                                loc_types=['pose_with_covariance', 'odometry', 'odometry'])
+        time.sleep(3.0)
+        bridge_log = group.log_tail(procs['bridge'], lines=100_000)
+        stop_recorder(group, procs)
+    assert 'robot 0: /tb3_0/amcl_pose is latched' in bridge_log, bridge_log[-3000:]
+    bag = read_bag(run.bag)
+    assert any(abs(v) > 0.01 for _, v, _ in commands(bag, 0)), 'robot 0 never commanded'
+    path = np.asarray([(x, y) for _, x, y in true_positions(bag, 0)])
+    assert np.hypot(*(path[-1] - path[0])) > 0.05, 'robot 0 did not move'
+    assert len(bag.topic_messages('/tb3_0/amcl_pose')) >= 2     # it updated as it moved
 
 
 @pytest.mark.timeout(240)

@@ -35,7 +35,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, QoSReliabilityPolicy
+from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 from std_msgs.msg import Bool
 
 from wasser_msgs.msg import Detections
@@ -88,6 +88,10 @@ class FakeFleet(Node):
         self.det_every = p('detections_every', 1, ParameterDescriptor(
             description='the on-board range sensors publish every this many ticks',
             read_only=True)).value
+        latched = p('latched', [-1], ParameterDescriptor(
+            description="robots localized as by AMCL: a latched (transient local) publisher "
+                        'that publishes at the start, then only after moving 5 cm or turning '
+                        '0.2 rad ([-1]: none)', read_only=True)).value
         until = p('localization_for_s', [math.inf] * n, ParameterDescriptor(
             description='per robot: its localization stops this long after the first moving '
                         'command [s]', read_only=True)).value
@@ -107,14 +111,18 @@ class FakeFleet(Node):
         self.cmd = [(0.0, 0.0)] * n
         self.received = [0] * n
         qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
+        kept = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
+                          durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+        self.latched = {i: None for i in latched if 0 <= i < n}   # -> pose last published
         self.pub_loc, self.pub_truth, self.loc_types = [], [], loc_types
         for i in range(n):
             ns = f'/{self.prefix}{i}'
             if loc_types[i] == 'odometry':
                 self.pub_loc.append(self.create_publisher(Odometry, f'{ns}/odom', qos))
             elif loc_types[i] == 'pose_with_covariance':
-                self.pub_loc.append(self.create_publisher(PoseWithCovarianceStamped,
-                                                          f'{ns}/amcl_pose', qos))
+                self.pub_loc.append(self.create_publisher(
+                    PoseWithCovarianceStamped, f'{ns}/amcl_pose',
+                    kept if i in self.latched else qos))
             else:
                 raise ValueError(f'localization_types[{i}]: {loc_types[i]!r}')
             self.pub_truth.append(self.create_publisher(Odometry, f'{ns}/ground_truth', qos))
@@ -196,6 +204,12 @@ class FakeFleet(Node):
         msg.pose.covariance = cov
         stopped = self.t_moving is not None and \
             time.monotonic() - self.t_moving >= self.until[i]
+        if i in self.latched:
+            last = self.latched[i]
+            if last is not None and math.hypot(x - last[0], y - last[1]) < 0.05 \
+                    and abs(math.remainder(th - last[2], math.tau)) < 0.2:
+                return
+            self.latched[i] = (x, y, th)
         if self.ticks % self.every[i] == 0 and not stopped:
             self.pub_loc[i].publish(msg)
 

@@ -129,6 +129,7 @@ class BridgeNode(Node):
             self.pub_scenario = self.create_publisher(String, '/wasser/scenario', latched)
             self.pub_scenario.publish(String(data=scenario_yaml))
         self.pub_fix, self.pub_det, self.pub_gt, self.pub_cmd = [], [], [], []
+        self._loc_subs = []       # each robot's localization subscription (_match_latched)
         for spec in c.robots:
             i, ns = spec.robot_id, f'/robot_{spec.robot_id}'
             self.pub_fix.append(self.create_publisher(PoseWithCovarianceStamped, f'{ns}/fix',
@@ -140,9 +141,9 @@ class BridgeNode(Node):
                                                       spec.command_topic, command_qos))
             self.create_subscription(Twist, f'{ns}/cmd_vel',
                                      lambda m, i=i: self._on_agent_command(i, m), agent_qos)
-            self.create_subscription(_LOCALIZATION_MSG[spec.localization_type],
-                                     spec.localization_topic,
-                                     lambda m, i=i: self._on_localization(i, m), sensor_qos)
+            self._loc_subs.append(self.create_subscription(
+                _LOCALIZATION_MSG[spec.localization_type], spec.localization_topic,
+                lambda m, i=i: self._on_localization(i, m), sensor_qos))
             if spec.detections_topic:
                 self.create_subscription(Detections, spec.detections_topic,
                                          lambda m, i=i: self._on_detections(i, m), sensor_qos)
@@ -381,10 +382,39 @@ class BridgeNode(Node):
                 out.append(f'robot {i}: agent {ns} (or the recorder) not connected yet')
         return out
 
+    def _match_latched(self, i: int):
+        """Before step 0: subscribe to robot ``i``'s localization as latched where its
+        publishers all are (transient local, as AMCL's ``amcl_pose``): such a source
+        publishes when its filter updates, after motion, so a robot standing still at
+        the start is heard of only through the sample its publisher keeps."""
+        sub = self._loc_subs[i]
+        if sub.qos_profile.durability == QoSDurabilityPolicy.TRANSIENT_LOCAL:
+            return
+        infos = self.get_publishers_info_by_topic(sub.topic_name)
+        if not infos or not all(e.qos_profile.durability == QoSDurabilityPolicy.TRANSIENT_LOCAL
+                                for e in infos):
+            return
+        reliable = all(e.qos_profile.reliability == QoSReliabilityPolicy.RELIABLE
+                       for e in infos)
+        qos = QoSProfile(depth=1, history=QoSHistoryPolicy.KEEP_LAST,
+                         reliability=QoSReliabilityPolicy.RELIABLE if reliable
+                         else QoSReliabilityPolicy.BEST_EFFORT,
+                         durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+        self.destroy_subscription(sub)
+        spec = self.config.robots[i]
+        self._loc_subs[i] = self.create_subscription(
+            _LOCALIZATION_MSG[spec.localization_type], spec.localization_topic,
+            lambda m: self._on_localization(i, m), qos)
+        self.get_logger().info(f'robot {i}: {spec.localization_topic} is latched (transient '
+                               'local): taking its kept sample too')
+
     def _wait_for_team(self):
         if self.done.done():
             return
         now = time.monotonic()
+        for i, loc in enumerate(self.localization):
+            if loc is None:
+                self._match_latched(i)
         missing = self._missing()
         if not missing:
             self._start_timer.cancel()
