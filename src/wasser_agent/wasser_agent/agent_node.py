@@ -959,7 +959,10 @@ class AgentNode(Node):
             # and finished late (its neighbours' beliefs arrived, or their wait timed
             # out) must not set the robot moving again on stale localization.
             v, omega = 0.0, 0.0
-        self.pub_cmd.publish(_TWIST.pack([v, 0.0, 0.0, 0.0, 0.0, omega]))
+        if self.pub_cmd.get_subscription_count():
+            # Volatile: a command nobody reads is lost to nobody (a lockstep simulator
+            # takes it from the status), and its write cost a reader-less DDS write.
+            self.pub_cmd.publish(_TWIST.pack([v, 0.0, 0.0, 0.0, 0.0, omega]))
         PROCESS_CPU.decided()
         if report:
             self.report(step, d, (v, omega))
