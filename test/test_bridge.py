@@ -265,6 +265,34 @@ def test_planar_fix_takes_the_planar_block_with_floors():
         planar_fix((float('nan'), 0), (0, 0, 0, 1), [0.0] * 36, 0.005, 0.01)
 
 
+def test_a_pose_stamped_before_the_latest_taken_is_ignored(tmp_path, monkeypatch):
+    from nav_msgs.msg import Odometry
+    from rosproc import rclpy_in_process
+    from wasser_sim.bridge_node import BridgeNode
+    robots = tmp_path / 'robots.yaml'
+    robots.write_text(yaml.safe_dump(minimal()))
+
+    def odom(sec, x):
+        msg = Odometry()
+        msg.header.stamp.sec, msg.header.frame_id = sec, 'map'
+        msg.pose.pose.position.x, msg.pose.pose.orientation.w = x, 1.0
+        return msg
+    with rclpy_in_process(monkeypatch, ['--ros-args', '-p', f'robots_file:={robots}']):
+        bridge = BridgeNode()
+        try:
+            taken = []
+            # Reordered on the way (9 after 10), repeated (10 again), then newer ones; a
+            # source without stamps (0) is taken as it comes.
+            for sec, x in ((10, 1.0), (9, 0.9), (10, 1.0), (11, 1.1), (0, 1.2), (0, 1.3),
+                           (10, 1.0), (12, 1.4)):
+                bridge._on_localization(0, odom(sec, x))
+                taken.append(bridge.localization[0][0].x)
+            assert taken == [1.0, 1.0, 1.0, 1.1, 1.2, 1.3, 1.3, 1.4]
+            assert bridge.rejected[0] == 3
+        finally:
+            bridge.destroy_node()
+
+
 def test_detections_from_positions_match_a_brute_force_sensor():
     rng = np.random.default_rng(5)
     p = rng.uniform(-1.5, 1.5, (9, 2))

@@ -60,7 +60,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, String
 
 from wasser_agent.ros_spin import make_executor
-from wasser_agent.stamps import time_msg, yaw_quaternion
+from wasser_agent.stamps import stamp_ns, time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections
 from wasser_sim.bridge import (BridgeConfigError, CommandGate, detections_from_positions,
                                load_robots_file, planar_fix, sorted_detections,
@@ -155,6 +155,7 @@ class BridgeNode(Node):
             self.create_subscription(Bool, c.estop_topic, self._on_estop, QoSProfile(
                 depth=10, reliability=QoSReliabilityPolicy.RELIABLE))
         self.localization = [None] * self.n   # (PlanarFix, monotonic receipt time)
+        self._loc_stamp = [None] * self.n     # header stamp [ns] of each, where not 0
         #: Per robot (its latest localization, the stamp of the step it first went out
         #: in as a fix): a localization re-sent keeps that stamp (_fix_stamp).
         self._first_sent = [(None, None)] * self.n
@@ -208,9 +209,22 @@ class BridgeNode(Node):
             return None
 
     def _on_localization(self, i: int, msg):
-        fix = self._planar(i, self.config.robots[i].localization_topic, msg)
+        topic = self.config.robots[i].localization_topic
+        stamp = stamp_ns(msg.header.stamp)
+        if stamp and self._loc_stamp[i] is not None and stamp <= self._loc_stamp[i]:
+            # Best effort over Wi-Fi may reorder: an older pose (or the same one again)
+            # is not news, and taking it would move the robot back in time. The robot's
+            # own stamps are compared with each other only (no clock sync needed).
+            self.rejected[i] += 1
+            self.get_logger().warning(
+                f'{topic}: a pose stamped {(self._loc_stamp[i] - stamp) * 1e-9:.3f} s '
+                'before the latest taken (reordered, repeated, or the source restarted its '
+                'clock?); ignored', throttle_duration_sec=5.0)
+            return
+        fix = self._planar(i, topic, msg)
         if fix is not None:
             self.localization[i] = (fix, time.monotonic())
+            self._loc_stamp[i] = stamp or self._loc_stamp[i]
 
     def _on_truth(self, i: int, msg):
         fix = self._planar(i, self.config.robots[i].ground_truth_topic, msg)
