@@ -681,6 +681,12 @@ def test_estop_stops_every_robot_until_released_and_shutdown_leaves_them_at_zero
         still = [(x, y) for t, x, y in true_positions(bag, i) if window[0] + 0.2e9 <= t
                  <= window[1]]
         assert np.ptp(np.asarray(still), axis=0).max() < 2e-3
+        # The agents followed the bridge's latched e-stop state: zero while held (their
+        # EKFs predicting the robots still), moving again after.
+        agent = [(m.log_time_ns, m.msg.linear.x, m.msg.angular.z)
+                 for m in bag.topic_messages(f'/robot_{i}/cmd_vel')]
+        assert all(v == w == 0.0 for t, v, w in agent if window[0] <= t <= window[1])
+        assert any(abs(v) + abs(w) > 1e-3 for t, v, w in agent if t_off + 1e9 <= t)
     # Without a true-pose source the bridge records the localization as ground truth:
     # the stopped run still reads and scores (as a partial run).
     score = score_bag(run.bag)

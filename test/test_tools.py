@@ -296,6 +296,12 @@ def test_estop_holds_every_simulated_robot_still_until_released(tmp_path):
         _poll(moved, lambda m: m == [0, 1, 2], 30, run)
         log = sim_log.read_text()
         assert log.count('e-stop engaged') == 1 and log.count('e-stop released') == 1, log
+        # The agents followed the simulator's latched state (held: commanding zero and
+        # predicting their robots still), then its release.
+        for i in range(3):
+            agent_log = (pathlib.Path(out) / 'logs' / f'robot_{i}.log').read_text()
+            assert agent_log.count('e-stop engaged: commanding zero') == 1, agent_log[-2000:]
+            assert agent_log.count('e-stop released') == 1, agent_log[-2000:]
 
         # SIGTERM ends the run: every process stops.
         os.kill(run.pid, signal.SIGTERM)

@@ -386,7 +386,8 @@ class AgentCore:
         return _own_belief(self.kernel.published(self._rows), 0)
 
     def decide(self, neighbors: Sequence[NeighborBelief],
-               keep_clear: Sequence[NeighborBelief] = (), unseen=()) -> Decision:
+               keep_clear: Sequence[NeighborBelief] = (), unseen=(),
+               held: bool = False) -> Decision:
         """Compute this step's command from the neighbours' beliefs, then EKF-predict.
 
         ``neighbors`` must be the beliefs of the detected robots for this step,
@@ -396,8 +397,10 @@ class AgentCore:
         ``unseen`` are the measured ranges [m] (None: not measured) of detected
         robots without any belief: the forward speed is capped so that no motion
         can close them below ``d_th`` (:meth:`unseen_cap`).
+        ``held``: an e-stop holds the robot: the command is zero, and so is the motion
+        the EKF predicts.
         """
-        return decide_together([self], [(neighbors, keep_clear, unseen)])[0]
+        return decide_together([self], [(neighbors, keep_clear, unseen, held)])[0]
 
     def unseen_cap(self, ranges) -> float:
         """Speed cap [m/s] near robots known only by their ranges (inf for none):
@@ -457,9 +460,9 @@ def fuse_together(cores: Sequence[AgentCore], fixes) -> list:
 def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
     """:meth:`AgentCore.decide` of agents sharing one kernel, in one kernel call.
 
-    ``inputs[k]`` = (neighbors, keep_clear[, unseen ranges]) of ``cores[k]``; the cores
-    must be distinct rows of one kernel.  Each decision is the one its core would make
-    alone.
+    ``inputs[k]`` = (neighbors, keep_clear[, unseen ranges[, held]]) of ``cores[k]``;
+    the cores must be distinct rows of one kernel.  Each decision is the one its core
+    would make alone.
     """
     kernel = _check_shared(cores)
     order = sorted(range(len(cores)), key=lambda k: cores[k].row)
@@ -468,8 +471,9 @@ def decide_together(cores: Sequence[AgentCore], inputs) -> List[Decision]:
     caps = [cores[k].unseen_cap(inputs[k][2]) if len(inputs[k]) > 2 else math.inf
             for k in order]
     capped = any(math.isfinite(cap) for cap in caps)
+    held = [len(inputs[k]) > 3 and bool(inputs[k][3]) for k in order]
     d = kernel.decide(nb, rows=None if kernel.n == len(rows) == 1 else rows,
-                      v_cap=caps if capped else None)
+                      v_cap=caps if capped else None, hold=held if any(held) else None)
     out = [None] * len(cores)
     for b, k in enumerate(order):
         out[k] = Decision(float(d.v[b]), float(d.omega[b]), d.u_nom[b], d.safety.robot(b),

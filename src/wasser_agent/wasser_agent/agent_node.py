@@ -13,6 +13,7 @@ Runs under the robot's namespace (``__ns:=/robot_3``). Topics, relative to it:
 ``belief``             wasser_msgs/Belief                  out: own belief
 ``cmd_vel``            geometry_msgs/Twist                 out: unicycle command
 ``safety_status``      wasser_msgs/SafetyStatus            out: filter report, step k
+``estop_state_topic``  std_msgs/Bool                       in: e-stop holds the robots
 =====================  ==================================  =========================
 
 It acts only on what arrives on these topics, never on ground truth. In
@@ -48,6 +49,7 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_service import ParameterService
 from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.serialization import deserialize_message
+from std_msgs.msg import Bool
 
 from wasser_agent.belief_relay_node import team_beliefs_qos, unpack_team_beliefs
 from wasser_agent.ros_spin import make_executor, spin_until
@@ -278,6 +280,12 @@ class AgentNode(Node):
             description='real time: neighbour beliefs older than this are dropped [s]')).value
         self.fix_timeout = self.declare_parameter('fix_timeout', 1.0, ParameterDescriptor(
             description='command zero velocity when no fix arrived for this long [s]')).value
+        estop_topic = self.declare_parameter(
+            'estop_state_topic', '/wasser/estop_state', ParameterDescriptor(
+                description="the e-stop's state (std_msgs/Bool, transient local) as the "
+                            'simulator or the bridge holds it: while true this agent commands '
+                            "zero and predicts its robot standing still; '' none",
+                read_only=True)).value
         self.belief_topic = self.declare_parameter(
             'neighbor_belief_topic', '/robot_{id}/belief', ParameterDescriptor(
                 description='topic of teammate {id} belief', read_only=True)).value
@@ -348,6 +356,13 @@ class AgentNode(Node):
                         entry(Belief, lambda m, j=j: self._receive_belief(j, m)), qos,
                         raw=True))
         self._inputs = inputs         # fix, detections, teammates' beliefs (state_line)
+        self.estopped = False         # the e-stop holds the robot (_on_estop)
+        if estop_topic:
+            # Latched: an agent that starts while the robots are held knows it.
+            self.create_subscription(Bool, estop_topic, self._entry(self._on_estop),
+                                     QoSProfile(depth=1,
+                                                reliability=QoSReliabilityPolicy.RELIABLE,
+                                                durability=QoSDurabilityPolicy.TRANSIENT_LOCAL))
         self._fixes_seen = 0
         self._fix_clock = 0       # lockstep: clock of now_ns [ns] (_try_start_step)
         self._dt_ns = round(self.config.dt * 1e9)
@@ -486,6 +501,13 @@ class AgentNode(Node):
             self._decide(self._step_rt, self._latest_detections)
             self._publish_belief(belief)
             self._step_rt += 1
+
+    def _on_estop(self, msg: Bool):
+        if bool(msg.data) != self.estopped:
+            self.estopped = bool(msg.data)
+            self.get_logger().warning(
+                'e-stop engaged: commanding zero, predicting the robot standing still'
+                if self.estopped else 'e-stop released')
 
     def _on_detections(self, msg: Detections):
         if self.lockstep:
@@ -934,7 +956,7 @@ class AgentNode(Node):
         return fresh, silent, tuple(unseen.values())
 
     def _decide(self, step, det):
-        inputs = self._neighbors(step, det)
+        inputs = (*self._neighbors(step, det), self.estopped)
         if self.batch is not None:
             self._deciding = True
             self.batch.submit(self, step, inputs)

@@ -161,7 +161,7 @@ class TeamKernel:
     # -- decision --------------------------------------------------------------------
 
     def decide(self, nb: Neighbors, own: Optional[Published] = None,
-               rows=None, v_cap=None) -> TeamDecision:
+               rows=None, v_cap=None, hold=None) -> TeamDecision:
         """Commands of the robots from their neighbours' beliefs, then the EKF predict.
 
         ``nb`` lists, for every robot of the batch, the beliefs of the robots it
@@ -172,7 +172,10 @@ class TeamKernel:
         numbers are those it gets stepped with the whole batch or alone.
         ``v_cap`` (one per deciding robot, ``inf`` for none) bounds each robot's forward
         speed |v| [m/s] before the predict: :func:`wasser_agent.barriers.unseen_speed_cap`
-        near robots known only by a range.
+        near robots known only by a range. ``hold`` (one bool per deciding robot) zeroes
+        the commands of the robots an e-stop holds, and so their predict: the robot
+        stands still, and an EKF predicting the motion it asked for would drift from
+        its fixes.
         """
         c = self.config
         sel = None if rows is None else np.asarray(rows, np.intp).reshape(-1)
@@ -252,6 +255,9 @@ class TeamKernel:
         if v_cap is not None:
             cap = np.asarray(v_cap, float).reshape(n)
             v = np.clip(v, -cap, cap)
+        if hold is not None:
+            held = np.asarray(hold, bool).reshape(n)
+            v, omega = np.where(held, 0.0, v), np.where(held, 0.0, omega)
         self.belief.predict(v, omega, c.dt, sel)
         return TeamDecision(v, omega, u_law, res, np.asarray(result.n_saturated, int),
                             segment_count(lo, n))

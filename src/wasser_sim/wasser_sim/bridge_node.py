@@ -65,6 +65,7 @@ from wasser_msgs.msg import Detections
 from wasser_sim.bridge import (BridgeConfigError, CommandGate, detections_from_positions,
                                load_robots_file, planar_fix, sorted_detections,
                                start_warnings)
+from wasser_sim.launch import ESTOP_STATE_TOPIC
 from wasser_sim.scenario import scenario_from_dict
 
 _LOCALIZATION_MSG = {'odometry': Odometry, 'pose_with_covariance': PoseWithCovarianceStamped}
@@ -154,6 +155,9 @@ class BridgeNode(Node):
         if c.estop_topic:
             self.create_subscription(Bool, c.estop_topic, self._on_estop, QoSProfile(
                 depth=10, reliability=QoSReliabilityPolicy.RELIABLE))
+        # The e-stop's state for the agents (they predict their robots still while held).
+        self.pub_estop_state = self.create_publisher(Bool, ESTOP_STATE_TOPIC, latched)
+        self.pub_estop_state.publish(Bool(data=False))
         self.localization = [None] * self.n   # (PlanarFix, monotonic receipt time)
         self._loc_stamp = [None] * self.n     # header stamp [ns] of each, where not 0
         #: Per robot (its latest localization, the stamp of the step it first went out
@@ -252,6 +256,7 @@ class BridgeNode(Node):
 
     def _on_estop(self, msg: Bool):
         if self.gate.set_estop(msg.data):
+            self.pub_estop_state.publish(Bool(data=bool(msg.data)))
             if msg.data:
                 self._event('e-stop engaged: every robot commanded zero until released')
                 for i in range(self.n):

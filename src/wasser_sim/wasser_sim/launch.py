@@ -30,6 +30,9 @@ RECORD_TOPICS = ('fix', 'detections', 'ground_truth', 'belief', 'safety_status',
 #: The simulator's team ground truth: every robot's pose of a step in one
 #: geometry_msgs/PoseArray (robot i's is pose i), for a listener that takes them all.
 TEAM_TRUTH_TOPIC = '/wasser/ground_truth'
+#: std_msgs/Bool, transient local: whether the e-stop holds the robots now, published
+#: by the simulator or the bridge (which take /wasser/estop) for the agents.
+ESTOP_STATE_TOPIC = '/wasser/estop_state'
 _LOCK_DIR = os.path.join(tempfile.gettempdir(), 'wasser-domains')
 
 

@@ -52,7 +52,7 @@ from wasser_agent.ros_spin import make_executor, spin_until
 from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections, SafetyStatus
 from wasser_sim.latency import latency_line
-from wasser_sim.launch import RECORD_TOPICS, TEAM_TRUTH_TOPIC
+from wasser_sim.launch import ESTOP_STATE_TOPIC, RECORD_TOPICS, TEAM_TRUTH_TOPIC
 from wasser_sim.scenario import load_scenario, scenario_from_dict
 from wasser_sim.world import World
 
@@ -189,6 +189,11 @@ class SimulatorNode(Node):
                 depth=10, reliability=QoSReliabilityPolicy.RELIABLE))
         self.estop = False
         self.estop_steps = 0                # steps integrated at zero by the e-stop
+        # The e-stop's state for the agents (they predict their robots still while held).
+        self.pub_estop_state = self.create_publisher(Bool, ESTOP_STATE_TOPIC, latched) \
+            if estop_topic else None
+        if self.pub_estop_state is not None:
+            self.pub_estop_state.publish(Bool(data=False))
         self.step = 0
         self.commands = {}                  # lockstep: robot -> (v, omega) for self.step
         self.latest_cmd = [None] * self.n   # realtime: (v, omega, wall time)
@@ -389,6 +394,7 @@ class SimulatorNode(Node):
         if bool(msg.data) == self.estop:
             return
         self.estop = bool(msg.data)
+        self.pub_estop_state.publish(Bool(data=self.estop))
         if self.estop:
             self._event(f'step {self.step}: e-stop engaged: every robot commanded zero '
                         'until released')
