@@ -46,7 +46,9 @@ def _trace(batch: bool, stamps):
         for k, stamp in enumerate(stamps):
             for node in nodes:
                 own = stamp if node is agent else stamps[0] + k * DT   # 1: always new
-                node._on_fix(_fix(agent.frame_id, own, 0.001 * k + node.robot_id))
+                # (a copy is the same fix: its values follow its stamp)
+                x = 0.001 * (own - stamps[0]) / DT + node.robot_id
+                node._on_fix(_fix(agent.frame_id, own, x))
                 if decider is not None:
                     decider.settle()
             if decider is not None:
@@ -100,5 +102,22 @@ def test_copies_of_a_refused_fix_do_not_feed_the_fix_watchdog(realtime, monkeypa
         assert agent.repeated_fixes == int(3 * agent.fix_timeout * 30) - 1
         # Stopped by the watchdog only when no fix was used for fix_timeout.
         assert agent._stopped_for_silence == refused
+    finally:
+        agent.destroy_node()
+
+
+def test_another_fix_of_the_stamp_is_no_copy(realtime):
+    nodes, _ = team_node.build_team([0], batch=False)
+    agent = nodes[0]
+    try:
+        frame, t0 = agent.frame_id, 100 * S
+        agent._on_fix(_fix(frame, t0, 0.0))
+        agent._on_fix(_fix(frame, t0 + DT, 0.001))
+        # A second publisher's fix of the same stamp: gated (here refused, 2 m off), not
+        # held as a copy; then the first one's again: held.
+        agent._on_fix(_fix(frame, t0 + DT, 2.0))
+        assert agent.rejected == 1 and agent.repeated_fixes == 0
+        agent._on_fix(_fix(frame, t0 + DT, 2.0))
+        assert agent.rejected == 1 and agent.repeated_fixes == 1
     finally:
         agent.destroy_node()

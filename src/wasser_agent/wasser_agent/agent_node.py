@@ -316,9 +316,9 @@ class AgentNode(Node):
         self.core = (make_core(self.robot_id, self.config) if make_core is not None
                      else AgentCore(self.robot_id, self.config))
         self._own_stamp = (0, 0)     # (sec, nanosec) of the latest fused fix
-        #: Real time: stamp [ns] of the latest fix taken to the estimator (used or
-        #: refused); a fix of that stamp again is a re-sent one (:meth:`repeats`).
-        self._last_fix_stamp = None
+        #: Real time: (stamp [ns], values) of the latest fix taken to the estimator (used
+        #: or refused); that fix again is a re-sent one (:meth:`repeats`).
+        self._last_fix = None
         self._last_fix_used = False  # ... and whether the estimator used it
         self.repeated_fixes = 0      # real time: fixes re-sent, held (_hold)
         self._own_fused = None       # its OwnBelief, until the step's decision reads it
@@ -793,18 +793,28 @@ class AgentNode(Node):
         return ((p.position.x, p.position.y), _cov2(cov), planar_yaw(q), float(cov[35])), \
             check_quaternion(q.x, q.y, q.z, q.w) is None
 
+    @staticmethod
+    def _fix_key(msg: PoseWithCovarianceStamped) -> tuple:
+        """A fix's stamp [ns] and the values the estimator takes from it."""
+        p, c = msg.pose.pose, msg.pose.covariance
+        q = p.orientation
+        return (stamp_ns(msg.header.stamp), p.position.x, p.position.y, q.x, q.y, q.z, q.w,
+                c[0], c[1], c[6], c[7], c[35])
+
     def repeats(self, msg: PoseWithCovarianceStamped) -> bool:
-        """Real time: ``msg`` has the stamp of the fix this agent last took (used or
-        refused), with a belief to keep: the same localization sent again.
+        """Real time: ``msg`` is the fix this agent last took (used or refused): its
+        stamp and its values, with a belief to keep: the same localization sent again.
 
         A bridge re-sends a robot's latest localization every period while it is fresh,
         with the stamp of the period it first went out in, when the robot's source
         (AMCL, a slow motion-capture rate) is slower than the bridge: fusing each copy
         as a new measurement would shrink the covariance as if N independent fixes had
-        come, and the chance constraints would trust a belief N times too narrow.
+        come, and the chance constraints would trust a belief N times too narrow.  A
+        different fix of that stamp (another publisher on the topic) is no copy: it goes
+        through the gates as any.
         """
-        return (not self.lockstep and self._last_fix_stamp is not None
-                and stamp_ns(msg.header.stamp) == self._last_fix_stamp
+        return (not self.lockstep and self._last_fix is not None
+                and self._fix_key(msg) == self._last_fix
                 and self.core.kernel.belief.ready[self.core.row])
 
     def _fuse(self, msg: PoseWithCovarianceStamped, step: int, publish: bool = True,
@@ -819,7 +829,7 @@ class AgentNode(Node):
         if self.repeats(msg):
             return self._hold(step, publish)
         if not self.lockstep:
-            self._last_fix_stamp = stamp_ns(msg.header.stamp)
+            self._last_fix = self._fix_key(msg)
             self._last_fix_used = False
         if done is None:
             inputs, unit = self.fix_inputs(msg)
@@ -862,7 +872,7 @@ class AgentNode(Node):
         if self._last_fix_used:
             self._last_fix_wall = _wall()
             self._stopped_for_silence = False
-        now = max(self.get_clock().now().nanoseconds, self._last_fix_stamp)
+        now = max(self.get_clock().now().nanoseconds, self._last_fix[0])
         return self._own_step(divmod(now, 1_000_000_000), step, self.core.belief(), publish)
 
     def _own_step(self, stamp, step: int, own, publish: bool):
