@@ -3,6 +3,8 @@ import pathlib
 import signal
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 for pkg in ('wasser_agent', 'wasser_sim', 'wasser_eval'):
     path = str(ROOT / 'src' / pkg)
@@ -14,3 +16,12 @@ for pkg in ('wasser_agent', 'wasser_sim', 'wasser_eval'):
 # exec): the tests that stop a run with SIGINT need its default disposition.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@pytest.fixture
+def realtime(monkeypatch):
+    """rclpy in this process on a private domain, its nodes started with lockstep:=false
+    (the agents in real time)."""
+    from rosproc import rclpy_in_process
+    with rclpy_in_process(monkeypatch, ['--ros-args', '-p', 'lockstep:=false']):
+        yield

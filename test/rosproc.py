@@ -34,6 +34,23 @@ def rclpy_in_process(monkeypatch, args=None):
         reservation.release()
 
 
+def fix_message(frame: str, stamp: int, x: float, y: float = 0.0, heading: float = 0.0,
+                var: float = 4e-4, heading_var: float = 1e-3):
+    """A geometry_msgs/PoseWithCovarianceStamped fix stamped ``stamp`` [ns] at (x, y,
+    heading), position variance ``var`` [m^2] on each axis."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from wasser_agent.stamps import time_msg, yaw_quaternion
+    fix = PoseWithCovarianceStamped()
+    fix.header.stamp, fix.header.frame_id = time_msg(stamp), frame
+    fix.pose.pose.position.x, fix.pose.pose.position.y = float(x), float(y)
+    fix.pose.pose.orientation.z, fix.pose.pose.orientation.w = yaw_quaternion(heading)
+    cov = [0.0] * 36
+    cov[0] = cov[7] = var
+    cov[35] = heading_var
+    fix.pose.covariance = cov
+    return fix
+
+
 def live_processes():
     """(pid, argv) of every live, non-zombie process but this one, from /proc."""
     for entry in os.listdir('/proc'):

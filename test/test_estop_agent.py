@@ -2,36 +2,19 @@
 /wasser/estop_state): while it holds them they command zero and predict their robots
 standing still, so the fixes of robots that stand still agree with their beliefs."""
 import numpy as np
-import pytest
-from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.qos import QoSDurabilityPolicy
 from std_msgs.msg import Bool
 
 from wasser_agent import team_node
-from wasser_agent.stamps import time_msg, yaw_quaternion
 from wasser_msgs.msg import Detections
-from rosproc import rclpy_in_process
+from rosproc import fix_message
 
 POSES = {0: (-0.4, 0.0, 0.0), 1: (0.4, 0.0, np.pi)}     # facing each other, within R_s
 
 
 def _fix(frame, robot, stamp):
-    x, y, th = POSES[robot]
-    fix = PoseWithCovarianceStamped()
-    fix.header.stamp, fix.header.frame_id = time_msg(stamp), frame
-    fix.pose.pose.position.x, fix.pose.pose.position.y = x, y
-    fix.pose.pose.orientation.z, fix.pose.pose.orientation.w = yaw_quaternion(th)
-    cov = [0.0] * 36
-    cov[0] = cov[7] = 2.5e-5        # 5 mm: a motion-capture-like fix
-    cov[35] = 1e-4
-    fix.pose.covariance = cov
-    return fix
-
-
-@pytest.fixture
-def realtime(monkeypatch):
-    with rclpy_in_process(monkeypatch, ['--ros-args', '-p', 'lockstep:=false']):
-        yield
+    x, y, th = POSES[robot]     # 5 mm: a motion-capture-like fix
+    return fix_message(frame, stamp, x, y, th, var=2.5e-5, heading_var=1e-4)
 
 
 def _hold_still(engaged: bool, steps: int = 90):

@@ -5,32 +5,16 @@ fusing the one localization again, alone and in a team_node's batch; copies of a
 the estimator refused do not keep its fix watchdog from stopping it."""
 import numpy as np
 import pytest
-from geometry_msgs.msg import PoseWithCovarianceStamped
 
 from wasser_agent import agent_node, team_node
-from wasser_agent.stamps import time_msg, yaw_quaternion
-from rosproc import rclpy_in_process
+from rosproc import fix_message
 
 S = 1_000_000_000
 DT = S // 30
 
 
 def _fix(frame, stamp, x):
-    fix = PoseWithCovarianceStamped()
-    fix.header.stamp, fix.header.frame_id = time_msg(stamp), frame
-    fix.pose.pose.position.x = x
-    fix.pose.pose.orientation.z, fix.pose.pose.orientation.w = yaw_quaternion(0.3)
-    cov = [0.0] * 36
-    cov[0] = cov[7] = 4e-4
-    cov[35] = 1e-3
-    fix.pose.covariance = cov
-    return fix
-
-
-@pytest.fixture
-def realtime(monkeypatch):
-    with rclpy_in_process(monkeypatch, ['--ros-args', '-p', 'lockstep:=false']):
-        yield
+    return fix_message(frame, stamp, x, heading=0.3)
 
 
 def _trace(batch: bool, stamps):
