@@ -289,6 +289,12 @@ def test_a_pose_stamped_before_the_latest_taken_is_ignored(tmp_path, monkeypatch
                 taken.append(bridge.localization[0][0].x)
             assert taken == [1.0, 1.0, 1.0, 1.1, 1.2, 1.3, 1.3, 1.4]
             assert bridge.rejected[0] == 3
+            # The source restarted its clock: once the latest taken is stale (older than
+            # localization_timeout), an older stamp is taken.
+            later = time.monotonic() + 2 * bridge.config.localization_timeout
+            monkeypatch.setattr(time, 'monotonic', lambda: later)
+            bridge._on_localization(0, odom(3, 2.0))
+            assert bridge.localization[0][0].x == 2.0 and bridge.rejected[0] == 3
         finally:
             bridge.destroy_node()
 

@@ -320,6 +320,7 @@ class AgentNode(Node):
         #: or refused); that fix again is a re-sent one (:meth:`repeats`).
         self._last_fix = None
         self._last_fix_used = False  # ... and whether the estimator used it
+        self._copies = 0             # ... and the copies of it held since
         self.repeated_fixes = 0      # real time: fixes re-sent, held (_hold)
         self._own_fused = None       # its OwnBelief, until the step's decision reads it
         #: Set by a team_node: takes this agent's decision inputs and decides several
@@ -811,9 +812,11 @@ class AgentNode(Node):
         as a new measurement would shrink the covariance as if N independent fixes had
         come, and the chance constraints would trust a belief N times too narrow.  A
         different fix of that stamp (another publisher on the topic) is no copy: it goes
-        through the gates as any.
+        through the gates as any, and so does a copy of a refused fix: refused again, it
+        counts towards ``gate_reset_after`` (a kidnapped robot whose localization
+        updates only after motion still recovers).
         """
-        return (not self.lockstep and self._last_fix is not None
+        return (not self.lockstep and self._last_fix_used and self._last_fix is not None
                 and self._fix_key(msg) == self._last_fix
                 and self.core.kernel.belief.ready[self.core.row])
 
@@ -831,6 +834,7 @@ class AgentNode(Node):
         if not self.lockstep:
             self._last_fix = self._fix_key(msg)
             self._last_fix_used = False
+            self._copies = 0
         if done is None:
             inputs, unit = self.fix_inputs(msg)
             resets = self.core.estimator_resets
@@ -862,18 +866,19 @@ class AgentNode(Node):
         return self._own_step((int(stamp.sec), int(stamp.nanosec)), step, own, publish)
 
     def _hold(self, step: int, publish: bool):
-        """A re-sent fix's step (:meth:`repeats`): no new measurement, so the belief is
-        the EKF prediction (as after a refused fix, but nothing was refused), stamped
-        with this agent's clock (the time it is predicted to). A copy of a fix the
-        estimator used feeds the fix watchdog (the localization is still current as its
-        source's own rate goes); a copy of a refused one does not, or a robot whose
-        every new fix is refused would drive on predictions for good."""
+        """A re-sent copy of the fix last used (:meth:`repeats`): no new measurement, so
+        the belief is the EKF prediction (as after a refused fix, but nothing was
+        refused), and the fix watchdog is fed (the localization is still current as its
+        source's own rate goes). Stamped a period after the one before: the k-th copy
+        goes out k periods after its fix, and the next new fix later still, so the
+        beliefs' stamps keep their order for the teammates whatever this agent's clock
+        reads when a late copy comes."""
         self.repeated_fixes += 1
-        if self._last_fix_used:
-            self._last_fix_wall = _wall()
-            self._stopped_for_silence = False
-        now = max(self.get_clock().now().nanoseconds, self._last_fix[0])
-        return self._own_step(divmod(now, 1_000_000_000), step, self.core.belief(), publish)
+        self._copies += 1
+        self._last_fix_wall = _wall()
+        self._stopped_for_silence = False
+        stamp = self._last_fix[0] + self._copies * self._dt_ns
+        return self._own_step(divmod(stamp, 1_000_000_000), step, self.core.belief(), publish)
 
     def _own_step(self, stamp, step: int, own, publish: bool):
         """This step's own belief ``own``, stamped ``stamp`` = (sec, nanosec): kept for

@@ -18,6 +18,7 @@ Topics (``N`` robots; ``<loc>``, ``<cmd>`` ... are the robots file's names):
 ``<detections_topic>``         wasser_msgs/Detections (optional)         in (robot)
 ``<ground_truth_topic>``       Odometry or PoseWithCov.Stamped (opt.)    in (mocap)
 ``<estop_topic>``              std_msgs/Bool: true = stop until false    in
+``/wasser/estop_state``        std_msgs/Bool (transient local): held     out (agents)
 ``/wasser/scenario``           std_msgs/String (YAML, transient local)   out
 ``/wasser/events``             std_msgs/String                           out
 =============================  ========================================  ===========
@@ -215,15 +216,20 @@ class BridgeNode(Node):
     def _on_localization(self, i: int, msg):
         topic = self.config.robots[i].localization_topic
         stamp = stamp_ns(msg.header.stamp)
-        if stamp and self._loc_stamp[i] is not None and stamp <= self._loc_stamp[i]:
+        latest = self.localization[i]
+        # Stale, an older stamp is a source that restarted its clock (a robot rebooted,
+        # a simulation reset): taken, or it would be ignored for good.
+        current = latest is not None and \
+            time.monotonic() - latest[1] <= self.config.localization_timeout
+        if stamp and current and self._loc_stamp[i] is not None and stamp <= self._loc_stamp[i]:
             # Best effort over Wi-Fi may reorder: an older pose (or the same one again)
             # is not news, and taking it would move the robot back in time. The robot's
             # own stamps are compared with each other only (no clock sync needed).
             self.rejected[i] += 1
             self.get_logger().warning(
                 f'{topic}: a pose stamped {(self._loc_stamp[i] - stamp) * 1e-9:.3f} s '
-                'before the latest taken (reordered, repeated, or the source restarted its '
-                'clock?); ignored', throttle_duration_sec=5.0)
+                'before the latest taken (reordered or repeated); ignored',
+                throttle_duration_sec=5.0)
             return
         fix = self._planar(i, topic, msg)
         if fix is not None:

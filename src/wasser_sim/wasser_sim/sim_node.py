@@ -11,6 +11,7 @@ Topics (``robot_<i>`` namespaces are absolute here, one per robot):
 ``/robot_<i>/safety_status``   wasser_msgs/SafetyStatus                  in (lockstep)
 ``/robot_<i>/cmd_vel``         geometry_msgs/Twist                       in (real time)
 ``<estop_topic>``              std_msgs/Bool: true = stop until false    in
+``/wasser/estop_state``        std_msgs/Bool (transient local): held     out (agents)
 ``/wasser/scenario``           std_msgs/String (YAML, transient local)   out
 ``/wasser/events``             std_msgs/String                           out
 =============================  ========================================  ===========
