@@ -96,6 +96,33 @@ def test_estop_on_a_simulated_run_says_nothing_listens(registry):
     assert f'kill {os.getpid()}' in done.stderr
 
 
+def test_estop_of_a_run_is_not_sent_until_its_backend_listens(registry):
+    # A viewer subscribes to the e-stop; the run's bridge does not (not up, or not yet
+    # discovered): sent now, the volatile e-stop would never reach the bridge.
+    reservation = DomainReservation()
+    env = ros_env(reservation.domain_id)
+    viewer = subprocess.Popen([sys.executable, '-c', (
+        'import rclpy, std_msgs.msg as m; from rclpy.qos import QoSProfile, '
+        'ReliabilityPolicy as R; rclpy.init(); n = rclpy.create_node("viewer"); '
+        'n.create_subscription(m.Bool, "/wasser/estop", print, '
+        'QoSProfile(depth=10, reliability=R.RELIABLE)); print("up", flush=True); '
+        'rclpy.spin(n)')], env=env, stdout=subprocess.PIPE, text=True,
+        stdin=subprocess.DEVNULL)
+    record = RunRecord(str(registry / 'run'), env, backend='bridge',
+                       estop_topic='/wasser/estop')
+    try:
+        assert viewer.stdout.readline().strip() == 'up'
+        stop = _wasser('estop', '--run', str(registry / 'run'), '--wait', '3')
+    finally:
+        record.close('finished')
+        viewer.kill()
+        viewer.wait(timeout=10)
+        reservation.release()
+    assert stop.returncode == 1, stop.stdout + stop.stderr
+    assert '/bridge does not subscribe to /wasser/estop' in stop.stderr, stop.stderr
+    assert '/viewer do' in stop.stderr and 'the e-stop was not sent' in stop.stderr
+
+
 def test_echo_and_estop_on_an_empty_domain_fail_saying_why():
     reservation = DomainReservation()
     env = ros_env(reservation.domain_id)

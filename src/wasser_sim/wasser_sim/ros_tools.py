@@ -123,28 +123,38 @@ def echo(topic: str, count: Optional[int] = None, wait_s: float = 10.0,
 
 
 def estop(engage: bool, topic: str = ESTOP_TOPIC, wait_s: float = 10.0,
-          ack_s: float = 5.0) -> Tuple[bool, str]:
+          ack_s: float = 5.0, required: Optional[str] = None) -> Tuple[bool, str]:
     """Engage (``engage``) or release the e-stop on ``topic``; return (delivered, report).
 
     Waits up to ``wait_s`` for the topic's subscribers to match (every one the graph
-    shows, at least one), publishes once (reliable, like the bridge's subscription)
-    and waits up to ``ack_s`` until each has acknowledged it.
+    shows, at least one, and the node ``required`` (``/bridge``) among them: discovery
+    shows a graph a piece at a time, and a volatile e-stop sent before the run's
+    backend matched never reaches it), publishes once (reliable, like the bridge's
+    subscription) and waits up to ``ack_s`` until each has acknowledged it.
     """
     node = _node('wasser_estop')
     try:
         pub = node.create_publisher(Bool, topic, QoSProfile(
             depth=10, reliability=ReliabilityPolicy.RELIABLE))
 
+        def names():
+            return sorted(f'{e.node_namespace.rstrip("/")}/{e.node_name}'
+                          for e in node.get_subscriptions_info_by_topic(topic))
+
         def matched(named=True):
             graph = node.get_subscriptions_info_by_topic(topic)
             # A node's name arrives in discovery a little after its endpoints.
             return bool(graph) and pub.get_subscription_count() >= len(graph) and \
-                not (named and any(e.node_name == _UNKNOWN for e in graph))
+                not (named and any(e.node_name == _UNKNOWN for e in graph)) and \
+                (required is None or required in names())
         if not _wait(node, matched, wait_s) and not matched(named=False):
+            if required is not None and node.get_subscriptions_info_by_topic(topic):
+                return False, (f'{required} does not subscribe to {topic} on ROS_DOMAIN_ID '
+                               f'{_domain()} (waited {wait_s:g} s; {", ".join(names())} '
+                               'do): the e-stop was not sent')
             return False, (f'nothing subscribes to {topic} on ROS_DOMAIN_ID {_domain()} '
                            f'(waited {wait_s:g} s): the e-stop reached no one')
-        listeners = sorted(f'{e.node_namespace.rstrip("/")}/{e.node_name}'
-                           for e in node.get_subscriptions_info_by_topic(topic))
+        listeners = names()
         pub.publish(Bool(data=bool(engage)))
         acked = pub.wait_for_all_acked(Duration(seconds=ack_s))
         word = 'engaged' if engage else 'released'
