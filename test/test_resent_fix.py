@@ -17,6 +17,16 @@ def _fix(frame, stamp, x):
     return fix_message(frame, stamp, x, heading=0.3)
 
 
+@pytest.fixture
+def agent(realtime):
+    """One real-time agent, alone in this process, never spun."""
+    nodes, _ = team_node.build_team([0], batch=False)
+    try:
+        yield nodes[0]
+    finally:
+        nodes[0].destroy_node()
+
+
 def _trace(batch: bool, stamps):
     """Robot 0's published belief covariance after each of its fixes at ``stamps``
     (robot 1, in the same process, gets a new fix each time), and the agents."""
@@ -65,72 +75,57 @@ def test_a_resent_fix_is_predicted_through_not_fused_again(realtime, batch):
 
 
 @pytest.mark.parametrize('refused', [False, True], ids=['used', 'refused'])
-def test_copies_of_a_refused_fix_do_not_feed_the_fix_watchdog(realtime, monkeypatch, refused):
+def test_copies_of_a_refused_fix_do_not_feed_the_fix_watchdog(agent, monkeypatch, refused):
     clock = [1000.0]
     monkeypatch.setattr(agent_node, '_wall', lambda: clock[0])
-    nodes, _ = team_node.build_team([0], batch=False)
-    agent = nodes[0]
-    try:
-        frame, t0 = agent.frame_id, 100 * S
-        agent._on_fix(_fix(frame, t0, 0.0))
-        bad = _fix(frame, t0 + DT, 0.01)
-        if refused:     # a covariance far beyond the gate, as from a lost localization
-            bad.pose.covariance = [1e3 if k in (0, 7) else c
-                                   for k, c in enumerate(bad.pose.covariance)]
-        # Its copies keep coming (the bridge re-sends it while fresh) past fix_timeout.
-        for _ in range(int(3 * agent.fix_timeout * 30)):
-            clock[0] += 1 / 30
-            agent._on_fix(bad)
-            agent._check_timeout()
-        # A used fix's copies are held; a refused one's are gated (refused) again.
-        copies = int(3 * agent.fix_timeout * 30)
-        assert agent.rejected == (copies if refused else 0)
-        assert agent.repeated_fixes == (0 if refused else copies - 1)
-        # Stopped by the watchdog only when no fix was used for fix_timeout.
-        assert agent._stopped_for_silence == refused
-    finally:
-        agent.destroy_node()
+    frame, t0 = agent.frame_id, 100 * S
+    agent._on_fix(_fix(frame, t0, 0.0))
+    bad = _fix(frame, t0 + DT, 0.01)
+    if refused:     # a covariance far beyond the gate, as from a lost localization
+        bad.pose.covariance = [1e3 if k in (0, 7) else c
+                               for k, c in enumerate(bad.pose.covariance)]
+    # Its copies keep coming (the bridge re-sends it while fresh) past fix_timeout.
+    for _ in range(int(3 * agent.fix_timeout * 30)):
+        clock[0] += 1 / 30
+        agent._on_fix(bad)
+        agent._check_timeout()
+    # A used fix's copies are held; a refused one's are gated (refused) again.
+    copies = int(3 * agent.fix_timeout * 30)
+    assert agent.rejected == (copies if refused else 0)
+    assert agent.repeated_fixes == (0 if refused else copies - 1)
+    # Stopped by the watchdog only when no fix was used for fix_timeout.
+    assert agent._stopped_for_silence == refused
 
 
-def test_another_fix_of_the_stamp_is_no_copy(realtime):
-    nodes, _ = team_node.build_team([0], batch=False)
-    agent = nodes[0]
-    try:
-        frame, t0 = agent.frame_id, 100 * S
-        agent._on_fix(_fix(frame, t0, 0.0))
-        agent._on_fix(_fix(frame, t0 + DT, 0.001))
-        # A second publisher's fix of the same stamp: gated (here refused, 2 m off), not
-        # held as a copy, and so are its copies (a refused fix's).
-        agent._on_fix(_fix(frame, t0 + DT, 2.0))
-        assert agent.rejected == 1 and agent.repeated_fixes == 0
-        agent._on_fix(_fix(frame, t0 + DT, 2.0))
-        assert agent.rejected == 2 and agent.repeated_fixes == 0
-        # A used fix's copies are held, each stamped a period after the one before.
-        stamps = []
-        agent.share_belief = lambda rid, b: stamps.append(
-            b.header.stamp.sec * S + b.header.stamp.nanosec)
-        t2, dt = t0 + 2 * DT, agent._dt_ns      # the run's period
-        for _ in range(3):          # as the bridge sends them: a period apart
-            agent._on_fix(_fix(frame, t2, 0.002))
-        agent._on_fix(_fix(frame, t2 + 3 * dt, 0.003))
-        assert agent.rejected == 2 and agent.repeated_fixes == 2
-        assert stamps == [t2 + k * dt for k in range(4)]
-    finally:
-        agent.destroy_node()
+def test_another_fix_of_the_stamp_is_no_copy(agent):
+    frame, t0 = agent.frame_id, 100 * S
+    agent._on_fix(_fix(frame, t0, 0.0))
+    agent._on_fix(_fix(frame, t0 + DT, 0.001))
+    # A second publisher's fix of the same stamp: gated (here refused, 2 m off), not
+    # held as a copy, and so are its copies (a refused fix's).
+    agent._on_fix(_fix(frame, t0 + DT, 2.0))
+    assert agent.rejected == 1 and agent.repeated_fixes == 0
+    agent._on_fix(_fix(frame, t0 + DT, 2.0))
+    assert agent.rejected == 2 and agent.repeated_fixes == 0
+    # A used fix's copies are held, each stamped a period after the one before.
+    stamps = []
+    agent.share_belief = lambda rid, b: stamps.append(
+        b.header.stamp.sec * S + b.header.stamp.nanosec)
+    t2, dt = t0 + 2 * DT, agent._dt_ns      # the run's period
+    for _ in range(3):          # as the bridge sends them: a period apart
+        agent._on_fix(_fix(frame, t2, 0.002))
+    agent._on_fix(_fix(frame, t2 + 3 * dt, 0.003))
+    assert agent.rejected == 2 and agent.repeated_fixes == 2
+    assert stamps == [t2 + k * dt for k in range(4)]
 
 
-def test_copies_of_a_kidnapped_robots_fix_still_reset_its_estimator(realtime):
+def test_copies_of_a_kidnapped_robots_fix_still_reset_its_estimator(agent):
     # Its localization jumped 2 m (the robot was carried off) and, as AMCL's, does not
     # update before the robot moves: the copies are refused again and again, until
     # gate_reset_after innovation refusals re-initialise the estimator from the fix.
-    nodes, _ = team_node.build_team([0], batch=False)
-    agent = nodes[0]
-    try:
-        frame, t0 = agent.frame_id, 100 * S
-        agent._on_fix(_fix(frame, t0, 0.0))
-        for _ in range(agent.config.gate_reset_after + 2):
-            agent._on_fix(_fix(frame, t0 + DT, 2.0))
-        assert agent.core.estimator_resets == 1
-        assert abs(agent.core.belief().mean[0] - 2.0) < 0.05
-    finally:
-        agent.destroy_node()
+    frame, t0 = agent.frame_id, 100 * S
+    agent._on_fix(_fix(frame, t0, 0.0))
+    for _ in range(agent.config.gate_reset_after + 2):
+        agent._on_fix(_fix(frame, t0 + DT, 2.0))
+    assert agent.core.estimator_resets == 1
+    assert abs(agent.core.belief().mean[0] - 2.0) < 0.05
