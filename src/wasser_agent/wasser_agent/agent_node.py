@@ -803,8 +803,8 @@ class AgentNode(Node):
                 c[0], c[1], c[6], c[7], c[35])
 
     def repeats(self, msg: PoseWithCovarianceStamped) -> bool:
-        """Real time: ``msg`` is the fix this agent last took (used or refused): its
-        stamp and its values, with a belief to keep: the same localization sent again.
+        """Real time: ``msg`` is the fix this agent last used, its stamp and its values:
+        the same localization sent again.
 
         A bridge re-sends a robot's latest localization every period while it is fresh,
         with the stamp of the period it first went out in, when the robot's source
@@ -816,9 +816,8 @@ class AgentNode(Node):
         counts towards ``gate_reset_after`` (a kidnapped robot whose localization
         updates only after motion still recovers).
         """
-        return (not self.lockstep and self._last_fix_used and self._last_fix is not None
-                and self._fix_key(msg) == self._last_fix
-                and self.core.kernel.belief.ready[self.core.row])
+        # (A used fix left the estimator ready, with a belief to keep.)
+        return not self.lockstep and self._last_fix_used and self._fix_key(msg) == self._last_fix
 
     def _fuse(self, msg: PoseWithCovarianceStamped, step: int, publish: bool = True,
               done=None):

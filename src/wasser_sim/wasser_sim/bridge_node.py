@@ -67,6 +67,7 @@ from wasser_sim.bridge import (BridgeConfigError, CommandGate, detections_from_p
                                load_robots_file, planar_fix, sorted_detections,
                                start_warnings)
 from wasser_sim.launch import ESTOP_STATE_TOPIC
+from wasser_sim.ros_tools import qos_matching
 from wasser_sim.scenario import scenario_from_dict
 
 _LOCALIZATION_MSG = {'odometry': Odometry, 'pose_with_covariance': PoseWithCovarianceStamped}
@@ -162,7 +163,7 @@ class BridgeNode(Node):
         self.localization = [None] * self.n   # (PlanarFix, monotonic receipt time)
         self._loc_stamp = [None] * self.n     # header stamp [ns] of each, where not 0
         #: Per robot (its latest localization, the stamp of the step it first went out
-        #: in as a fix): a localization re-sent keeps that stamp (_fix_stamp).
+        #: in as a fix): a localization re-sent keeps that stamp (_stamp_of).
         self._first_sent = [(None, None)] * self.n
         self.truth = [None] * self.n          # (x, y, heading)
         #: (ids, ranges, monotonic receipt time) from a robot's detections topic
@@ -216,11 +217,10 @@ class BridgeNode(Node):
     def _on_localization(self, i: int, msg):
         topic = self.config.robots[i].localization_topic
         stamp = stamp_ns(msg.header.stamp)
-        latest = self.localization[i]
+        latest, now = self.localization[i], time.monotonic()
         # Stale, an older stamp is a source that restarted its clock (a robot rebooted,
         # a simulation reset): taken, or it would be ignored for good.
-        current = latest is not None and \
-            time.monotonic() - latest[1] <= self.config.localization_timeout
+        current = latest is not None and now - latest[1] <= self.config.localization_timeout
         if stamp and current and self._loc_stamp[i] is not None and stamp <= self._loc_stamp[i]:
             # Best effort over Wi-Fi may reorder: an older pose (or the same one again)
             # is not news, and taking it would move the robot back in time. The robot's
@@ -233,7 +233,7 @@ class BridgeNode(Node):
             return
         fix = self._planar(i, topic, msg)
         if fix is not None:
-            self.localization[i] = (fix, time.monotonic())
+            self.localization[i] = (fix, now)
             self._loc_stamp[i] = stamp or self._loc_stamp[i]
 
     def _on_truth(self, i: int, msg):
@@ -338,19 +338,15 @@ class BridgeNode(Node):
             det.ids, det.ranges = ids, ranges
             self.pub_det[i].publish(det)
             if fresh[i]:
-                self.pub_fix[i].publish(self._fix(self.localization[i][0],
-                                                  self._fix_stamp(i, stamp)))
+                # Stamped with the step it first went out in: re-sent (its source slower
+                # than rate), the agent reads it as no new measurement and predicts.
+                self.pub_fix[i].publish(self._fix(
+                    self.localization[i][0],
+                    _stamp_of(self._first_sent, i, self.localization[i], stamp)))
             elif self.step % max(1, int(c.rate)) == 0:
                 self.get_logger().warning(
                     f'robot {i}: no localization on {spec.localization_topic} for more than '
                     f'{c.localization_timeout} s; no fix sent', throttle_duration_sec=5.0)
-
-    def _fix_stamp(self, i: int, stamp):
-        """Robot ``i``'s fix stamp at this step (``stamp``): that of the step its latest
-        localization first went out in. A robot whose source is slower than ``rate``
-        gets it re-sent with that stamp, which the agent reads as no new measurement
-        (it predicts instead of fusing one localization many times)."""
-        return _stamp_of(self._first_sent, i, self.localization[i], stamp)
 
     def _fix(self, fix, stamp) -> PoseWithCovarianceStamped:
         msg = PoseWithCovarianceStamped()
@@ -416,15 +412,9 @@ class BridgeNode(Node):
         if sub.qos_profile.durability == QoSDurabilityPolicy.TRANSIENT_LOCAL:
             return
         infos = self.get_publishers_info_by_topic(sub.topic_name)
-        if not infos or not all(e.qos_profile.durability == QoSDurabilityPolicy.TRANSIENT_LOCAL
-                                for e in infos):
+        qos = qos_matching(infos, depth=1)
+        if not infos or qos.durability != QoSDurabilityPolicy.TRANSIENT_LOCAL:
             return
-        reliable = all(e.qos_profile.reliability == QoSReliabilityPolicy.RELIABLE
-                       for e in infos)
-        qos = QoSProfile(depth=1, history=QoSHistoryPolicy.KEEP_LAST,
-                         reliability=QoSReliabilityPolicy.RELIABLE if reliable
-                         else QoSReliabilityPolicy.BEST_EFFORT,
-                         durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
         self.destroy_subscription(sub)
         spec = self.config.robots[i]
         self._loc_subs[i] = self.create_subscription(

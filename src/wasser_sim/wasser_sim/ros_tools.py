@@ -71,6 +71,19 @@ def _wait(node, done, timeout_s: float, period: float = 0.05) -> bool:
     return True
 
 
+def qos_matching(infos, depth: int) -> QoSProfile:
+    """A subscription's QoS that takes all the publishers ``infos`` offer
+    (``get_publishers_info_by_topic``): reliable where all are, latched (transient
+    local, their kept samples too) where all are."""
+    reliable = all(e.qos_profile.reliability == ReliabilityPolicy.RELIABLE for e in infos)
+    latched = all(e.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for e in infos)
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable
+                      else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                      else DurabilityPolicy.VOLATILE)
+
+
 def echo(topic: str, count: Optional[int] = None, wait_s: float = 10.0,
          out: TextIO = sys.stdout) -> int:
     """Print each message on ``topic`` as one JSON line; return the number printed.
@@ -98,14 +111,7 @@ def echo(topic: str, count: Optional[int] = None, wait_s: float = 10.0,
         types = sorted({e.topic_type for e in infos})
         if len(types) != 1:
             raise ToolError(f'{topic} has publishers of several types: {", ".join(types)}')
-        reliable = all(e.qos_profile.reliability == ReliabilityPolicy.RELIABLE for e in infos)
-        latched = all(e.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                      for e in infos)
-        qos = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST,
-                         reliability=ReliabilityPolicy.RELIABLE if reliable
-                         else ReliabilityPolicy.BEST_EFFORT,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
-                         else DurabilityPolicy.VOLATILE)
+        qos = qos_matching(infos, depth=100)
         printed = [0]
 
         def show(msg):
@@ -137,16 +143,16 @@ def estop(engage: bool, topic: str = ESTOP_TOPIC, wait_s: float = 10.0,
         pub = node.create_publisher(Bool, topic, QoSProfile(
             depth=10, reliability=ReliabilityPolicy.RELIABLE))
 
-        def names():
-            return sorted(f'{e.node_namespace.rstrip("/")}/{e.node_name}'
-                          for e in node.get_subscriptions_info_by_topic(topic))
+        def names(graph=None):
+            graph = node.get_subscriptions_info_by_topic(topic) if graph is None else graph
+            return sorted(f'{e.node_namespace.rstrip("/")}/{e.node_name}' for e in graph)
 
         def matched(named=True):
             graph = node.get_subscriptions_info_by_topic(topic)
             # A node's name arrives in discovery a little after its endpoints.
             return bool(graph) and pub.get_subscription_count() >= len(graph) and \
                 not (named and any(e.node_name == _UNKNOWN for e in graph)) and \
-                (required is None or required in names())
+                (required is None or required in names(graph))
         if not _wait(node, matched, wait_s) and not matched(named=False):
             if required is not None and node.get_subscriptions_info_by_topic(topic):
                 return False, (f'{required} does not subscribe to {topic} on ROS_DOMAIN_ID '

@@ -190,10 +190,9 @@ class SimulatorNode(Node):
                 depth=10, reliability=QoSReliabilityPolicy.RELIABLE))
         self.estop = False
         self.estop_steps = 0                # steps integrated at zero by the e-stop
-        # The e-stop's state for the agents (they predict their robots still while held).
-        self.pub_estop_state = self.create_publisher(Bool, ESTOP_STATE_TOPIC, latched) \
-            if estop_topic else None
-        if self.pub_estop_state is not None:
+        if estop_topic:
+            # The e-stop's state for the agents (they predict their robots still while held).
+            self.pub_estop_state = self.create_publisher(Bool, ESTOP_STATE_TOPIC, latched)
             self.pub_estop_state.publish(Bool(data=False))
         self.step = 0
         self.commands = {}                  # lockstep: robot -> (v, omega) for self.step
