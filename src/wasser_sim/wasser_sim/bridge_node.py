@@ -383,7 +383,10 @@ class BridgeNode(Node):
         out = []
         for i, spec in enumerate(self.config.robots):
             loc = self.localization[i]
-            if loc is None or now - loc[1] > self.config.localization_timeout:
+            # A latched source (AMCL) publishes after motion only, and every base is
+            # held at zero until step 0: its kept pose stays current until then.
+            if loc is None or (now - loc[1] > self.config.localization_timeout
+                               and not self._latched(i)):
                 out.append(f'robot {i}: no localization on {spec.localization_topic} as '
                            f'{spec.localization_type} in frame {self.config.frame or "(any)"} '
                            f'(wrong topic, type or frame?)')
@@ -403,13 +406,17 @@ class BridgeNode(Node):
                 out.append(f'robot {i}: agent {ns} (or the recorder) not connected yet')
         return out
 
+    def _latched(self, i: int) -> bool:
+        return self._loc_subs[i].qos_profile.durability == \
+            QoSDurabilityPolicy.TRANSIENT_LOCAL
+
     def _match_latched(self, i: int):
         """Before step 0: subscribe to robot ``i``'s localization as latched where its
         publishers all are (transient local, as AMCL's ``amcl_pose``): such a source
         publishes when its filter updates, after motion, so a robot standing still at
         the start is heard of only through the sample its publisher keeps."""
         sub = self._loc_subs[i]
-        if sub.qos_profile.durability == QoSDurabilityPolicy.TRANSIENT_LOCAL:
+        if self._latched(i):
             return
         infos = self.get_publishers_info_by_topic(sub.topic_name)
         qos = qos_matching(infos, depth=1)
@@ -447,6 +454,9 @@ class BridgeNode(Node):
 
     def _start(self, now: float):
         self.get_logger().info(f'team connected after {now - self.t_start:.1f} s; step 0')
+        for i, loc in enumerate(self.localization):
+            if self._latched(i):      # held still until now (_missing): current now
+                self.localization[i] = (loc[0], now)
         if self.scenario is not None:
             positions = [(loc[0].x, loc[0].y) for loc in self.localization]
             for text in start_warnings(positions, self.scenario):
